@@ -1,0 +1,1 @@
+"""The `salsa` command-line tool."""

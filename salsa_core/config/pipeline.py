@@ -1,0 +1,39 @@
+"""The whole pipeline's configuration: one section per stage."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from salsa_core.config.base import Section
+from salsa_core.config.database import DatabaseConfig
+from salsa_core.config.keyframes import KeyframeConfig
+from salsa_core.config.odometry import OdometryConfig
+from salsa_core.config.pose_graph import PoseGraphConfig
+from salsa_core.config.salsa import SalsaConfig
+from salsa_core.config.scan_context import ScanContextConfig
+from salsa_core.config.verification import (
+    IcpConfig,
+    IcpGatesConfig,
+    RansacConfig,
+    SalsaGatesConfig,
+    SpectralGVConfig,
+)
+
+
+class PipelineConfig(Section):
+    descriptor: Literal["scan_context", "salsa"] = Field("scan_context", description="place descriptor used for retrieval")
+    threaded: bool = Field(False, description="run keyframe work (descriptor, retrieval, verification, optimisation) on a worker thread")
+    queue_size: int = Field(4, ge=1, le=1000, description="keyframes waiting for the worker at most; more are dropped with a warning")
+    odometry: OdometryConfig = OdometryConfig()
+    keyframes: KeyframeConfig = KeyframeConfig()
+    scan_context: ScanContextConfig = ScanContextConfig()
+    salsa: SalsaConfig = SalsaConfig()
+    database: DatabaseConfig = DatabaseConfig()
+    icp: IcpConfig = IcpConfig()
+    icp_gates: IcpGatesConfig = IcpGatesConfig()
+    spectral_gv: SpectralGVConfig = SpectralGVConfig()
+    ransac: RansacConfig = RansacConfig()
+    salsa_gates: SalsaGatesConfig = SalsaGatesConfig()
+    pose_graph: PoseGraphConfig = PoseGraphConfig()

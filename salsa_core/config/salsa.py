@@ -1,0 +1,16 @@
+"""SALSA descriptor settings."""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from salsa_core.config.base import Section
+
+
+class SalsaConfig(Section):
+    checkpoint: str | None = Field(None, description="checkpoint file; None loads the weights shipped in the package")
+    device: str = Field("cpu", pattern=r"^(cpu|cuda(:\d+)?)$", description="torch device")
+    ground_height_m: float = Field(-1.5, ge=-10.0, le=10.0, description="points with z below this (sensor frame) are removed (m)")
+    voxel_size_m: float = Field(0.5, gt=0.01, le=5.0, description="input voxel size (m)")
+    max_voxels: int | None = Field(None, ge=100, description="cap on input voxels (uniform subsample); None = no cap")
+    num_threads: int | None = Field(None, ge=1, le=256, description="torch CPU threads; None = torch default")

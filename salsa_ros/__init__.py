@@ -1,0 +1,1 @@
+"""salsa_ros: the rclpy layer around salsa_core."""
