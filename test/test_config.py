@@ -1,0 +1,65 @@
+"""Typed configuration: defaults, YAML overrides, validation messages, dump round trip."""
+
+from pathlib import Path
+
+import pytest
+
+from salsa_core.config import ConfigError, PipelineConfig, dump_config, load_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_defaults_are_valid():
+    config = load_config()
+    assert config.database.exclude_recent_s == 30.0
+    assert config.spectral_gv.distance_m == pytest.approx(0.4)
+
+
+def test_shipped_pipeline_yaml_loads():
+    config = load_config(ROOT / "config" / "pipeline.yaml")
+    assert isinstance(config, PipelineConfig)
+
+
+def test_yaml_overrides_defaults(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text("odometry:\n  voxel_size_m: 0.75\ndatabase:\n  top_k: 7\n")
+    config = load_config(path)
+    assert config.odometry.voxel_size_m == 0.75
+    assert config.database.top_k == 7
+    assert config.keyframes == PipelineConfig().keyframes
+
+
+@pytest.mark.parametrize(
+    ("yaml_text", "expected"),
+    [
+        ("odometry:\n  voxel_size_m: -1\n", ["odometry.voxel_size_m", "-1", "greater than"]),
+        ("odometry:\n  voxel_sise_m: 1\n", ["odometry.voxel_sise_m", "unknown key"]),
+        ("database:\n  top_k: many\n", ["database.top_k", "'many'", "integer"]),
+        ("pose_graph:\n  robust_kernel: tukey\n", ["pose_graph.robust_kernel", "tukey", "cauchy"]),
+        ("- a\n- b\n", ["mapping"]),
+    ],
+)
+def test_bad_values_name_key_value_and_rule(tmp_path, yaml_text, expected):
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml_text)
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    for fragment in expected:
+        assert fragment in str(info.value)
+
+
+def test_missing_file_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="not found"):
+        load_config(tmp_path / "nope.yaml")
+
+
+def test_assignment_is_validated():
+    config = PipelineConfig()
+    with pytest.raises(ValueError):
+        config.keyframes.min_distance_m = -3.0
+
+
+def test_dump_round_trip(tmp_path):
+    config = load_config(overrides={"keyframes": {"min_distance_m": 3.5}, "descriptor": "salsa"})
+    path = dump_config(config, tmp_path / "effective.yaml")
+    assert load_config(path) == config
