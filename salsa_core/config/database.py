@@ -8,8 +8,25 @@ from salsa_core.config.base import Section
 
 
 class DatabaseConfig(Section):
-    top_k: int = Field(5, ge=1, le=100, description="candidates returned per query")
-    preselect: int = Field(20, ge=1, le=1000, description="entries pre-selected by retrieval key before the full comparison")
-    exclude_recent_s: float = Field(30.0, ge=0.0, description="entries newer than query stamp minus this are not searched (s)")
-    exclude_recent_keyframes: int = Field(0, ge=0, description="the most recent N keyframes are not searched")
-    max_distance: float | None = Field(None, gt=0.0, description="candidates with descriptor distance above this are dropped; None = keep all")
+    top_k: int = Field(5, ge=1, le=100, description="candidates returned per query at most")
+    preselect: int = Field(
+        20, ge=1, le=1000,
+        description="entries pre-selected by L2 on the retrieval key before the full comparison; "
+        "fewer than top_k caps the candidates at this number",
+    )
+    exclude_recent_s: float = Field(
+        30.0, ge=0.0,
+        description="entries of the query's session are searched only when stamped before the "
+        "query stamp minus this (s); entries of other sessions are always searched",
+    )
+    exclude_recent_keyframes: int = Field(
+        0, ge=0,
+        description="entries of the query's session are searched only when their keyframe id is "
+        "below the query id minus this (0: only keyframes before the query)",
+    )
+    max_distance: float | None = Field(
+        None, gt=0.0,
+        description="candidates with a descriptor distance above this are dropped (the "
+        "descriptor's unit: L2 for SALSA, cosine distance for Scan Context); None = keep all",
+    )
+    initial_capacity: int = Field(256, ge=1, le=10_000_000, description="entries allocated at first; the key matrix doubles when full")
