@@ -1,0 +1,90 @@
+"""The node's health as diagnostic_msgs/DiagnosticArray: queue depth, stage latencies, counters."""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from std_msgs.msg import Header
+
+if TYPE_CHECKING:
+    from salsa_core.pipeline import PipelineStats
+
+STATUS_NAME = "salsa_ros: loop closure"
+LATENCY_WINDOW = 200
+"""Scans over which the callback latency median and p95 are taken."""
+
+
+class LatencyWindow:
+    """The last ``LATENCY_WINDOW`` latencies (ms) of one step; median and p95 on demand."""
+
+    def __init__(self, size: int = LATENCY_WINDOW):
+        self._values: deque[float] = deque(maxlen=size)
+
+    def add(self, milliseconds: float) -> None:
+        self._values.append(milliseconds)
+
+    def percentile(self, q: float) -> float | None:
+        """The q-th percentile (0..100) in ms, or None before the first value."""
+        return float(np.percentile(self._values, q)) if self._values else None
+
+
+class DiagnosticsReporter:
+    """Build one DiagnosticStatus per period; WARN when scans were skipped or keyframes dropped
+    since the previous report, OK otherwise."""
+
+    def __init__(self, hardware_id: str):
+        self.hardware_id = hardware_id
+        self._previous_problems: dict[str, int] = {}
+
+    def report(
+        self,
+        stamp: Time,
+        stats: PipelineStats,
+        counters: Mapping[str, int],
+        callback_ms: LatencyWindow,
+    ) -> DiagnosticArray:
+        """The DiagnosticArray of this period.
+
+        Args:
+            stamp: header stamp.
+            stats: the pipeline's counters and per-stage median latencies (ms).
+            counters: the node's scan counters (``scans_received``, ``skipped_<reason>``, ...).
+            callback_ms: scan-in to odometry-out latency of the scan callback (ms).
+        """
+        values: dict[str, str] = {
+            "queue_depth": str(stats.queue_depth),
+            "keyframes": str(stats.keyframes),
+            "loops_accepted": str(stats.loops_accepted),
+            "loops_rejected": str(stats.loops_rejected),
+            "keyframes_dropped": str(stats.keyframes_dropped),
+        }
+        values.update({name: str(count) for name, count in sorted(counters.items())})
+        for stage, ms in sorted(stats.stage_ms.items()):
+            values[f"stage_ms.{stage}"] = f"{ms:.1f}"
+        for label, q in (("median", 50.0), ("p95", 95.0)):
+            latency = callback_ms.percentile(q)
+            if latency is not None:
+                values[f"scan_to_odometry_ms.{label}"] = f"{latency:.1f}"
+        problems = {name: int(count) for name, count in counters.items() if name.startswith("skipped_")}
+        problems["keyframes_dropped"] = stats.keyframes_dropped
+        new = {name: count - self._previous_problems.get(name, 0) for name, count in problems.items()}
+        new = {name: count for name, count in new.items() if count > 0}
+        self._previous_problems = problems
+        if new:
+            level = DiagnosticStatus.WARN
+            message = "since the last report: " + ", ".join(f"{name} +{count}" for name, count in sorted(new.items()))
+        else:
+            level, message = DiagnosticStatus.OK, "running"
+        status = DiagnosticStatus(
+            level=level,
+            name=STATUS_NAME,
+            message=message,
+            hardware_id=self.hardware_id,
+            values=[KeyValue(key=k, value=v) for k, v in values.items()],
+        )
+        return DiagnosticArray(header=Header(stamp=stamp), status=[status])

@@ -1,0 +1,314 @@
+"""`loop_node`: PointCloud2 in; odometry, corrected odometry, path, loop markers, TF and diagnostics out.
+
+A thin adapter around ``salsa_core.pipeline.LoopClosurePipeline``: the scan callback decodes the
+cloud and runs odometry (the pipeline's keyframe work runs on its worker thread), then publishes.
+Services ``~/save_session`` and ``~/reset`` (std_srvs/Trigger) and the diagnostics timer run in
+their own callback group, so they answer while a scan is being processed.
+
+Run: ``loop_node --ros-args --params-file config/loop_node.yaml`` (or ``ros2 run salsa_ros loop_node``).
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry, Path as PathMsg
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+from sensor_msgs.msg import PointCloud2
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
+
+from salsa_core.config import ConfigError, PipelineConfig
+from salsa_core.odometry import OdometryError
+from salsa_core.pipeline import LoopClosurePipeline, PipelineStats
+from salsa_core.types import ScanResult
+from salsa_ros.diagnostics import DiagnosticsReporter, LatencyWindow
+from salsa_ros.input_gate import Admitted, InputGate, Skipped, SkipReason
+from salsa_ros.messages import LoopEdge, loop_markers, odometry_msg, path_msg, transform_stamped
+from salsa_ros.node_config import NodeConfig
+from salsa_ros.node_parameters import NodeParameters
+from salsa_ros.ros_logging import RosLogHandler, forward_python_logging, uninstall
+from salsa_ros.tf_output import TfOutput
+from salsa_ros.throttle import Throttle
+
+NODE_NAME = "loop_node"
+OUTPUT_QOS_DEPTH = 10
+EXECUTOR_THREADS = 3
+"""Scan callback, services + timers, and the parameter services each get a thread."""
+STOP_POLL_S = 0.5
+
+
+class Pipeline(Protocol):
+    """What the node needs of ``LoopClosurePipeline``."""
+
+    def process_scan(self, points: np.ndarray, times: np.ndarray | None, stamp: float) -> ScanResult: ...
+    def corrected_keyframe_poses(self) -> dict[int, np.ndarray]: ...
+    def odometry_keyframe_poses(self) -> dict[int, np.ndarray]: ...
+    def keyframe_stamps(self) -> dict[int, float]: ...
+    def stats(self) -> PipelineStats: ...
+    def save(self, path) -> None: ...
+    def close(self) -> None: ...
+
+
+PipelineFactory = Callable[[PipelineConfig, str | None], Pipeline]
+
+
+def make_pipeline(config: PipelineConfig, map_file: str | None) -> LoopClosurePipeline:
+    """A new pipeline, holding the session saved in ``map_file`` when given.
+
+    Raises:
+        FileNotFoundError: ``map_file`` does not exist.
+    """
+    if map_file is None:
+        return LoopClosurePipeline(config)
+    if not Path(map_file).is_file():
+        raise FileNotFoundError(f"map_file {map_file!r} not found; pass a session written by ~/save_session or leave map_file empty")
+    return LoopClosurePipeline.load(map_file, config)
+
+
+class LoopNode(Node):
+    """The loop-closure node. See the module docstring for its interfaces.
+
+    Raises (constructor):
+        ConfigError: a parameter is invalid (the message names it).
+        FileNotFoundError: ``map_file`` is set but missing.
+    """
+
+    def __init__(self, pipeline_factory: PipelineFactory = make_pipeline, node_name: str = NODE_NAME, **node_kwargs):
+        super().__init__(node_name, **node_kwargs)
+        self._parameters = NodeParameters(self, on_change=self._on_parameters_changed)
+        settings = self._parameters.node
+        self._pipeline_factory = pipeline_factory
+        self._pipeline_lock = threading.Lock()
+        self._pipeline = pipeline_factory(self._parameters.pipeline, settings.map_file or None)
+        self._gate = InputGate(settings.max_points)
+        self._warnings = Throttle(settings.warn_throttle_s)
+        self._counters = {name: 0 for name in ("scans_received", "scans_published", "scans_clipped")}
+        self._counters.update({f"skipped_{reason.value}": 0 for reason in SkipReason})
+        self._callback_ms = LatencyWindow()
+        self._edges: list[LoopEdge] = []
+        self._edges_lock = threading.Lock()
+        self._diagnostics = DiagnosticsReporter(hardware_id=self.get_fully_qualified_name())
+
+        scan_group = MutuallyExclusiveCallbackGroup()
+        service_group = MutuallyExclusiveCallbackGroup()
+        reliability = ReliabilityPolicy.RELIABLE if settings.qos_reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
+        cloud_qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=settings.qos_depth, reliability=reliability, durability=DurabilityPolicy.VOLATILE
+        )
+        latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self._odometry_pub = self.create_publisher(Odometry, "~/odometry", OUTPUT_QOS_DEPTH)
+        self._corrected_pub = self.create_publisher(Odometry, "~/odometry_corrected", OUTPUT_QOS_DEPTH)
+        self._path_pub = self.create_publisher(PathMsg, "~/path", latched)
+        self._markers_pub = self.create_publisher(MarkerArray, "~/loop_closures", latched)
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", OUTPUT_QOS_DEPTH)
+        self._tf = TfOutput(self, settings.publish_tf)
+        self._map_update = self.create_guard_condition(self._publish_map, callback_group=service_group)
+        self.create_service(Trigger, "~/save_session", self._on_save, callback_group=service_group)
+        self.create_service(Trigger, "~/reset", self._on_reset, callback_group=service_group)
+        self.create_timer(settings.diagnostics_period_s, self._publish_diagnostics, callback_group=service_group)
+        self.create_subscription(PointCloud2, settings.input_topic, self._on_cloud, cloud_qos, callback_group=scan_group)
+        self.get_logger().info(
+            f"listening on {self.resolve_topic_name(settings.input_topic)} ({settings.qos_reliability}, depth "
+            f"{settings.qos_depth}); descriptor {self._parameters.pipeline.descriptor}; TF backend {self._tf.backend}"
+            + (f"; loaded session {settings.map_file}" if settings.map_file else "")
+        )
+
+    @property
+    def settings(self) -> NodeConfig:
+        """The validated node-level parameters (current values)."""
+        return self._parameters.node
+
+    # --- scans ----------------------------------------------------------------------------
+
+    def _on_cloud(self, msg: PointCloud2) -> None:
+        t0 = time.perf_counter()
+        self._counters["scans_received"] += 1
+        try:
+            self._process(msg, t0)
+        except Exception as error:  # the node outlives any single bad scan; the traceback is logged
+            self._skip(Skipped(SkipReason.INTERNAL_ERROR, f"{type(error).__name__}: {error}\n{traceback.format_exc()}"))
+
+    def _process(self, msg: PointCloud2, t0: float) -> None:
+        outcome = self._gate.admit(msg)
+        if isinstance(outcome, Skipped):
+            self._skip(outcome)
+            return
+        self._note_clipping(outcome)
+        cloud = outcome.cloud
+        with self._pipeline_lock:
+            try:
+                result = self._pipeline.process_scan(cloud.points, cloud.times, cloud.stamp)
+            except OdometryError as error:
+                self._skip(Skipped(SkipReason.ODOMETRY_FAILED, f"odometry could not register the scan at {cloud.stamp:.3f} s: {error}"))
+                return
+        settings = self._parameters.node
+        child = settings.sensor_frame or cloud.frame_id
+        stamp = msg.header.stamp
+        self._odometry_pub.publish(odometry_msg(result.T_odom_sensor, stamp, settings.odom_frame, child))
+        self._corrected_pub.publish(odometry_msg(result.T_map_sensor, stamp, settings.map_frame, child))
+        self._tf.send([
+            transform_stamped(result.T_map_odom, stamp, settings.map_frame, settings.odom_frame),
+            transform_stamped(result.T_odom_sensor, stamp, settings.odom_frame, child),
+        ])
+        self._callback_ms.add((time.perf_counter() - t0) * 1e3)
+        self._counters["scans_published"] += 1
+        if result.loops:
+            with self._edges_lock:
+                self._edges += [LoopEdge(d.candidate.query_id, d.candidate.match_id, d.accepted) for d in result.loops]
+        if result.is_keyframe or result.loops:
+            self._map_update.trigger()
+
+    def _note_clipping(self, admitted: Admitted) -> None:
+        if admitted.clipped_from is None:
+            return
+        self._counters["scans_clipped"] += 1
+        held = self._warnings.allow("clipped")
+        if held is not None:
+            self.get_logger().warning(
+                f"cloud of {admitted.clipped_from} points subsampled to max_points={self._gate.max_points}"
+                + (f" ({held} more since the last warning)" if held else "")
+            )
+
+    def _skip(self, skipped: Skipped) -> None:
+        self._counters[f"skipped_{skipped.reason.value}"] += 1
+        held = self._warnings.allow(skipped.reason)
+        if held is not None:
+            suffix = f" ({held} more skipped for this reason since the last warning)" if held else ""
+            log = self.get_logger().error if skipped.reason is SkipReason.INTERNAL_ERROR else self.get_logger().warning
+            log(f"skipped a scan: {skipped.detail}{suffix}")
+
+    # --- map outputs (service group) ------------------------------------------------------
+
+    def _publish_map(self) -> None:
+        pipeline = self._pipeline
+        poses = pipeline.corrected_keyframe_poses()
+        live = pipeline.odometry_keyframe_poses()
+        stamps = pipeline.keyframe_stamps()
+        settings = self._parameters.node
+        stamp = self.get_clock().now().to_msg()
+        self._path_pub.publish(path_msg({k: T for k, T in poses.items() if k in live}, stamps, stamp, settings.map_frame))
+        with self._edges_lock:
+            edges = list(self._edges)
+        self._markers_pub.publish(loop_markers(edges, poses, stamp, settings.map_frame, settings.publish_rejected))
+
+    def _publish_diagnostics(self) -> None:
+        stamp = self.get_clock().now().to_msg()
+        self._diagnostics_pub.publish(self._diagnostics.report(stamp, self._pipeline.stats(), dict(self._counters), self._callback_ms))
+
+    # --- services and parameters ----------------------------------------------------------
+
+    def _save(self) -> str:
+        path = self._parameters.node.session_file
+        self._pipeline.save(path)
+        return path
+
+    def _on_save(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        try:
+            with self._pipeline_lock:
+                path = self._save()
+        except (OSError, ValueError) as error:
+            response.success, response.message = False, f"could not save the session: {error}"
+            self.get_logger().error(response.message)
+            return response
+        stats = self._pipeline.stats()
+        response.success, response.message = True, f"saved {stats.keyframes} keyframes to {path}"
+        self.get_logger().info(response.message)
+        return response
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        settings = self._parameters.node
+        try:
+            with self._pipeline_lock:
+                self._pipeline.close()
+                self._pipeline = self._pipeline_factory(self._parameters.pipeline, settings.map_file or None)
+                self._gate.reset()
+                with self._edges_lock:
+                    self._edges = []
+        except (OSError, ValueError) as error:
+            response.success, response.message = False, f"reset failed: {error}"
+            self.get_logger().error(response.message)
+            return response
+        self._publish_map()
+        response.success = True
+        response.message = "pipeline reset with the current parameters" + (f"; reloaded {settings.map_file}" if settings.map_file else "")
+        self.get_logger().info(response.message)
+        return response
+
+    def _on_parameters_changed(self, names: set[str]) -> None:
+        settings = self._parameters.node
+        self._gate.max_points = settings.max_points
+        self._warnings.period_s = settings.warn_throttle_s
+        pipeline_names = sorted(n for n in names if n not in NodeConfig.model_fields)
+        if pipeline_names:
+            self.get_logger().info(f"{', '.join(pipeline_names)} changed; applied to the pipeline at the next ~/reset")
+
+    # --- lifecycle ------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Finish queued keyframes, save the session when ``save_on_shutdown``, stop the worker."""
+        with self._pipeline_lock:
+            if self._parameters.node.save_on_shutdown:
+                try:
+                    self.get_logger().info(f"saved the session to {self._save()}")
+                except (OSError, ValueError) as error:
+                    self.get_logger().error(f"could not save the session on shutdown: {error}")
+            self._pipeline.close()
+
+
+def run(node_factory: Callable[[], LoopNode], stop: threading.Event, log_handler: RosLogHandler | None = None) -> int:
+    """Spin a node on a multi-threaded executor until ``stop`` is set, then shut down in order:
+    executor, its thread, the node (worker joined, session saved). Returns the exit code (2 when
+    the node cannot start: bad parameters, missing or unreadable map_file)."""
+    logger = rclpy.logging.get_logger(NODE_NAME)
+    try:
+        node = node_factory()
+    except (ConfigError, OSError, ValueError) as error:
+        logger.fatal(f"cannot start: {error}")
+        return 2
+    if log_handler is not None:
+        log_handler.throttle.period_s = node.settings.warn_throttle_s
+    executor = MultiThreadedExecutor(num_threads=EXECUTOR_THREADS)
+    executor.add_node(node)
+    spinner = threading.Thread(target=executor.spin, name="ros-executor")
+    spinner.start()
+    while not stop.wait(STOP_POLL_S) and spinner.is_alive():
+        pass
+    executor.shutdown()
+    spinner.join()
+    node.close()
+    node.destroy_node()
+    logger.info("shut down cleanly")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``loop_node`` console script; ``argv`` as ``sys.argv`` (ROS args after ``--ros-args``)."""
+    rclpy.init(args=list(argv) if argv is not None else None, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
+    handler = forward_python_logging(NODE_NAME, throttle_s=NodeConfig().warn_throttle_s, level=logging.INFO)
+    try:
+        return run(LoopNode, stop, handler)
+    finally:
+        uninstall(handler)
+        rclpy.shutdown()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

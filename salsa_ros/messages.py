@@ -1,0 +1,121 @@
+"""numpy poses and pipeline results -> ROS messages (nav_msgs, geometry_msgs, visualization_msgs).
+
+Poses are (4, 4) float64 ``T_parent_child`` matrices (salsa_core.types convention); a message
+with ``header.frame_id = parent`` and ``child_frame_id = child`` carries the same transform.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion, Transform, TransformStamped, Vector3
+from nav_msgs.msg import Odometry, Path
+from scipy.spatial.transform import Rotation
+from std_msgs.msg import ColorRGBA, Header
+from visualization_msgs.msg import Marker, MarkerArray
+
+from salsa_core.io.stamps import RosTime
+
+ACCEPTED_COLOR = (0.1, 0.9, 0.1, 1.0)
+REJECTED_COLOR = (0.9, 0.1, 0.1, 0.6)
+LOOP_LINE_WIDTH_M = 0.3
+
+
+def time_msg(stamp: float) -> Time:
+    """builtin_interfaces/Time of float seconds (>= 0)."""
+    ros_time = RosTime.from_seconds(stamp)
+    return Time(sec=ros_time.sec, nanosec=ros_time.nanosec)
+
+
+def _quaternion(T: np.ndarray) -> Quaternion:
+    x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
+    return Quaternion(x=float(x), y=float(y), z=float(z), w=float(w))
+
+
+def pose_msg(T: np.ndarray) -> Pose:
+    """geometry_msgs/Pose of a (4, 4) transform (translation in metres)."""
+    x, y, z = (float(v) for v in T[:3, 3])
+    return Pose(position=Point(x=x, y=y, z=z), orientation=_quaternion(T))
+
+
+def transform_msg(T: np.ndarray) -> Transform:
+    """geometry_msgs/Transform of a (4, 4) transform."""
+    x, y, z = (float(v) for v in T[:3, 3])
+    return Transform(translation=Vector3(x=x, y=y, z=z), rotation=_quaternion(T))
+
+
+def odometry_msg(T_parent_child: np.ndarray, stamp: Time, parent: str, child: str) -> Odometry:
+    """nav_msgs/Odometry with the pose ``T_parent_child``; twist and covariances are left zero."""
+    msg = Odometry(header=Header(stamp=stamp, frame_id=parent), child_frame_id=child)
+    msg.pose.pose = pose_msg(T_parent_child)
+    return msg
+
+
+def transform_stamped(T_parent_child: np.ndarray, stamp: Time, parent: str, child: str) -> TransformStamped:
+    """geometry_msgs/TransformStamped of ``T_parent_child`` (a TF edge parent -> child)."""
+    return TransformStamped(header=Header(stamp=stamp, frame_id=parent), child_frame_id=child, transform=transform_msg(T_parent_child))
+
+
+def path_msg(poses: Mapping[int, np.ndarray], stamps: Mapping[int, float], stamp: Time, frame_id: str) -> Path:
+    """nav_msgs/Path through keyframe poses in id order.
+
+    Args:
+        poses: ``{keyframe id: T_frame_sensor (4, 4)}``.
+        stamps: ``{keyframe id: stamp (s)}``; ids missing here are stamped with ``stamp``.
+        stamp: header stamp of the path.
+        frame_id: the frame of the poses.
+    """
+    path = Path(header=Header(stamp=stamp, frame_id=frame_id))
+    for keyframe_id in sorted(poses):
+        pose_stamp = time_msg(stamps[keyframe_id]) if keyframe_id in stamps else stamp
+        path.poses.append(PoseStamped(header=Header(stamp=pose_stamp, frame_id=frame_id), pose=pose_msg(poses[keyframe_id])))
+    return path
+
+
+@dataclass(frozen=True)
+class LoopEdge:
+    """A verified loop candidate between two keyframes.
+
+    Attributes:
+        query_id: the newer keyframe.
+        match_id: the keyframe it was matched with.
+        accepted: True when the verifier accepted it.
+    """
+
+    query_id: int
+    match_id: int
+    accepted: bool
+
+
+def _line_list(
+    edges: Sequence[LoopEdge], poses: Mapping[int, np.ndarray], header: Header, namespace: str, color: tuple[float, ...]
+) -> Marker:
+    marker = Marker(header=header, ns=namespace, id=0, type=Marker.LINE_LIST, action=Marker.ADD)
+    marker.pose.orientation.w = 1.0
+    marker.scale.x = LOOP_LINE_WIDTH_M
+    marker.color = ColorRGBA(r=color[0], g=color[1], b=color[2], a=color[3])
+    for edge in edges:
+        if edge.query_id in poses and edge.match_id in poses:
+            for keyframe_id in (edge.query_id, edge.match_id):
+                x, y, z = (float(v) for v in poses[keyframe_id][:3, 3])
+                marker.points.append(Point(x=x, y=y, z=z))
+    return marker
+
+
+def loop_markers(
+    edges: Sequence[LoopEdge], poses: Mapping[int, np.ndarray], stamp: Time, frame_id: str, include_rejected: bool
+) -> MarkerArray:
+    """visualization_msgs/MarkerArray drawing loop edges between keyframe positions.
+
+    One LINE_LIST per kind: namespace ``accepted`` (green) always, ``rejected`` (red) when
+    ``include_rejected``. Edges with an endpoint missing from ``poses`` (``T_frame_sensor``) are
+    left out.
+    """
+    header = Header(stamp=stamp, frame_id=frame_id)
+    markers = [_line_list([e for e in edges if e.accepted], poses, header, "accepted", ACCEPTED_COLOR)]
+    if include_rejected:
+        markers.append(_line_list([e for e in edges if not e.accepted], poses, header, "rejected", REJECTED_COLOR))
+    return MarkerArray(markers=markers)

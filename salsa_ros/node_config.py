@@ -1,0 +1,34 @@
+"""Node-level settings of `loop_node` (topics, QoS, frames, session files, input limits).
+
+The pipeline's own settings live in ``salsa_core.config.PipelineConfig``; both are exposed as ROS
+parameters by ``salsa_ros.parameters``.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from salsa_core.config.base import Section
+
+
+class NodeConfig(Section):
+    input_topic: str = Field("/points", min_length=1, description="sensor_msgs/PointCloud2 topic to subscribe to")
+    qos_reliability: Literal["best_effort", "reliable"] = Field(
+        "best_effort", description="reliability of the cloud subscription: best_effort (sensor data) or reliable"
+    )
+    qos_depth: int = Field(5, ge=1, le=1000, description="clouds kept in the subscription queue (KEEP_LAST depth)")
+    map_frame: str = Field("map", min_length=1, description="frame of the corrected odometry and the path (REP-105 map)")
+    odom_frame: str = Field("odom", min_length=1, description="frame of the KISS-ICP odometry (REP-105 odom)")
+    sensor_frame: str = Field("", description="child frame of the odometry and TF; empty = the clouds' header.frame_id")
+    publish_tf: bool = Field(True, description="broadcast map->odom and odom->sensor on /tf when a TF backend is importable")
+    publish_rejected: bool = Field(False, description="also draw rejected loop candidates on ~/loop_closures (red)")
+    map_file: str = Field("", description="session file loaded at start (multi-session relocalisation); empty = start empty")
+    session_file: str = Field("salsa_session.npz", min_length=1, description="file written by the ~/save_session service and on shutdown")
+    save_on_shutdown: bool = Field(False, description="write session_file when the node shuts down")
+    max_points: int = Field(
+        300_000, ge=1000, le=10_000_000, description="clouds with more points are subsampled to this many (points)"
+    )
+    diagnostics_period_s: float = Field(1.0, gt=0.0, le=60.0, description="period of /diagnostics messages (s)")
+    warn_throttle_s: float = Field(5.0, ge=0.0, le=3600.0, description="at most one warning per skip reason per this period (s)")
