@@ -1,0 +1,139 @@
+"""Trajectory files: TUM (``t x y z qx qy qz qw``), KITTI (row-major 3x4 per line) and time lists.
+
+Every pose is a (4, 4) float64 ``T_parent_child`` mapping child-frame points into the parent
+frame (e.g. ``T_world_sensor``). Quaternions are (qx, qy, qz, qw), Hamilton, unit norm.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+logger = logging.getLogger(__name__)
+
+
+class TrajectoryError(ValueError):
+    """A trajectory file or pose is malformed; the message names the file and line."""
+
+
+@dataclass(frozen=True)
+class StampedPose:
+    """A pose at a time.
+
+    Attributes:
+        stamp: seconds.
+        T_parent_child: (4, 4) float64 pose mapping child-frame points into the parent frame.
+    """
+
+    stamp: float
+    T_parent_child: np.ndarray
+
+
+def pose_from_xyzquat(xyzquat: np.ndarray) -> np.ndarray:
+    """(7,) ``x y z qx qy qz qw`` (metres, unit quaternion) -> (4, 4) float64 pose.
+
+    The quaternion is normalised; a zero quaternion raises TrajectoryError.
+    """
+    values = np.asarray(xyzquat, dtype=np.float64).reshape(-1)
+    if values.shape != (7,):
+        raise TrajectoryError(f"expected 7 numbers x y z qx qy qz qw, got {values.size}")
+    if not np.all(np.isfinite(values)) or np.linalg.norm(values[3:]) < 1e-12:
+        raise TrajectoryError(f"quaternion {values[3:].tolist()} is not a finite non-zero rotation")
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_quat(values[3:]).as_matrix()
+    pose[:3, 3] = values[:3]
+    return pose
+
+
+def pose_to_xyzquat(pose: np.ndarray) -> np.ndarray:
+    """(4, 4) pose -> (7,) float64 ``x y z qx qy qz qw`` with qw >= 0."""
+    pose = _checked_pose(pose)
+    quat = Rotation.from_matrix(pose[:3, :3]).as_quat()
+    if quat[3] < 0:
+        quat = -quat
+    return np.concatenate([pose[:3, 3], quat])
+
+
+def _checked_pose(pose: np.ndarray) -> np.ndarray:
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.shape != (4, 4):
+        raise TrajectoryError(f"a pose must be a (4, 4) matrix, got shape {pose.shape}")
+    return pose
+
+
+def _rows(path: str | Path, width: int, what: str) -> list[tuple[int, np.ndarray]]:
+    """(line number, (width,) float64) for every non-empty, non-# line of ``path``."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} file {path} not found")
+    rows = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        text = line.strip()
+        if not text or text.startswith("#"):
+            continue
+        try:
+            values = np.array([float(token) for token in text.split()], dtype=np.float64)
+        except ValueError:
+            raise TrajectoryError(f"{path}:{number}: not all numbers in {text!r}; a {what} line has {width} numbers") from None
+        if values.size != width:
+            raise TrajectoryError(f"{path}:{number}: {values.size} numbers, a {what} line has {width}")
+        rows.append((number, values))
+    return rows
+
+
+def _format(values: np.ndarray) -> str:
+    return " ".join(repr(float(v)) for v in values)
+
+
+def read_tum(path: str | Path) -> list[StampedPose]:
+    """Read a TUM trajectory: one ``t x y z qx qy qz qw`` per line (s, m); ``#`` lines skipped."""
+    poses = []
+    for number, values in _rows(path, 8, "TUM"):
+        try:
+            pose = pose_from_xyzquat(values[1:])
+        except TrajectoryError as error:
+            raise TrajectoryError(f"{path}:{number}: {error}") from None
+        poses.append(StampedPose(stamp=float(values[0]), T_parent_child=pose))
+    logger.debug("read %d TUM poses from %s", len(poses), path)
+    return poses
+
+
+def write_tum(path: str | Path, poses: Sequence[StampedPose]) -> Path:
+    """Write ``poses`` as a TUM trajectory (full float precision); returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lines = [f"{pose.stamp!r} {_format(pose_to_xyzquat(pose.T_parent_child))}" for pose in poses]
+    path.write_text("".join(line + "\n" for line in lines))
+    return path
+
+
+def read_kitti_poses(path: str | Path) -> np.ndarray:
+    """Read a KITTI pose file: 12 numbers per line, the top 3x4 of each pose, row-major.
+
+    Returns:
+        (N, 4, 4) float64 poses, line k -> pose k.
+    """
+    rows = _rows(path, 12, "KITTI pose")
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    for index, (_, values) in enumerate(rows):
+        poses[index, :3, :] = values.reshape(3, 4)
+    return poses
+
+
+def write_kitti_poses(path: str | Path, poses: np.ndarray | Sequence[np.ndarray]) -> Path:
+    """Write (N, 4, 4) poses as a KITTI pose file (top 3x4 row-major per line); returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lines = [_format(_checked_pose(pose)[:3, :].reshape(-1)) for pose in poses]
+    path.write_text("".join(line + "\n" for line in lines))
+    return path
+
+
+def read_times(path: str | Path) -> np.ndarray:
+    """Read one timestamp (s) per line, as in KITTI ``times.txt``; returns (N,) float64."""
+    return np.array([values[0] for _, values in _rows(path, 1, "times")], dtype=np.float64)
