@@ -6,6 +6,7 @@ with ``header.frame_id = parent`` and ``child_frame_id = child`` carries the sam
 
 from __future__ import annotations
 
+import array
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -14,10 +15,16 @@ from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion, Transform, TransformStamped, Vector3
 from nav_msgs.msg import Odometry, Path
 from scipy.spatial.transform import Rotation
+from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
+from salsa_core.io.pointcloud2 import CloudMessage, PointCloud2Classes, encode_pointcloud2, to_pointcloud2
 from salsa_core.io.stamps import RosTime
+from salsa_core.types import PointCloud
+
+RCLPY_CLOUD_CLASSES = PointCloud2Classes(PointCloud2, PointField, Header, Time, data=lambda b: array.array("B", b))
+"""The rclpy message classes for ``salsa_core.io.pointcloud2.to_pointcloud2``."""
 
 ACCEPTED_COLOR = (0.1, 0.9, 0.1, 1.0)
 REJECTED_COLOR = (0.9, 0.1, 0.1, 0.6)
@@ -28,6 +35,13 @@ def time_msg(stamp: float) -> Time:
     """builtin_interfaces/Time of float seconds (>= 0)."""
     ros_time = RosTime.from_seconds(stamp)
     return Time(sec=ros_time.sec, nanosec=ros_time.nanosec)
+
+
+def cloud_msg(cloud: PointCloud | CloudMessage) -> PointCloud2:
+    """sensor_msgs/PointCloud2 of a PointCloud (x, y, z float32, intensity and ``t`` when present)
+    or of an already packed CloudMessage."""
+    packed = cloud if isinstance(cloud, CloudMessage) else encode_pointcloud2(cloud)
+    return to_pointcloud2(packed, RCLPY_CLOUD_CLASSES)
 
 
 def _quaternion(T: np.ndarray) -> Quaternion:
