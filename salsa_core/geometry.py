@@ -1,0 +1,137 @@
+"""Small SE(3) and point-cloud helpers shared by every stage.
+
+Conventions (see salsa_core.types): a transform ``T_a_b`` is a (4, 4) float64 homogeneous matrix
+mapping points in frame b into frame a (``p_a = R @ p_b + t``); rotations are (3, 3) float64;
+angles are radians; points are (N, 3) arrays in metres.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_ORTHONORMAL_TOLERANCE = 1e-5  # max |R^T R - I| entry accepted as a rotation (numerical noise)
+_VOXEL_KEY_BITS = 21  # bits per axis when packing integer voxel coordinates into one int64
+
+
+def make_transform(rotation: np.ndarray | None = None, translation: np.ndarray | None = None) -> np.ndarray:
+    """Build a (4, 4) float64 transform from a (3, 3) rotation and a (3,) translation (m).
+
+    Either part may be omitted: identity rotation / zero translation.
+    """
+    T = np.eye(4)
+    if rotation is not None:
+        rotation = np.asarray(rotation, dtype=np.float64)
+        if rotation.shape != (3, 3):
+            raise ValueError(f"rotation must have shape (3, 3), got {rotation.shape}")
+        T[:3, :3] = rotation
+    if translation is not None:
+        translation = np.asarray(translation, dtype=np.float64).reshape(-1)
+        if translation.shape != (3,):
+            raise ValueError(f"translation must have 3 elements, got shape {translation.shape}")
+        T[:3, 3] = translation
+    return T
+
+
+def invert_transform(T_a_b: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid (4, 4) transform: returns ``T_b_a`` (uses R^T, exact for rotations)."""
+    T_a_b = np.asarray(T_a_b, dtype=np.float64)
+    R = T_a_b[:3, :3]
+    return make_transform(R.T, -R.T @ T_a_b[:3, 3])
+
+
+def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
+    """Map (N, 3) points from frame b into frame a; returns (N, 3) float64."""
+    points_b = np.asarray(points_b, dtype=np.float64)
+    if points_b.ndim != 2 or points_b.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {points_b.shape}")
+    T_a_b = np.asarray(T_a_b, dtype=np.float64)
+    return points_b @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+
+
+def yaw_matrix(yaw_rad: float) -> np.ndarray:
+    """(3, 3) float64 rotation by ``yaw_rad`` about +z (counter-clockwise seen from above)."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def yaw_angle(T_or_R: np.ndarray) -> float:
+    """Heading (rad, in (-pi, pi]) of a (3, 3) rotation or (4, 4) transform: atan2(R10, R00)."""
+    R = np.asarray(T_or_R, dtype=np.float64)[:3, :3]
+    return float(np.arctan2(R[1, 0], R[0, 0]))
+
+
+def rotation_angle(T_or_R: np.ndarray) -> float:
+    """Angle (rad, in [0, pi]) of the rotation part of a (3, 3) rotation or (4, 4) transform."""
+    R = np.asarray(T_or_R, dtype=np.float64)[:3, :3]
+    cos_angle = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.arccos(cos_angle))
+
+
+def as_transform(T: np.ndarray, name: str = "transform") -> np.ndarray:
+    """Validate a rigid transform and return it as a new (4, 4) float64 array.
+
+    Raises:
+        ValueError: wrong shape, non-finite entries, a last row other than [0, 0, 0, 1], or a
+            rotation block that is not orthonormal with determinant +1 (``name`` is in the message).
+    """
+    T = np.array(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ValueError(f"{name} must be a (4, 4) homogeneous matrix, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise ValueError(f"{name} has non-finite entries: {T.tolist()}")
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=_ORTHONORMAL_TOLERANCE):
+        raise ValueError(f"{name} last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+    R = T[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > _ORTHONORMAL_TOLERANCE or np.linalg.det(R) < 0.0:
+        raise ValueError(f"{name} rotation block is not a proper rotation (R^T R != I or det < 0); re-orthonormalise it")
+    return T
+
+
+def voxel_downsample_indices(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
+    """Indices of the first point (in input order) falling in each occupied voxel.
+
+    Args:
+        points: (N, 3) float array, metres, any frame.
+        voxel_size_m: edge of the cubic voxel grid anchored at the frame origin (m).
+
+    Returns:
+        (M,) int64 indices into ``points``, ascending; M <= N. Deterministic.
+
+    Raises:
+        ValueError: bad shape, non-positive voxel size, non-finite points, or a cloud too large
+            for the packed voxel keys (more than 2^20 voxels from the origin along an axis).
+    """
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    if not voxel_size_m > 0.0:
+        raise ValueError(f"voxel_size_m must be > 0, got {voxel_size_m}")
+    if points.shape[0] == 0:
+        return np.zeros(0, dtype=np.int64)
+    if not np.all(np.isfinite(points)):
+        raise ValueError("points contain NaN or inf; drop non-finite points before downsampling")
+    keys = np.floor(points / voxel_size_m).astype(np.int64)
+    half_range = 1 << (_VOXEL_KEY_BITS - 1)
+    if keys.min() < -half_range or keys.max() >= half_range:
+        raise ValueError(
+            f"points span more than {half_range} voxels of {voxel_size_m} m from the origin; "
+            "use a larger voxel size or points closer to the origin"
+        )
+    keys += half_range
+    packed = (keys[:, 0] << (2 * _VOXEL_KEY_BITS)) | (keys[:, 1] << _VOXEL_KEY_BITS) | keys[:, 2]
+    _, first = np.unique(packed, return_index=True)
+    return np.sort(first).astype(np.int64)
+
+
+def voxel_downsample(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
+    """Keep the first point of each occupied voxel (original coordinates, input order).
+
+    Args:
+        points: (N, 3) float array, metres.
+        voxel_size_m: voxel edge (m).
+
+    Returns:
+        (M, 3) array of the same dtype as ``points``.
+    """
+    points = np.asarray(points)
+    return points[voxel_downsample_indices(points, voxel_size_m)]
