@@ -1,0 +1,118 @@
+"""Trajectory files: TUM and KITTI round trips, quaternion conversion, malformed lines."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from salsa_core.io.trajectory import (
+    StampedPose,
+    TrajectoryError,
+    pose_from_xyzquat,
+    pose_to_xyzquat,
+    read_kitti_poses,
+    read_times,
+    read_tum,
+    write_kitti_poses,
+    write_tum,
+)
+
+
+def _poses(n: int = 20, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, :3, :3] = Rotation.random(n, random_state=seed).as_matrix()
+    poses[:, :3, 3] = rng.uniform(-500, 500, size=(n, 3))
+    return poses
+
+
+def test_xyzquat_conversion_is_inverse_and_qw_non_negative():
+    for pose in _poses():
+        vector = pose_to_xyzquat(pose)
+        assert vector.shape == (7,) and vector[6] >= 0
+        np.testing.assert_allclose(pose_from_xyzquat(vector), pose, atol=1e-12)
+
+
+def test_quaternion_order_is_xyzw():
+    half = np.sqrt(0.5)
+    pose = pose_from_xyzquat([1, 2, 3, 0, 0, half, half])  # +90 deg about z
+    np.testing.assert_allclose(pose[:3, :3] @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    np.testing.assert_array_equal(pose[:3, 3], [1, 2, 3])
+
+
+def test_tum_round_trip(tmp_path):
+    poses = [StampedPose(1_700_000_000.0 + 0.1 * i, T) for i, T in enumerate(_poses())]
+    path = write_tum(tmp_path / "sub" / "traj.tum", poses)
+    first = path.read_text().splitlines()[0].split()
+    assert len(first) == 8
+    loaded = read_tum(path)
+    assert len(loaded) == len(poses)
+    for original, back in zip(poses, loaded):
+        assert back.stamp == original.stamp
+        np.testing.assert_allclose(back.T_parent_child, original.T_parent_child, atol=1e-9)
+
+
+def test_tum_skips_comments_and_blank_lines(tmp_path):
+    path = tmp_path / "t.tum"
+    path.write_text("# timestamp tx ty tz qx qy qz qw\n\n1.0 1 2 3 0 0 0 1\n  \n2.0 4 5 6 0 0 0 2\n")
+    loaded = read_tum(path)
+    assert [p.stamp for p in loaded] == [1.0, 2.0]
+    np.testing.assert_allclose(loaded[1].T_parent_child[:3, :3], np.eye(3))  # quaternion normalised
+    np.testing.assert_array_equal(loaded[1].T_parent_child[:3, 3], [4, 5, 6])
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("1 0 0 0 0 0 0 1\n2 0 0 0 0 0 1\n", r":2: 7 numbers, a TUM line has 8"),
+        ("1 0 0 0 0 0 0 1\n\n2 0 0 x 0 0 0 1\n", r":3: not all numbers"),
+        ("1 0 0 0 0 0 0 0\n", r":1: quaternion .* is not a finite non-zero rotation"),
+    ],
+)
+def test_malformed_tum_lines_name_the_line(tmp_path, text, expected):
+    path = tmp_path / "bad.tum"
+    path.write_text(text)
+    with pytest.raises(TrajectoryError, match=expected):
+        read_tum(path)
+
+
+def test_kitti_round_trip(tmp_path):
+    poses = _poses()
+    path = write_kitti_poses(tmp_path / "poses.txt", poses)
+    assert all(len(line.split()) == 12 for line in path.read_text().splitlines())
+    loaded = read_kitti_poses(path)
+    assert loaded.shape == (20, 4, 4)
+    np.testing.assert_array_equal(loaded, poses)
+
+
+def test_kitti_malformed_line(tmp_path):
+    path = tmp_path / "poses.txt"
+    path.write_text(" ".join(["1"] * 12) + "\n" + " ".join(["1"] * 11) + "\n")
+    with pytest.raises(TrajectoryError, match=r"poses.txt:2: 11 numbers, a KITTI pose line has 12"):
+        read_kitti_poses(path)
+
+
+def test_writing_a_wrong_shape_is_refused(tmp_path):
+    with pytest.raises(TrajectoryError, match=r"\(4, 4\)"):
+        write_kitti_poses(tmp_path / "p.txt", [np.eye(3)])
+
+
+def test_read_times(tmp_path):
+    path = tmp_path / "times.txt"
+    path.write_text("0.0\n1.036e-01\n2.0E-1\n")
+    np.testing.assert_allclose(read_times(path), [0.0, 0.1036, 0.2])
+
+
+def test_missing_file_raises_file_not_found(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.tum"):
+        read_tum(tmp_path / "nope.tum")
+
+
+def test_shared_trajectories_load(shared_data):
+    kitti = read_kitti_poses(shared_data / "kitti00" / "poses.txt")
+    assert kitti.shape == (4541, 4, 4)
+    np.testing.assert_allclose(kitti[0], np.eye(4), atol=1e-6)
+    assert 3000 < np.linalg.norm(np.diff(kitti[:, :3, 3], axis=0), axis=1).sum() < 4500  # ~3.7 km route
+    hku = read_kitti_poses(shared_data / "hku2" / "optimized_poses.txt")
+    times = read_times(shared_data / "hku2" / "times.txt")
+    assert hku.shape == (266, 4, 4) and times.shape == (266,)
+    assert np.all(np.diff(times) > 0)
