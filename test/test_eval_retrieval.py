@@ -1,0 +1,158 @@
+"""Retrieval metrics on hand-made cases with known answers."""
+
+import numpy as np
+import pytest
+
+from salsa_core.config.scan_context import ScanContextConfig
+from salsa_core.descriptor.scan_context import ScanContextExtractor
+from salsa_core.eval.retrieval import (
+    SequentialRetrieval,
+    evaluate_map_query,
+    evaluate_retrieval,
+    f1_max,
+    precision_recall_at,
+    sequential_retrieval,
+    split_by_time,
+)
+
+
+def test_perfect_retrieval():
+    map_positions = np.column_stack([np.arange(0, 300, 10.0), np.zeros(30), np.zeros(30)])
+    query_positions = map_positions + [1.0, 0.5, 0.0]
+    # descriptors = positions: the nearest descriptor is the nearest place
+    result = evaluate_map_query(map_positions, map_positions, query_positions, query_positions)
+    assert result.num_queries == 30 and result.num_dropped == 0
+    assert result.recall_at_1_5m == 1.0 and result.recall_at_5_5m == 1.0
+    assert result.recall_at_1_20m == 1.0
+    assert result.mrr == 1.0
+
+
+def one_hot_ranking_case():
+    """30 map places 100 m apart with one-hot descriptors; each query ranks its true place at a
+    chosen position by giving the map entries decreasing weights (L2 ranks by descending weight)."""
+    num_map = 30
+    map_positions = np.column_stack([np.arange(num_map) * 100.0, np.zeros(num_map), np.zeros(num_map)])
+    map_descriptors = np.eye(num_map, dtype=np.float32)
+    true_place = [3, 7, 11, 0, 20, 25, 13]
+    true_rank = [0, 0, 1, 2, 4, 5, 25]
+    rng = np.random.default_rng(0)
+    queries, positions = [], []
+    for place, rank in zip(true_place, true_rank):
+        others = rng.permutation([p for p in range(num_map) if p != place]).tolist()
+        order = others[:rank] + [place] + others[rank:]
+        weights = np.zeros(num_map, dtype=np.float32)
+        weights[order] = np.linspace(1.0, 0.1, num_map)
+        queries.append(weights)
+        positions.append(map_positions[place] + [2.0, 1.0, 0.0])
+    # a query far from every place is dropped
+    queries.append(np.full(num_map, 0.5, np.float32))
+    positions.append([50.0, 50.0, 0.0])
+    return map_descriptors, map_positions, np.array(queries), np.array(positions), true_rank
+
+
+def test_shuffled_ranks_give_the_computed_recall_and_mrr():
+    map_d, map_p, query_d, query_p, true_rank = one_hot_ranking_case()
+    result = evaluate_map_query(map_d, map_p, query_d, query_p, top=20)
+    assert result.num_queries == 7 and result.num_dropped == 1
+    assert result.first_correct_rank[5.0].tolist() == [0, 0, 1, 2, 4, 5, -1]
+    assert result.recall_at_1_5m == pytest.approx(2 / 7)
+    assert result.recall_at_5_5m == pytest.approx(5 / 7)
+    assert result.recall_at(10, 5.0) == pytest.approx(6 / 7)
+    expected_mrr = (1 + 1 + 1 / 2 + 1 / 3 + 1 / 5 + 1 / 6 + 0) / 7
+    assert result.mrr == pytest.approx(expected_mrr)
+    with pytest.raises(ValueError, match="top 20"):
+        result.recall_at(25, 5.0)
+
+
+def test_rerank_hook_changes_the_order():
+    map_d, map_p, query_d, query_p, _ = one_hot_ranking_case()
+    calls = []
+
+    def oracle(query_index, candidates):
+        calls.append(query_index)
+        true = [c for c in candidates if np.linalg.norm(map_p[c] - query_p[query_index]) <= 5.0]
+        return true + [c for c in candidates if c not in true]
+
+    result = evaluate_map_query(map_d, map_p, query_d, query_p, rerank=oracle)
+    assert calls == list(range(7))  # only evaluated queries, by query-set index
+    assert result.recall_at_1_5m == pytest.approx(6 / 7)  # the rank-25 one is outside the top 20
+    with pytest.raises(ValueError, match="subset"):
+        evaluate_map_query(map_d, map_p, query_d, query_p, rerank=lambda q, c: [999])
+
+
+def test_recall_radius_20m_counts_nearby_places():
+    map_positions = np.array([[0.0, 0, 0], [12.0, 0, 0], [500.0, 0, 0]])
+    map_descriptors = np.array([[0.0, 1.0], [0.0, 0.0], [5.0, 5.0]], np.float32)
+    query = np.array([[0.0, 0.1]], np.float32)  # nearest descriptor: the entry 12 m away
+    result = evaluate_map_query(map_descriptors, map_positions, query, np.array([[1.0, 0, 0]]))
+    assert result.recall_at_1_5m == 0.0 and result.recall_at_1_20m == 1.0
+    assert result.mrr == pytest.approx(0.5)
+
+
+def test_split_by_time_and_single_sequence_evaluation():
+    stamps = np.arange(0.0, 400.0, 1.0)
+    split = split_by_time(stamps, map_duration_s=170.0)
+    assert split.map_indices.tolist() == list(range(170))
+    assert split.query_indices[0] == 170 and split.query_indices.size == 230
+    # drive 170 m out, then come back along the same line: only the return leg revisits
+    x = np.concatenate([np.arange(170.0), 170.0 - np.arange(230.0) * 0.9])
+    positions = np.column_stack([x, np.zeros_like(x), np.zeros_like(x)])
+    result = evaluate_retrieval(positions, positions, stamps)
+    assert result.num_queries == int(np.sum(x[170:] >= -5.0)) and result.num_dropped > 0
+    assert result.recall_at_1_5m == 1.0
+
+
+def test_scan_context_descriptors_are_accepted():
+    extractor = ScanContextExtractor(ScanContextConfig(num_rings=8, num_sectors=12))
+    rng = np.random.default_rng(3)
+    scenes = [rng.uniform(-30, 30, (400, 3)) for _ in range(5)]
+    map_descriptors = [extractor.compute(s) for s in scenes]
+    query_descriptors = [extractor.compute(s + rng.normal(0, 0.05, s.shape)) for s in scenes]
+    positions = np.column_stack([np.arange(5) * 100.0, np.zeros(5), np.zeros(5)])
+    result = evaluate_map_query(map_descriptors, positions, query_descriptors, positions, top=3)
+    assert result.recall_at_1_5m == 1.0
+
+
+def crafted_sequence() -> SequentialRetrieval:
+    return SequentialRetrieval(
+        descriptor_distance=np.array([0.1, 0.2, 0.3, 0.4, 0.5, np.inf]),
+        match_index=np.array([0, 0, 0, 0, 0, -1]),
+        match_distance_m=np.array([1.0, 25.0, 2.0, 10.0, 2.0, np.inf]),  # TP, FP, TP, ignored, TP, none
+        nearest_revisit_m=np.array([1.0, 2.0, 1.0, 1.0, 1.0, 50.0]),  # five revisits
+        exclusion_s=30.0,
+    )
+
+
+def test_f1max_on_a_crafted_sequence():
+    result = f1_max(crafted_sequence())
+    assert result.thresholds.tolist() == [0.1, 0.2, 0.3, 0.4, 0.5]
+    np.testing.assert_allclose(result.precision, [1, 1 / 2, 2 / 3, 2 / 3, 3 / 4])
+    np.testing.assert_allclose(result.recall, [1 / 5, 1 / 4, 1 / 2, 2 / 3, 1])
+    assert result.f1_max == pytest.approx(6 / 7)
+    assert result.best.threshold == 0.5 and (result.best.tp, result.best.fp, result.best.fn) == (3, 1, 0)
+    at = precision_recall_at(crafted_sequence(), 0.25)
+    assert (at.tp, at.fp, at.fn) == (1, 1, 3) and at.precision == 0.5 and at.recall == 0.25
+    none = precision_recall_at(crafted_sequence(), 0.05)
+    assert none.precision == 1.0 and none.recall == 0.0 and none.f1 == 0.0
+    # radii are parameters: with a 30 m true radius the 25 m match becomes true
+    loose = precision_recall_at(crafted_sequence(), 0.5, tp_radius_m=30.0, fp_radius_m=40.0)
+    assert (loose.tp, loose.fp) == (5, 0)
+
+
+def test_sequential_retrieval_on_an_out_and_back_drive():
+    # 1 m/s for 60 s out along x, then 60 s back; descriptors = positions
+    stamps = np.arange(120.0)
+    x = np.concatenate([np.arange(60.0), 59.5 - np.arange(60.0)])
+    positions = np.column_stack([x, np.zeros(120), np.zeros(120)])
+    seq = sequential_retrieval(positions, positions, stamps, exclusion_s=30.0)
+    assert np.all(seq.match_index[:31] == -1) and np.all(np.isinf(seq.descriptor_distance[:31]))
+    # the return leg finds its earlier pass 0.5 m away as soon as that pass is older than 30 s
+    back = np.arange(75, 120)
+    np.testing.assert_allclose(seq.match_distance_m[back], 0.5)
+    assert np.all(stamps[seq.match_index[back]] < stamps[back] - 30.0)
+    np.testing.assert_allclose(seq.nearest_revisit_m[back], 0.5)
+    assert seq.nearest_revisit_m[40] == pytest.approx(31.0)  # outbound: the scan 31 s before
+    result = f1_max(seq)
+    assert result.f1_max == 1.0 and result.best.fp == 0
+    with pytest.raises(ValueError, match="time order"):
+        sequential_retrieval(positions, positions, stamps[::-1])
