@@ -84,12 +84,14 @@ def odometry(stamp: float, T_parent_child: np.ndarray, frame_id: str, child_fram
     )
 
 
+def pose_stamped(stamp: float, T_frame_child: np.ndarray, frame_id: str) -> Any:
+    """geometry_msgs/PoseStamped of a (4, 4) pose in ``frame_id``."""
+    return _type(POSE_STAMPED)(header=header(stamp, frame_id), pose=pose(T_frame_child))
+
+
 def path(stamp: float, poses: list[np.ndarray], frame_id: str) -> Any:
     """nav_msgs/Path of (4, 4) ``T_frame_sensor`` poses, every PoseStamped at ``stamp``."""
-    return _type(PATH)(
-        header=header(stamp, frame_id),
-        poses=[_type(POSE_STAMPED)(header=header(stamp, frame_id), pose=pose(T)) for T in poses],
-    )
+    return _type(PATH)(header=header(stamp, frame_id), poses=[pose_stamped(stamp, T, frame_id) for T in poses])
 
 
 def tf_message(stamp: float, T_parent_child: np.ndarray, parent: str, child: str) -> Any:
