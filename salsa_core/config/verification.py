@@ -1,6 +1,16 @@
-"""Verification settings: ICP gates (baseline), SpectralGV, RANSAC and final gates (SALSA)."""
+"""Verification settings: ICP and its gates (both verifiers), SpectralGV, RANSAC and SALSA gates.
+
+ICP aligns the candidate's points (moving) onto the query's (fixed: KD-tree and normals built once
+per query) and reports ``T_match_query`` as the inverse of the estimated ``T_query_match``.
+
+The Scan Context baseline uses ``icp`` + ``icp_gates``. The SALSA verifier uses ``spectral_gv``,
+``ransac`` and ``salsa_gates``, then refines with ``icp`` and applies the same ``icp_gates``
+(post-ICP overlap / RMSE / correspondences and the odometry-agreement bound).
+"""
 
 from __future__ import annotations
+
+from typing import Literal
 
 from pydantic import Field
 
@@ -8,35 +18,52 @@ from salsa_core.config.base import Section
 
 
 class IcpConfig(Section):
+    method: Literal["point_to_plane", "point_to_point"] = Field("point_to_plane", description="ICP error metric (point-to-plane uses target normals)")
     max_iterations: int = Field(50, ge=1, le=1000, description="ICP iterations")
-    max_correspondence_m: float = Field(1.0, gt=0.0, le=20.0, description="correspondences farther than this are ignored (m)")
-    convergence_m: float = Field(1e-4, gt=0.0, description="stop when the update translation is below this (m)")
+    initial_correspondence_m: float = Field(3.0, gt=0.0, le=50.0, description="correspondence distance of the first iteration; it shrinks to max_correspondence_m (m)")
+    correspondence_decay: float = Field(0.7, gt=0.0, le=1.0, description="factor applied to the correspondence distance after each iteration until it reaches max_correspondence_m")
+    max_correspondence_m: float = Field(1.0, gt=0.0, le=20.0, description="correspondences farther than this are ignored once the schedule has shrunk (m)")
+    convergence_m: float = Field(1e-4, gt=0.0, description="converged when the update translation is below this (m) and its rotation below convergence_deg")
+    convergence_deg: float = Field(1e-3, gt=0.0, description="converged when the update rotation is below this (deg) and its translation below convergence_m")
     voxel_size_m: float = Field(0.5, gt=0.01, le=5.0, description="points subsampled on this grid before ICP (m)")
+    max_source_points: int = Field(4000, ge=10, le=1_000_000, description="moving (candidate) points kept, a uniform subsample after the voxel grid, to bound the cost per iteration")
+    normal_neighbours: int = Field(10, ge=3, le=100, description="target neighbours used to estimate a normal (point-to-plane)")
+    yaw_seeds: int = Field(8, ge=1, le=72, description="initial yaws tried (evenly spaced over 360 deg) when the descriptor gives no yaw hint")
+    seed: int = Field(0, ge=0, description="random seed of the source subsample")
 
 
 class IcpGatesConfig(Section):
-    min_overlap: float = Field(0.5, ge=0.0, le=1.0, description="fraction of query points with a neighbour within inlier_distance_m after ICP")
-    max_rmse_m: float = Field(0.3, gt=0.0, le=10.0, description="RMSE of the inlier correspondences after ICP (m)")
+    min_overlap: float = Field(0.5, ge=0.0, le=1.0, description="fraction of the candidate's ICP points with a query neighbour within inlier_distance_m after ICP")
+    max_rmse_m: float = Field(0.3, gt=0.0, le=10.0, description="RMS point-to-plane residual of the inliers to the query surface after ICP (point-to-point for method point_to_point) (m)")
     min_correspondences: int = Field(500, ge=3, description="inlier correspondences after ICP")
     inlier_distance_m: float = Field(0.5, gt=0.0, le=10.0, description="distance under which a correspondence is an inlier (m)")
-    max_correction_m: float | None = Field(None, gt=0.0, description="reject when the loop implies a correction of the odometry larger than this (m); None = no check")
+    max_correction_m: float | None = Field(None, gt=0.0, description="reject when the loop implies a translation correction of the odometry larger than this (m); None = no check. Applied only to candidates given an odometry-implied pose")
+    max_correction_deg: float | None = Field(None, gt=0.0, le=180.0, description="same bound on the rotation correction (deg); None = no check")
 
 
 class SpectralGVConfig(Section):
     distance_m: float = Field(0.4, gt=0.0, le=10.0, description="pairwise length compatibility scale d (m)")
-    num_points: int = Field(2000, ge=10, le=20000, description="keypoints subsampled uniformly per cloud")
+    num_points: int = Field(1000, ge=10, le=20000, description="query keypoints subsampled uniformly (N correspondences per candidate)")
+    candidate_points: int = Field(3000, ge=10, le=100_000, description="candidate keypoints subsampled uniformly, searched for each query point's feature neighbour")
     power_iterations: int = Field(5, ge=1, le=100, description="power iterations for the leading eigenvector")
+    batch_size: int = Field(1, ge=1, le=100, description="candidates whose (N, N) compatibility matrices are held at once: memory batch_size * N^2 * 4 bytes")
+    seed: int = Field(0, ge=0, description="random seed of the uniform subsample")
 
 
 class RansacConfig(Section):
+    num_points: int = Field(4000, ge=10, le=100_000, description="keypoints subsampled uniformly per cloud before mutual nearest-neighbour matching")
     edge_ratio: float = Field(0.8, gt=0.0, lt=1.0, description="sampled triples with an edge length ratio below this are pruned")
-    inlier_distance_m: float = Field(0.5, gt=0.0, le=10.0, description="inlier distance after alignment (m)")
+    inlier_distance_m: float = Field(0.5, gt=0.0, le=10.0, description="inlier distance after alignment, also the distance check on a sampled triple (m)")
     confidence: float = Field(0.999, gt=0.0, lt=1.0, description="early-stop confidence")
     max_iterations: int = Field(10000, ge=1, le=1_000_000, description="hypotheses at most")
+    batch_size: int = Field(500, ge=1, le=100_000, description="hypotheses drawn and scored per vectorised batch")
+    refit_iterations: int = Field(3, ge=0, le=100, description="Kabsch refits of the best hypothesis on its inliers")
     seed: int = Field(0, ge=0, description="random seed")
 
 
 class SalsaGatesConfig(Section):
     min_sgv_score: float = Field(0.0, ge=0.0, description="minimum SpectralGV score")
+    max_pose_candidates: int = Field(3, ge=1, le=100, description="only the best this many candidates after SpectralGV re-ranking get RANSAC + ICP")
+    max_accepted: int = Field(1, ge=1, le=100, description="stop verifying once this many candidates of one query are accepted")
     min_inliers: int = Field(30, ge=3, description="minimum RANSAC inliers")
-    min_inlier_ratio: float = Field(0.1, ge=0.0, le=1.0, description="minimum RANSAC inlier ratio")
+    min_inlier_ratio: float = Field(0.1, ge=0.0, le=1.0, description="minimum RANSAC inlier ratio (inliers / mutual nearest-neighbour correspondences)")

@@ -1,0 +1,83 @@
+"""Acceptance gates shared by the verifiers: post-ICP alignment and odometry agreement.
+
+Each check returns the first GateFailure (gate = config field name, measured value, threshold)
+or None, and writes every number it looked at into the ``scores`` dict it is given.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from salsa_core.config.verification import IcpGatesConfig
+from salsa_core.geometry import invert_transform, rotation_angle
+from salsa_core.types import GateFailure
+from salsa_core.verification.icp import AlignmentQuality
+
+
+@dataclass(frozen=True)
+class OdometryCorrection:
+    """How far a verified relative pose is from the odometry-implied one.
+
+    Attributes:
+        translation_m: norm of the translation of ``inv(T_odom) @ T_verified`` (m).
+        rotation_deg: rotation angle of the same transform (deg).
+    """
+
+    translation_m: float
+    rotation_deg: float
+
+
+def odometry_correction(T_match_query: np.ndarray, T_match_query_odom: np.ndarray) -> OdometryCorrection:
+    """Correction the loop implies: ``inv(T_match_query_odom) @ T_match_query`` (query frame).
+
+    Args:
+        T_match_query: (4, 4) verified pose, query sensor -> match sensor.
+        T_match_query_odom: (4, 4) the same relative pose implied by odometry.
+    """
+    delta = invert_transform(T_match_query_odom) @ np.asarray(T_match_query, dtype=np.float64)
+    return OdometryCorrection(float(np.linalg.norm(delta[:3, 3])), float(np.degrees(rotation_angle(delta))))
+
+
+def alignment_failure(quality: AlignmentQuality, gates: IcpGatesConfig, scores: dict[str, float]) -> GateFailure | None:
+    """Post-ICP gates, in order: min_correspondences, min_overlap, max_rmse_m."""
+    scores.update(icp_correspondences=float(quality.inliers), overlap=quality.overlap, rmse_m=quality.rmse_m)
+    if quality.inliers < gates.min_correspondences:
+        return GateFailure("min_correspondences", float(quality.inliers), float(gates.min_correspondences))
+    if quality.overlap < gates.min_overlap:
+        return GateFailure("min_overlap", quality.overlap, gates.min_overlap)
+    if quality.rmse_m > gates.max_rmse_m:
+        return GateFailure("max_rmse_m", quality.rmse_m, gates.max_rmse_m)
+    return None
+
+
+def odometry_failure(
+    T_match_query: np.ndarray, T_match_query_odom: np.ndarray | None, gates: IcpGatesConfig, scores: dict[str, float]
+) -> GateFailure | None:
+    """Odometry-agreement gates max_correction_m, max_correction_deg; skipped when
+    ``T_match_query_odom`` is None (odometry not trusted for this candidate)."""
+    if T_match_query_odom is None:
+        return None
+    correction = odometry_correction(T_match_query, T_match_query_odom)
+    scores.update(correction_m=correction.translation_m, correction_deg=correction.rotation_deg)
+    if gates.max_correction_m is not None and correction.translation_m > gates.max_correction_m:
+        return GateFailure("max_correction_m", correction.translation_m, gates.max_correction_m)
+    if gates.max_correction_deg is not None and correction.rotation_deg > gates.max_correction_deg:
+        return GateFailure("max_correction_deg", correction.rotation_deg, gates.max_correction_deg)
+    return None
+
+
+def per_candidate_odometry(T_match_query_odom: Sequence[np.ndarray | None] | None, count: int) -> list[np.ndarray | None]:
+    """Expand the verifiers' optional odometry argument to one entry per candidate.
+
+    Raises:
+        ValueError: a sequence was given whose length differs from the number of candidates.
+    """
+    if T_match_query_odom is None:
+        return [None] * count
+    priors = list(T_match_query_odom)
+    if len(priors) != count:
+        raise ValueError(f"T_match_query_odom has {len(priors)} entries for {count} candidates; pass one (or None) per candidate")
+    return priors

@@ -1,0 +1,185 @@
+"""Vectorised point-to-plane / point-to-point ICP on scipy cKDTree, and alignment quality.
+
+Frames: ``source`` points are in the source sensor frame, the prepared ``target`` in the target
+sensor frame; the estimated ``T_target_source`` maps source points into the target frame.
+The target (KD-tree and normals, the expensive part) is prepared once and reused, so the
+verifiers make the query the target and move each candidate's points onto it.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from salsa_core.config.verification import IcpConfig
+from salsa_core.geometry import as_transform, rotation_angle, transform_points, voxel_downsample
+from salsa_core.verification.kabsch import kabsch_transform
+from salsa_core.verification.matching import uniform_subsample
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class IcpTarget:
+    """A target cloud prepared once and aligned to many times.
+
+    Attributes:
+        points: (M, 3) float64 voxel-downsampled target points, target frame, metres.
+        tree: cKDTree over ``points``.
+        normals: (M, 3) float64 unit normals (point-to-plane), or None (point-to-point).
+    """
+
+    points: np.ndarray
+    tree: cKDTree
+    normals: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class IcpResult:
+    """ICP outcome.
+
+    Attributes:
+        T_target_source: (4, 4) float64 pose mapping source points into the target frame.
+        iterations: iterations run.
+        converged: True when the last update was below the convergence thresholds at the final
+            correspondence distance.
+        correspondences: correspondences used by the last iteration.
+    """
+
+    T_target_source: np.ndarray
+    iterations: int
+    converged: bool
+    correspondences: int
+
+
+@dataclass(frozen=True)
+class AlignmentQuality:
+    """How well a source cloud lies on a target cloud under a pose.
+
+    Attributes:
+        overlap: fraction in [0, 1] of source points with a target neighbour within the inlier
+            distance.
+        rmse_m: root mean square residual of those inliers (m; point-to-plane when the target
+            has normals); inf when none.
+        inliers: number of source points with a neighbour within the inlier distance.
+        num_source: number of source points evaluated.
+    """
+
+    overlap: float
+    rmse_m: float
+    inliers: int
+    num_source: int
+
+
+def estimate_normals(points: np.ndarray, tree: cKDTree, neighbours: int) -> np.ndarray:
+    """(M, 3) float64 unit normals: smallest-eigenvalue eigenvector of each k-neighbourhood.
+
+    Args:
+        points: (M, 3) float64 points, metres.
+        tree: cKDTree over ``points``.
+        neighbours: k (clipped to M); sign of the normals is arbitrary.
+    """
+    k = min(neighbours, points.shape[0])
+    _, index = tree.query(points, k=k)
+    index = index.reshape(points.shape[0], k)
+    local = points[index] - points[index].mean(axis=1, keepdims=True)  # (M, k, 3)
+    covariance = np.einsum("mki,mkj->mij", local, local)
+    _, vectors = np.linalg.eigh(covariance)  # ascending eigenvalues
+    return vectors[:, :, 0]
+
+
+def prepare_source(points: np.ndarray, config: IcpConfig) -> np.ndarray:
+    """(S, 3) float64 source points: voxel grid of ``config.voxel_size_m``, then a seeded uniform
+    subsample to at most ``config.max_source_points``."""
+    points = voxel_downsample(np.asarray(points, dtype=np.float64), config.voxel_size_m)
+    keep = uniform_subsample(points.shape[0], config.max_source_points, np.random.default_rng(config.seed))
+    return points[keep]
+
+
+def prepare_target(points: np.ndarray, config: IcpConfig) -> IcpTarget:
+    """Voxel-downsample (M, 3) target points, build the KD-tree and, for point-to-plane, normals."""
+    points = voxel_downsample(np.asarray(points, dtype=np.float64), config.voxel_size_m)
+    if points.shape[0] == 0:
+        raise ValueError("ICP target has no points; the match keyframe must carry points")
+    tree = cKDTree(points)
+    normals = estimate_normals(points, tree, config.normal_neighbours) if config.method == "point_to_plane" else None
+    return IcpTarget(points, tree, normals)
+
+
+def _point_to_plane_step(source: np.ndarray, target: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(4, 4) linearised update minimising sum ((dT s - t) . n)^2 for (n, 3) matched arrays."""
+    residual = np.einsum("ij,ij->i", source - target, normals)
+    jacobian = np.hstack([np.cross(source, normals), normals])  # (n, 6): rotation vector, translation
+    update, *_ = np.linalg.lstsq(jacobian.T @ jacobian, -jacobian.T @ residual, rcond=None)
+    delta = np.eye(4)
+    delta[:3, :3] = Rotation.from_rotvec(update[:3]).as_matrix()
+    delta[:3, 3] = update[3:]
+    return delta
+
+
+def icp_align(source: np.ndarray, target: IcpTarget, T_init: np.ndarray, config: IcpConfig) -> IcpResult:
+    """Refine ``T_target_source`` from ``T_init`` by ICP.
+
+    The correspondence distance starts at ``initial_correspondence_m`` and shrinks by
+    ``correspondence_decay`` per iteration down to ``max_correspondence_m``; convergence is only
+    declared at the final distance.
+
+    Args:
+        source: (S, 3) float64 source points (see prepare_source), source frame, metres.
+        target: the prepared target.
+        T_init: (4, 4) initial ``T_target_source``.
+        config: ICP settings.
+
+    Returns:
+        IcpResult (``converged`` False when the iteration cap was hit or too few
+        correspondences were found; the last pose is still returned).
+    """
+    T = as_transform(T_init, "T_init")
+    minimum = 6 if config.method == "point_to_plane" else 3
+    distance = max(config.initial_correspondence_m, config.max_correspondence_m)
+    used = 0
+    for iteration in range(1, config.max_iterations + 1):
+        moved = transform_points(T, source)
+        gap, index = target.tree.query(moved, distance_upper_bound=distance)
+        matched = np.isfinite(gap)
+        used = int(matched.sum())
+        if used < minimum:
+            logger.debug("ICP stopped: %d correspondences within %.2f m at iteration %d", used, distance, iteration)
+            return IcpResult(T, iteration, False, used)
+        if target.normals is None:
+            delta = kabsch_transform(moved[matched], target.points[index[matched]])
+        else:
+            delta = _point_to_plane_step(moved[matched], target.points[index[matched]], target.normals[index[matched]])
+        T = delta @ T
+        at_final_distance = distance <= config.max_correspondence_m
+        if (
+            at_final_distance
+            and np.linalg.norm(delta[:3, 3]) < config.convergence_m
+            and np.degrees(rotation_angle(delta)) < config.convergence_deg
+        ):
+            return IcpResult(T, iteration, True, used)
+        distance = max(config.max_correspondence_m, distance * config.correspondence_decay)
+    return IcpResult(T, config.max_iterations, False, used)
+
+
+def alignment_quality(source: np.ndarray, target: IcpTarget, T_target_source: np.ndarray, inlier_distance_m: float) -> AlignmentQuality:
+    """Overlap and inlier RMSE of (S, 3) ``source`` points moved by ``T_target_source`` onto
+    ``target``: a source point is an inlier when its nearest target point is within
+    ``inlier_distance_m``; its residual is the point-to-plane distance to that neighbour when the
+    target has normals (so the RMSE measures misalignment, not the sampling gap), else the
+    point-to-point distance. Metres."""
+    moved = transform_points(T_target_source, source)
+    gap, index = target.tree.query(moved, distance_upper_bound=inlier_distance_m)
+    inlier = np.isfinite(gap)
+    count = int(inlier.sum())
+    total = int(source.shape[0])
+    if target.normals is None:
+        residual = gap[inlier]
+    else:
+        residual = np.einsum("ij,ij->i", moved[inlier] - target.points[index[inlier]], target.normals[index[inlier]])
+    rmse = float(np.sqrt(np.mean(residual**2))) if count else float("inf")
+    return AlignmentQuality(overlap=count / total if total else 0.0, rmse_m=rmse, inliers=count, num_source=total)

@@ -1,0 +1,76 @@
+"""The baseline verifier (Scan Context): ICP from the descriptor's yaw, then alignment gates.
+
+Pose convention: the descriptor's ``yaw_rad`` is the yaw of ``T_match_query`` (rotation about
+the sensor z axis taking query-sensor points into the match sensor frame). ICP starts from
+``T_match_query = [Rz(yaw_rad) | 0]``; without a hint it starts from ``icp.yaw_seeds`` yaws evenly
+spaced over 360 deg and keeps the one with the largest overlap. The query is ICP's fixed cloud
+(KD-tree and normals built once per query); each candidate's points move onto it, and the
+result ``T_query_match`` is inverted into ``T_match_query``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+
+import numpy as np
+
+from salsa_core.config import PipelineConfig
+from salsa_core.config.verification import IcpConfig, IcpGatesConfig
+from salsa_core.geometry import invert_transform, make_transform, yaw_matrix
+from salsa_core.types import GateFailure, Keyframe, LoopCandidate, LoopDecision
+from salsa_core.verification.gates import alignment_failure, odometry_failure, per_candidate_odometry
+from salsa_core.verification.icp import IcpTarget, alignment_quality, icp_align, prepare_source, prepare_target
+
+logger = logging.getLogger(__name__)
+
+
+class IcpVerifier:
+    """Verifier protocol implementation for descriptors without local features."""
+
+    def __init__(self, icp: IcpConfig | None = None, gates: IcpGatesConfig | None = None):
+        self.icp = icp or IcpConfig()
+        self.gates = gates or IcpGatesConfig()
+
+    @classmethod
+    def from_config(cls, config: PipelineConfig) -> IcpVerifier:
+        """The baseline verifier with the ``icp`` and ``icp_gates`` sections of ``config``."""
+        return cls(config.icp, config.icp_gates)
+
+    def yaw_seeds(self, candidate: LoopCandidate) -> list[float]:
+        """Initial yaws (rad) of ``T_match_query``: the descriptor's hint, or evenly spaced seeds."""
+        if candidate.match.yaw_rad is not None:
+            return [float(candidate.match.yaw_rad)]
+        return list(np.arange(self.icp.yaw_seeds) * (2.0 * np.pi / self.icp.yaw_seeds))
+
+    def verify(
+        self,
+        query: Keyframe,
+        candidates: Sequence[tuple[Keyframe, LoopCandidate]],
+        T_match_query_odom: Sequence[np.ndarray | None] | None = None,
+    ) -> list[LoopDecision]:
+        """See salsa_core.verification.base.Verifier; decisions keep the retrieval order."""
+        priors = per_candidate_odometry(T_match_query_odom, len(candidates))
+        if not candidates:
+            return []
+        fixed = prepare_target(query.points, self.icp) if len(query.points) else None
+        return [self._verify_one(fixed, match, candidate, prior) for (match, candidate), prior in zip(candidates, priors)]
+
+    def _verify_one(self, fixed: IcpTarget | None, match: Keyframe, candidate: LoopCandidate, prior: np.ndarray | None) -> LoopDecision:
+        moving = prepare_source(match.points, self.icp)
+        if fixed is None or len(moving) == 0:
+            failure = GateFailure("min_correspondences", 0.0, float(self.gates.min_correspondences))
+            return LoopDecision(candidate, False, None, {"icp_correspondences": 0.0}, failure)
+        best_yaw, result, quality = 0.0, None, None
+        for yaw in self.yaw_seeds(candidate):
+            T_query_match = make_transform(yaw_matrix(-yaw))
+            trial = icp_align(moving, fixed, T_query_match, self.icp)
+            trial_quality = alignment_quality(moving, fixed, trial.T_target_source, self.gates.inlier_distance_m)
+            if quality is None or (trial_quality.overlap, -trial_quality.rmse_m) > (quality.overlap, -quality.rmse_m):
+                best_yaw, result, quality = yaw, trial, trial_quality
+        T_match_query = invert_transform(result.T_target_source)
+        scores = {"yaw_seed_rad": best_yaw, "icp_iterations": float(result.iterations), "icp_converged": float(result.converged)}
+        failure = alignment_failure(quality, self.gates, scores) or odometry_failure(T_match_query, prior, self.gates, scores)
+        decision = LoopDecision(candidate, failure is None, T_match_query, scores, failure)
+        logger.debug("ICP verification %d -> %d: %s", candidate.query_id, candidate.match_id, decision.reason)
+        return decision

@@ -1,0 +1,37 @@
+"""Least-squares rigid alignment of corresponding points (Kabsch / Umeyama without scale)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def kabsch_transform(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Rigid transforms ``T_target_source`` minimising sum ||R s_i + t - t_i||^2, batched.
+
+    Args:
+        source: (..., n, 3) float points (metres) in the source frame, n >= 3.
+        target: (..., n, 3) float corresponding points in the target frame.
+
+    Returns:
+        (..., 4, 4) float64 transforms with proper rotations (det +1; reflections are corrected).
+        Degenerate (collinear) inputs give a valid but arbitrary rotation about the line.
+    """
+    source = np.asarray(source, dtype=np.float64)
+    target = np.asarray(target, dtype=np.float64)
+    if source.shape != target.shape or source.shape[-1] != 3 or source.shape[-2] < 3:
+        raise ValueError(f"source and target must both have shape (..., n >= 3, 3), got {source.shape} and {target.shape}")
+    source_mean = source.mean(axis=-2, keepdims=True)
+    target_mean = target.mean(axis=-2, keepdims=True)
+    covariance = np.swapaxes(source - source_mean, -1, -2) @ (target - target_mean)  # (..., 3, 3)
+    u, _, vt = np.linalg.svd(covariance)
+    v = np.swapaxes(vt, -1, -2)
+    sign = np.sign(np.linalg.det(v @ np.swapaxes(u, -1, -2)))
+    sign = np.where(sign == 0.0, 1.0, sign)
+    v[..., :, 2] *= sign[..., None]
+    rotation = v @ np.swapaxes(u, -1, -2)
+    translation = target_mean[..., 0, :] - (rotation @ source_mean[..., 0, :, None])[..., 0]
+    T = np.zeros(source.shape[:-2] + (4, 4))
+    T[..., :3, :3] = rotation
+    T[..., :3, 3] = translation
+    T[..., 3, 3] = 1.0
+    return T

@@ -1,0 +1,166 @@
+"""The SALSA verifier: SpectralGV re-ranking -> RANSAC on local features -> ICP -> gates.
+
+Order of the gates (the first that fails is recorded, with every score measured so far):
+``min_sgv_score``, ``max_pose_candidates`` (re-ranked position), ``max_accepted`` (budget),
+``min_inliers`` and ``min_inlier_ratio`` (RANSAC), then the post-ICP ``icp_gates``
+(``min_correspondences``, ``min_overlap``, ``max_rmse_m``) and the odometry agreement
+(``max_correction_m``, ``max_correction_deg``) where an odometry-implied pose is given.
+
+``T_match_query`` maps query-sensor points into the match sensor frame: RANSAC aligns the query's
+keypoints to the match's, and ICP refines that pose on the keyframes' points (the query is ICP's
+fixed cloud, prepared once per query; each candidate's points move onto it).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+
+import numpy as np
+
+from salsa_core.config import PipelineConfig
+from salsa_core.config.verification import IcpConfig, IcpGatesConfig, RansacConfig, SalsaGatesConfig, SpectralGVConfig
+from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
+from salsa_core.types import GateFailure, Keyframe, LoopCandidate, LoopDecision
+from salsa_core.verification.gates import alignment_failure, odometry_failure, per_candidate_odometry
+from salsa_core.geometry import invert_transform
+from salsa_core.verification.icp import IcpTarget, alignment_quality, icp_align, prepare_source, prepare_target
+from salsa_core.verification.matching import mutual_nearest_neighbours, normalize_features, uniform_subsample
+from salsa_core.verification.ransac import RansacResult, ransac_pose
+from salsa_core.verification.spectral_gv import SpectralGV
+
+logger = logging.getLogger(__name__)
+
+
+def _salsa_descriptor(keyframe: Keyframe) -> SalsaDescriptor:
+    if not isinstance(keyframe.descriptor, SalsaDescriptor):
+        raise TypeError(
+            f"keyframe {keyframe.id} carries {type(keyframe.descriptor).__name__}, not a SalsaDescriptor; "
+            "the SALSA verifier needs SALSA keypoints and local features (use IcpVerifier for other descriptors)"
+        )
+    return keyframe.descriptor
+
+
+def match_keypoints(query: SalsaDescriptor, match: SalsaDescriptor, config: RansacConfig) -> RansacResult:
+    """RANSAC ``T_match_query`` from mutual nearest neighbours in local-feature space.
+
+    Both keypoint sets are first subsampled uniformly (seeded) to ``config.num_points``.
+    """
+    rng = np.random.default_rng(config.seed)
+    query_keep = uniform_subsample(len(query.keypoints), config.num_points, rng)
+    match_keep = uniform_subsample(len(match.keypoints), config.num_points, rng)
+    pairs = mutual_nearest_neighbours(
+        normalize_features(query.local_features[query_keep]), normalize_features(match.local_features[match_keep])
+    )
+    source = np.asarray(query.keypoints, dtype=np.float64)[query_keep][pairs.source]
+    target = np.asarray(match.keypoints, dtype=np.float64)[match_keep][pairs.target]
+    return ransac_pose(source, target, config)
+
+
+class SalsaVerifier:
+    """Verifier protocol implementation for keyframes carrying a SalsaDescriptor."""
+
+    def __init__(
+        self,
+        spectral_gv: SpectralGVConfig | None = None,
+        ransac: RansacConfig | None = None,
+        icp: IcpConfig | None = None,
+        icp_gates: IcpGatesConfig | None = None,
+        gates: SalsaGatesConfig | None = None,
+    ):
+        self.spectral_gv = SpectralGV(spectral_gv)
+        self.ransac = ransac or RansacConfig()
+        self.icp = icp or IcpConfig()
+        self.icp_gates = icp_gates or IcpGatesConfig()
+        self.gates = gates or SalsaGatesConfig()
+
+    @classmethod
+    def from_config(cls, config: PipelineConfig) -> SalsaVerifier:
+        """The SALSA verifier with the spectral_gv, ransac, icp, icp_gates, salsa_gates sections."""
+        return cls(config.spectral_gv, config.ransac, config.icp, config.icp_gates, config.salsa_gates)
+
+    def verify(
+        self,
+        query: Keyframe,
+        candidates: Sequence[tuple[Keyframe, LoopCandidate]],
+        T_match_query_odom: Sequence[np.ndarray | None] | None = None,
+    ) -> list[LoopDecision]:
+        """See salsa_core.verification.base.Verifier; decisions come in SpectralGV order.
+
+        Raises:
+            TypeError: a keyframe does not carry a SalsaDescriptor.
+        """
+        priors = per_candidate_odometry(T_match_query_odom, len(candidates))
+        if not candidates:
+            return []
+        query_descriptor = _salsa_descriptor(query)
+        match_descriptors = [_salsa_descriptor(match) for match, _ in candidates]
+        sgv = self.spectral_gv.score(
+            query_descriptor.keypoints,
+            query_descriptor.local_features,
+            [d.keypoints for d in match_descriptors],
+            [d.local_features for d in match_descriptors],
+        )
+        fixed = None
+        accepted = 0
+        decisions = []
+        for position, index in enumerate(sgv.ranking()):
+            match, candidate = candidates[index]
+            scores = {"sgv_score": float(sgv.scores[index]), "sgv_rank": float(position)}
+            failure = self._ranking_failure(scores["sgv_score"], position, accepted)
+            if failure is not None:
+                decision = LoopDecision(candidate, False, None, scores, failure)
+            else:
+                if fixed is None and len(query.points):
+                    fixed = prepare_target(query.points, self.icp)
+                decision = self._verify_pose(candidate, query_descriptor, match_descriptors[index], fixed, match, priors[index], scores)
+            accepted += decision.accepted
+            logger.debug("SALSA verification %d -> %d: %s", candidate.query_id, candidate.match_id, decision.reason)
+            decisions.append(decision)
+        return decisions
+
+    def _ranking_failure(self, sgv_score: float, position: int, accepted: int) -> GateFailure | None:
+        """Gates decided before any pose is estimated: score, re-ranked position, budget."""
+        if sgv_score < self.gates.min_sgv_score:
+            return GateFailure("min_sgv_score", sgv_score, self.gates.min_sgv_score)
+        if position >= self.gates.max_pose_candidates:
+            return GateFailure("max_pose_candidates", float(position), float(self.gates.max_pose_candidates))
+        if accepted >= self.gates.max_accepted:
+            return GateFailure("max_accepted", float(accepted), float(self.gates.max_accepted))
+        return None
+
+    def _verify_pose(
+        self,
+        candidate: LoopCandidate,
+        query: SalsaDescriptor,
+        match: SalsaDescriptor,
+        fixed: IcpTarget | None,
+        match_keyframe: Keyframe,
+        prior: np.ndarray | None,
+        scores: dict[str, float],
+    ) -> LoopDecision:
+        """RANSAC, its gates, ICP refinement and the post-ICP gates; fills ``scores``."""
+        ransac = match_keypoints(query, match, self.ransac)
+        scores.update(
+            correspondences=float(ransac.num_correspondences),
+            inliers=float(ransac.num_inliers),
+            inlier_ratio=ransac.inlier_ratio,
+            ransac_iterations=float(ransac.iterations),
+        )
+        T_ransac = ransac.T_target_source
+        if T_ransac is None or ransac.num_inliers < self.gates.min_inliers:
+            failure = GateFailure("min_inliers", float(ransac.num_inliers), float(self.gates.min_inliers))
+            return LoopDecision(candidate, False, T_ransac, scores, failure)
+        if ransac.inlier_ratio < self.gates.min_inlier_ratio:
+            failure = GateFailure("min_inlier_ratio", ransac.inlier_ratio, self.gates.min_inlier_ratio)
+            return LoopDecision(candidate, False, T_ransac, scores, failure)
+        moving = prepare_source(match_keyframe.points, self.icp)
+        if fixed is None or len(moving) == 0:
+            failure = GateFailure("min_correspondences", 0.0, float(self.icp_gates.min_correspondences))
+            return LoopDecision(candidate, False, T_ransac, scores, failure)
+        refined = icp_align(moving, fixed, invert_transform(T_ransac), self.icp)
+        scores.update(icp_iterations=float(refined.iterations), icp_converged=float(refined.converged))
+        quality = alignment_quality(moving, fixed, refined.T_target_source, self.icp_gates.inlier_distance_m)
+        T_match_query = invert_transform(refined.T_target_source)
+        failure = alignment_failure(quality, self.icp_gates, scores) or odometry_failure(T_match_query, prior, self.icp_gates, scores)
+        return LoopDecision(candidate, failure is None, T_match_query, scores, failure)
