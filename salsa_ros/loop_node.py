@@ -38,7 +38,7 @@ from salsa_core.pipeline import LoopClosurePipeline, PipelineStats
 from salsa_core.types import ScanResult
 from salsa_ros.diagnostics import DiagnosticsReporter, LatencyWindow
 from salsa_ros.input_gate import Admitted, InputGate, Skipped, SkipReason
-from salsa_ros.messages import LoopEdge, loop_markers, odometry_msg, path_msg, transform_stamped
+from salsa_ros.messages import LoopEdge, loop_line_markers, marker_array_msg, odometry_msg, path_msg, transform_stamped
 from salsa_ros.node_config import NodeConfig
 from salsa_ros.node_parameters import NodeParameters
 from salsa_ros.ros_logging import RosLogHandler, forward_python_logging, uninstall
@@ -204,7 +204,7 @@ class LoopNode(Node):
         self._path_pub.publish(path_msg({k: T for k, T in poses.items() if k in live}, stamps, stamp, settings.map_frame))
         with self._edges_lock:
             edges = list(self._edges)
-        self._markers_pub.publish(loop_markers(edges, poses, stamp, settings.map_frame, settings.publish_rejected))
+        self._markers_pub.publish(marker_array_msg(loop_line_markers(edges, poses, settings.map_frame, settings.publish_rejected), stamp))
 
     def _publish_diagnostics(self) -> None:
         stamp = self.get_clock().now().to_msg()

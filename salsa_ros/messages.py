@@ -14,20 +14,21 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion, Transform, TransformStamped, Vector3
 from nav_msgs.msg import Odometry, Path
-from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
+from salsa_core.io.markers import LineMarker
 from salsa_core.io.pointcloud2 import CloudMessage, PointCloud2Classes, encode_pointcloud2, to_pointcloud2
 from salsa_core.io.stamps import RosTime
+from salsa_core.io.trajectory import pose_to_xyzquat
 from salsa_core.types import PointCloud
 
 RCLPY_CLOUD_CLASSES = PointCloud2Classes(PointCloud2, PointField, Header, Time, data=lambda b: array.array("B", b))
 """The rclpy message classes for ``salsa_core.io.pointcloud2.to_pointcloud2``."""
 
-ACCEPTED_COLOR = (0.1, 0.9, 0.1, 1.0)
-REJECTED_COLOR = (0.9, 0.1, 0.1, 0.6)
+ACCEPTED_RGBA = (0.1, 0.9, 0.1, 1.0)
+REJECTED_RGBA = (0.9, 0.2, 0.1, 0.6)
 LOOP_LINE_WIDTH_M = 0.3
 
 
@@ -44,21 +45,16 @@ def cloud_msg(cloud: PointCloud | CloudMessage) -> PointCloud2:
     return to_pointcloud2(packed, RCLPY_CLOUD_CLASSES)
 
 
-def _quaternion(T: np.ndarray) -> Quaternion:
-    x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
-    return Quaternion(x=float(x), y=float(y), z=float(z), w=float(w))
-
-
 def pose_msg(T: np.ndarray) -> Pose:
     """geometry_msgs/Pose of a (4, 4) transform (translation in metres)."""
-    x, y, z = (float(v) for v in T[:3, 3])
-    return Pose(position=Point(x=x, y=y, z=z), orientation=_quaternion(T))
+    x, y, z, qx, qy, qz, qw = (float(v) for v in pose_to_xyzquat(T))
+    return Pose(position=Point(x=x, y=y, z=z), orientation=Quaternion(x=qx, y=qy, z=qz, w=qw))
 
 
 def transform_msg(T: np.ndarray) -> Transform:
     """geometry_msgs/Transform of a (4, 4) transform."""
-    x, y, z = (float(v) for v in T[:3, 3])
-    return Transform(translation=Vector3(x=x, y=y, z=z), rotation=_quaternion(T))
+    x, y, z, qx, qy, qz, qw = (float(v) for v in pose_to_xyzquat(T))
+    return Transform(translation=Vector3(x=x, y=y, z=z), rotation=Quaternion(x=qx, y=qy, z=qz, w=qw))
 
 
 def odometry_msg(T_parent_child: np.ndarray, stamp: Time, parent: str, child: str) -> Odometry:
@@ -104,32 +100,34 @@ class LoopEdge:
     accepted: bool
 
 
-def _line_list(
-    edges: Sequence[LoopEdge], poses: Mapping[int, np.ndarray], header: Header, namespace: str, color: tuple[float, ...]
-) -> Marker:
-    marker = Marker(header=header, ns=namespace, id=0, type=Marker.LINE_LIST, action=Marker.ADD)
-    marker.pose.orientation.w = 1.0
-    marker.scale.x = LOOP_LINE_WIDTH_M
-    marker.color = ColorRGBA(r=color[0], g=color[1], b=color[2], a=color[3])
-    for edge in edges:
-        if edge.query_id in poses and edge.match_id in poses:
-            for keyframe_id in (edge.query_id, edge.match_id):
-                x, y, z = (float(v) for v in poses[keyframe_id][:3, 3])
-                marker.points.append(Point(x=x, y=y, z=z))
-    return marker
+def loop_line_markers(
+    edges: Sequence[LoopEdge], poses: Mapping[int, np.ndarray], frame_id: str, include_rejected: bool
+) -> list[LineMarker]:
+    """Loop edges as LINE_LIST markers between keyframe positions.
 
-
-def loop_markers(
-    edges: Sequence[LoopEdge], poses: Mapping[int, np.ndarray], stamp: Time, frame_id: str, include_rejected: bool
-) -> MarkerArray:
-    """visualization_msgs/MarkerArray drawing loop edges between keyframe positions.
-
-    One LINE_LIST per kind: namespace ``accepted`` (green) always, ``rejected`` (red) when
-    ``include_rejected``. Edges with an endpoint missing from ``poses`` (``T_frame_sensor``) are
-    left out.
+    Namespace ``accepted`` (green) always, ``rejected`` (red) when ``include_rejected``; each
+    marker is present even when empty, so a viewer clears old lines. Edges with an endpoint
+    missing from ``poses`` (``{id: T_frame_sensor (4, 4)}``) are left out.
     """
-    header = Header(stamp=stamp, frame_id=frame_id)
-    markers = [_line_list([e for e in edges if e.accepted], poses, header, "accepted", ACCEPTED_COLOR)]
-    if include_rejected:
-        markers.append(_line_list([e for e in edges if not e.accepted], poses, header, "rejected", REJECTED_COLOR))
-    return MarkerArray(markers=markers)
+    kinds = [(True, "accepted", ACCEPTED_RGBA)] + ([(False, "rejected", REJECTED_RGBA)] if include_rejected else [])
+    markers = []
+    for accepted, namespace, rgba in kinds:
+        chosen = [e for e in edges if e.accepted == accepted and e.query_id in poses and e.match_id in poses]
+        a = np.array([poses[e.query_id][:3, 3] for e in chosen]).reshape(-1, 3)
+        b = np.array([poses[e.match_id][:3, 3] for e in chosen]).reshape(-1, 3)
+        markers.append(LineMarker(namespace, 0, a, b, rgba, frame_id, LOOP_LINE_WIDTH_M))
+    return markers
+
+
+def marker_array_msg(markers: Sequence[LineMarker], stamp: Time) -> MarkerArray:
+    """visualization_msgs/MarkerArray of LINE_LIST markers (action ADD, identity pose)."""
+    items = []
+    for marker in markers:
+        msg = Marker(header=Header(stamp=stamp, frame_id=marker.frame_id), ns=marker.ns, id=int(marker.id), type=Marker.LINE_LIST, action=Marker.ADD)
+        msg.pose.orientation.w = 1.0
+        msg.scale.x = float(marker.width_m)
+        r, g, b, a = (float(c) for c in marker.rgba)
+        msg.color = ColorRGBA(r=r, g=g, b=b, a=a)
+        msg.points = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in marker.segment_points]
+        items.append(msg)
+    return MarkerArray(markers=items)

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from salsa_core.geometry import make_transform
 from salsa_ros.diagnostics import DiagnosticsReporter, LatencyWindow
-from salsa_ros.messages import LoopEdge, loop_markers, odometry_msg, path_msg, time_msg, transform_stamped
+from salsa_ros.messages import LoopEdge, loop_line_markers, marker_array_msg, odometry_msg, path_msg, time_msg, transform_stamped
 from salsa_ros.ros_logging import RosLogHandler
 from salsa_ros.throttle import Throttle
 
@@ -52,10 +52,11 @@ def test_path_is_in_id_order_with_keyframe_stamps():
 def test_loop_markers_draw_accepted_and_optionally_rejected_edges():
     poses = {k: _pose(0.0, float(k)) for k in range(4)}
     edges = [LoopEdge(3, 0, True), LoopEdge(2, 0, False), LoopEdge(9, 0, True)]  # 9: unknown keyframe
-    only_accepted = loop_markers(edges, poses, time_msg(1.0), "map", include_rejected=False)
+    only_accepted = marker_array_msg(loop_line_markers(edges, poses, "map", include_rejected=False), time_msg(1.0))
     assert [m.ns for m in only_accepted.markers] == ["accepted"]
     assert [p.x for p in only_accepted.markers[0].points] == [3.0, 0.0]
-    both = loop_markers(edges, poses, time_msg(1.0), "map", include_rejected=True)
+    both = marker_array_msg(loop_line_markers(edges, poses, "map", include_rejected=True), time_msg(1.0))
+    assert both.markers[0].header.frame_id == "map" and both.markers[0].type == both.markers[0].LINE_LIST
     assert [m.ns for m in both.markers] == ["accepted", "rejected"]
     assert [p.x for p in both.markers[1].points] == [2.0, 0.0]
     assert both.markers[0].color.g > both.markers[0].color.r and both.markers[1].color.r > both.markers[1].color.g

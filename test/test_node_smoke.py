@@ -1,0 +1,122 @@
+"""loop_node in its own process: odometry for every scan, diagnostics, services, clean SIGINT exit."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from salsa_core.geometry import make_transform, transform_points
+from salsa_core.types import PointCloud
+
+rclpy = pytest.importorskip("rclpy")
+
+from salsa_ros.messages import cloud_msg  # noqa: E402
+from salsa_ros.probe import NodeProbe, spawn_loop_node  # noqa: E402
+
+DOMAIN_ID = 43  # this module's private ROS domain
+SCANS = 10
+SPEED_MPS = 1.0
+PERIOD_S = 0.1
+STARTUP_S = 90.0
+
+
+def room_points(seed: int = 0) -> np.ndarray:
+    """(M, 3) world points (m): floor, four walls of a 60 x 40 m hall and a few pillars."""
+    rng = np.random.default_rng(seed)
+    parts = [np.column_stack([rng.uniform(-30, 30, 6000), rng.uniform(-20, 20, 6000), np.full(6000, -1.7)])]
+    for x in (-30.0, 30.0):
+        parts.append(np.column_stack([np.full(3000, x), rng.uniform(-20, 20, 3000), rng.uniform(-1.7, 4.0, 3000)]))
+    for y in (-20.0, 20.0):
+        parts.append(np.column_stack([rng.uniform(-30, 30, 4000), np.full(4000, y), rng.uniform(-1.7, 4.0, 4000)]))
+    for cx, cy in ((-12.0, 8.0), (5.0, -9.0), (15.0, 12.0), (-4.0, -14.0), (22.0, -3.0)):
+        angle = rng.uniform(0, 2 * np.pi, 800)
+        parts.append(np.column_stack([cx + 0.6 * np.cos(angle), cy + 0.6 * np.sin(angle), rng.uniform(-1.7, 4.0, 800)]))
+    return np.concatenate(parts)
+
+
+def scan_at(world: np.ndarray, k: int, frame_id: str = "lidar", seed: int = 0) -> tuple[PointCloud, np.ndarray]:
+    """The k-th scan of a straight drive along +x, and the true T_world_sensor."""
+    T_world_sensor = make_transform(translation=[SPEED_MPS * PERIOD_S * k, 0.0, 0.0])
+    points = transform_points(np.linalg.inv(T_world_sensor), world)
+    points += np.random.default_rng(seed + k).normal(0.0, 0.01, points.shape)
+    return PointCloud(points=points, stamp=100.0 + PERIOD_S * k, frame_id=frame_id), T_world_sensor
+
+
+@pytest.fixture
+def node_process(tmp_path: Path):
+    log_path = tmp_path / "node.log"
+    session = tmp_path / "session_file"
+    with log_path.open("w") as log:
+        process = spawn_loop_node(
+            {
+                "qos_reliability": "reliable",
+                "qos_depth": 50,
+                "diagnostics_period_s": 0.2,
+                "session_file": str(session),
+                "save_on_shutdown": True,
+            },
+            DOMAIN_ID,
+            log,
+        )
+        try:
+            yield process, log_path, session
+        finally:
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+
+
+def test_node_publishes_odometry_diagnostics_and_answers_services(node_process):
+    process, log_path, session = node_process
+    probe = NodeProbe(DOMAIN_ID)
+    try:
+        assert probe.wait_for_node(STARTUP_S), f"node did not come up:\n{log_path.read_text()}"
+        world = room_points()
+        truth = []
+        for k in range(SCANS):
+            cloud, T_world_sensor = scan_at(world, k)
+            truth.append(T_world_sensor)
+            probe.publish(cloud_msg(cloud))
+            probe.wait_for(lambda: len(probe.odometry) > k, 5.0)
+        assert probe.wait_for(lambda: len(probe.corrected) >= SCANS, 30.0), log_path.read_text()
+        sent = [100.0 + PERIOD_S * k for k in range(SCANS)]
+        np.testing.assert_allclose(probe.odometry_stamps(), sent, atol=1e-6)
+        np.testing.assert_allclose(probe.odometry_stamps(corrected=True), sent, atol=1e-6)
+        last = probe.odometry[-1].msg
+        assert (last.header.frame_id, last.child_frame_id) == ("odom", "lidar")
+        assert probe.corrected[-1].msg.header.frame_id == "map"
+        assert last.pose.pose.position.x == pytest.approx(truth[-1][0, 3], abs=0.15)
+
+        assert probe.wait_for(lambda: probe.latest_diagnostics().get("scans_published") == str(SCANS), 10.0)
+        diagnostics = probe.latest_diagnostics()
+        assert int(diagnostics["keyframes"]) >= 1 and "stage_ms.odometry" in diagnostics
+        assert float(diagnostics["scan_to_odometry_ms.median"]) > 0.0
+
+        saved = probe.call("save_session")
+        assert saved.success, saved.message
+        assert session.is_file() and session.stat().st_size > 0
+        session.unlink()
+        reset = probe.call("reset")
+        assert reset.success, reset.message
+        cloud, _ = scan_at(world, 0)  # an earlier stamp than the last scan: accepted after a reset
+        probe.publish(cloud_msg(cloud))
+        assert probe.wait_for(lambda: len(probe.odometry) == SCANS + 1, 10.0)
+        assert probe.odometry[-1].msg.pose.pose.position.x == pytest.approx(0.0, abs=1e-6)
+    finally:
+        probe.close()
+
+    process.send_signal(signal.SIGINT)
+    try:
+        returncode = process.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"node did not exit on SIGINT:\n{log_path.read_text()}")
+    output = log_path.read_text()
+    assert returncode == 0, output
+    for bad in ("Traceback", "terminate called", "Aborted", "Segmentation"):
+        assert bad not in output, output
+    assert "shut down cleanly" in output
+    assert session.is_file(), "save_on_shutdown did not write the session file"
