@@ -176,3 +176,13 @@ def test_hku_livox_scans_load(shared_data):
     assert 3500 <= min(sizes) and max(sizes) <= 5400
     # the Avia looks forward (~70 deg field of view): most points have x > 0
     assert np.mean(read_pcd(scans[0]).points[:, 0] > 0) > 0.9
+
+
+def test_non_identity_viewpoint_is_warned_about_not_applied(tmp_path, caplog):
+    header = [line if not line.startswith("VIEWPOINT") else "VIEWPOINT 5 0 0 1 0 0 0" for line in HEADER_XYZ]
+    path = tmp_path / "v.pcd"
+    path.write_bytes(_pcd(header + ["DATA ascii"], b"1 2 3\n4 5 6\n"))
+    with caplog.at_level("WARNING"):
+        cloud = read_pcd(path)
+    np.testing.assert_array_equal(cloud.points, [[1, 2, 3], [4, 5, 6]])
+    assert "VIEWPOINT" in caplog.text

@@ -123,6 +123,10 @@ class KittiSequence:
         for name, table in (("poses", self.camera_poses), ("times", self.times)):
             if table is not None and len(table) <= last:
                 raise TrajectoryError(f"{self.root}: {name} has {len(table)} lines but the scans go up to frame {last}")
+        logger.debug(
+            "KITTI sequence %s: %d scans, poses %s, times %s, calibration %s", self.root, len(self.scan_paths),
+            self.camera_poses is not None, self.times is not None, self.T_cam_velo is not None,
+        )
 
     def __len__(self) -> int:
         return len(self.scan_paths)

@@ -207,6 +207,8 @@ def read_pcd(path: str | Path, stamp: float = 0.0, frame_id: str = "sensor", max
         raise FileNotFoundError(f"PCD file {path} not found")
     raw = path.read_bytes()
     header = _parse_header(raw, path)
+    if not np.allclose(header.viewpoint, [0, 0, 0, 1, 0, 0, 0]):
+        logger.warning("%s has VIEWPOINT %s; it is not applied, points stay in the file's frame", path, header.viewpoint.tolist())
     body = raw[header.data_offset :]
     reader = {"ascii": _ascii_body, "binary": _binary_body, "binary_compressed": _compressed_body}[header.data]
     points = reader(body, header, path)

@@ -177,6 +177,7 @@ class BagWriter:
         if self._writer is not None:
             self._writer.close()
             self._writer = None
+            logger.info("wrote bag %s (%s): topics %s", self.path, self.storage, sorted(self._connections))
         self._connections.clear()
 
     def write_message(self, topic: str, msgtype: str, msg: Any, stamp: float) -> None:
