@@ -55,11 +55,12 @@ def _describe(topics: dict[str, str]) -> str:
     return ", ".join(f"{topic} [{msgtype}]" for topic, msgtype in sorted(topics.items())) or "none"
 
 
-def _topic_connections(reader: Reader, path: str | Path, topic: str, msgtypes: tuple[str, ...]) -> list[Any]:
+def _topic_connections(reader: Reader, path: str | Path, topic: str, msgtypes: tuple[str, ...] | None) -> list[Any]:
+    """The connections of ``topic``; BagError when it is absent or not of one of ``msgtypes`` (None: any)."""
     topics = {c.topic: c.msgtype for c in reader.connections}
     if topic not in topics:
         raise BagError(f"bag {path} has no topic {topic!r}; its topics are: {_describe(topics)}")
-    if topics[topic] not in msgtypes:
+    if msgtypes is not None and topics[topic] not in msgtypes:
         raise BagError(f"topic {topic!r} in {path} has type {topics[topic]}, expected {' or '.join(msgtypes)}")
     return [c for c in reader.connections if c.topic == topic]
 
@@ -77,10 +78,7 @@ def count_messages(path: str | Path, topic: str) -> int:
     """Number of messages on ``topic`` (from the bag index; for progress bars)."""
     reader = _open(path)
     try:
-        topics = {c.topic: c.msgtype for c in reader.connections}
-        if topic not in topics:
-            raise BagError(f"bag {path} has no topic {topic!r}; its topics are: {_describe(topics)}")
-        return sum(c.msgcount for c in reader.connections if c.topic == topic)
+        return sum(c.msgcount for c in _topic_connections(reader, path, topic, None))
     finally:
         reader.close()
 
