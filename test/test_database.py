@@ -201,3 +201,42 @@ def test_corrupt_payload_and_newer_version_refused(saved_file):
     saved_file.write_bytes(bytes(header_damaged))
     with pytest.raises(DatabaseFileError, match="corrupt header"):
         DescriptorDatabase.load(saved_file)
+
+
+class _Unregistered:
+    """A PlaceDescriptor without a storage codec."""
+
+    def __init__(self, key):
+        self.key = np.asarray(key, np.float32)
+
+    @property
+    def retrieval_key(self):
+        return self.key
+
+    def compare(self, other):
+        from salsa_core.types import DescriptorMatch
+
+        return DescriptorMatch(float(np.linalg.norm(self.key - other.retrieval_key)))
+
+
+def test_unregistered_descriptors_are_searchable_but_need_a_codec_to_save(tmp_path):
+    from salsa_core.database import register_descriptor
+
+    class Registered(_Unregistered):
+        def to_arrays(self):
+            return {"key": self.key}
+
+        @classmethod
+        def from_arrays(cls, arrays):
+            return cls(arrays["key"])
+
+    db = DescriptorDatabase(DatabaseConfig(exclude_recent_s=0.0))
+    db.add(0, 0.0, _Unregistered([1.0, 2.0]))
+    assert ids(db.query(1, 1.0, _Unregistered([1.0, 2.0]))) == [0]
+    with pytest.raises(TypeError, match="not registered"):
+        db.save(tmp_path / "x.db")
+    register_descriptor(Registered)
+    custom = DescriptorDatabase(DatabaseConfig(exclude_recent_s=0.0))
+    custom.add(0, 0.0, Registered([1.0, 2.0]))
+    loaded = DescriptorDatabase.load(custom.save(tmp_path / "y.db"))
+    assert np.array_equal(loaded.descriptor(0).key, [1.0, 2.0])
