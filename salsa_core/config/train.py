@@ -1,0 +1,109 @@
+"""SALSA training settings: data, triplets and mining, losses, augmentation, optimisation.
+
+Lengths are in metres (``_m``), angles in degrees (``_deg``), times in seconds (``_s``).
+Defaults follow the upstream SALSA recipe (see design/SALSA_SPEC.md) unless a field says
+otherwise. ``TrainConfig`` is the one object ``salsa_core.train.trainer.train`` needs.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, model_validator
+
+from salsa_core.config.base import Section
+
+
+class TrainPreprocessConfig(Section):
+    """How a raw scan becomes the network input (stored in the checkpoint; inference must match)."""
+
+    voxel_size_m: float = Field(0.5, gt=0.01, le=5.0, description="input voxel size (m)")
+    ground_height_m: float | None = Field(-1.5, ge=-10.0, le=10.0, description="points with z below this (sensor frame) are removed (m); None keeps all")
+    crop_radius_m: float | None = Field(None, gt=1.0, le=1000.0, description="points farther than this from the sensor are removed (m); None = no crop")
+    max_voxels: int | None = Field(None, ge=100, description="cap on input voxels per cloud (uniform subsample); None = no cap")
+
+
+class TripletConfig(Section):
+    """Positives, negatives and partial hard negative mining."""
+
+    positive_radius_m: float = Field(2.0, gt=0.0, le=100.0, description="frames of the same place closer than this are positives (m)")
+    negative_radius_m: float = Field(10.0, gt=0.0, le=1000.0, description="frames of the same place farther than this (or of another place) are negatives (m)")
+    queries_per_subset: int = Field(1000, ge=1, le=1_000_000, description="queries mined together with one set of current-model descriptors")
+    negatives_per_subset: int = Field(4000, ge=1, le=10_000_000, description="negatives sampled per subset, among which each query's hardest is taken")
+    mining_margin: float = Field(0.1, ge=0.0, le=4.0, description="a query is kept only if its hardest negative is closer than its positive plus this (squared L2 of unit vectors)")
+    mining_batch_size: int = Field(16, ge=1, le=4096, description="clouds per forward pass while computing mining descriptors")
+    min_positive_time_gap_s: float = Field(0.0, ge=0.0, le=1e6, description="positives must be at least this far in time from the query (s); 0 allows neighbours in time")
+    max_positive_time_gap_s: float | None = Field(None, gt=0.0, le=1e6, description="positives must be at most this far in time from the query (s); None = any time (weak labels set it)")
+    self_positive: bool = Field(False, description="a query with no positive uses an independently augmented view of itself as its positive")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> TripletConfig:
+        if self.negative_radius_m < self.positive_radius_m:
+            raise ValueError(
+                f"negative_radius_m ({self.negative_radius_m}) must be at least positive_radius_m ({self.positive_radius_m})"
+            )
+        if self.max_positive_time_gap_s is not None and self.max_positive_time_gap_s <= self.min_positive_time_gap_s:
+            raise ValueError("max_positive_time_gap_s must be larger than min_positive_time_gap_s")
+        return self
+
+
+class LossConfig(Section):
+    """Global triplet loss plus the local hardest-contrastive consistency loss."""
+
+    triplet_margin: float = Field(0.1, ge=0.0, le=4.0, description="triplet margin on squared L2 distances of unit descriptors")
+    local_weight: float = Field(1.0, ge=0.0, le=100.0, description="weight of the local consistency loss added to the triplet loss")
+    local_positive_margin: float = Field(0.1, ge=0.0, le=10.0, description="corresponding voxels' squared feature distance below this costs nothing")
+    local_negative_margin: float = Field(2.0, ge=0.0, le=10.0, description="hardest non-corresponding feature distance (L2) above this costs nothing")
+    local_negative_weight: float = Field(1.0, ge=0.0, le=100.0, description="weight of the negative term (mu_n)")
+    correspondence_radius_m: float = Field(0.1, gt=0.0, le=5.0, description="voxels closer than this after the relative pose correspond (m)")
+    negative_exclusion_radius_m: float = Field(1.0, ge=0.0, le=50.0, description="voxels closer than this to a voxel's true match are not its negatives (m)")
+    max_positive_pairs: int = Field(1024, ge=1, le=1_000_000, description="corresponding pairs sampled per triplet for the local loss")
+    hard_negative_samples: int = Field(1024, ge=1, le=1_000_000, description="voxels per cloud sampled as hardest-negative candidates")
+
+
+class AugmentConfig(Section):
+    """Random perturbations applied independently to every training cloud."""
+
+    enabled: bool = Field(True, description="augment training clouds (mining descriptors are never augmented)")
+    max_yaw_deg: float = Field(180.0, ge=0.0, le=180.0, description="uniform random yaw about the sensor z axis in [-max, max] (deg)")
+    occlusion_probability: float = Field(0.5, ge=0.0, le=1.0, description="chance a cloud loses one random azimuth sector")
+    max_occlusion_deg: float = Field(30.0, ge=0.0, le=360.0, description="widest removed sector (deg)")
+    max_dropout: float = Field(0.2, ge=0.0, le=0.95, description="a uniform random fraction up to this of the points is dropped")
+    noise_sigma_m: float = Field(0.02, ge=0.0, le=1.0, description="Gaussian noise per point coordinate (m)")
+    max_height_jitter_m: float = Field(0.2, ge=0.0, le=5.0, description="uniform random sensor height change in [-max, max] (m)")
+
+
+class OptimConfig(Section):
+    """Adam with a one-cycle cosine learning-rate schedule."""
+
+    epochs: int = Field(50, ge=1, le=10_000, description="passes over every query")
+    batch_size: int = Field(12, ge=1, le=4096, description="triplets per optimisation step (over all processes)")
+    lr: float = Field(1e-3, gt=0.0, le=1.0, description="initial learning rate of the one-cycle schedule (max_lr / div_factor)")
+    max_lr: float = Field(5e-3, gt=0.0, le=1.0, description="peak learning rate")
+    pct_start: float = Field(0.3, gt=0.0, lt=1.0, description="fraction of the steps spent increasing the learning rate")
+    final_div_factor: float = Field(1e4, ge=1.0, le=1e8, description="final learning rate is lr / this")
+    weight_decay: float = Field(0.0, ge=0.0, le=1.0, description="Adam L2 weight decay")
+    grad_clip_norm: float | None = Field(None, gt=0.0, le=1e6, description="clip the gradient norm to this; None = no clipping")
+
+    @model_validator(mode="after")
+    def _lr_order(self) -> OptimConfig:
+        if self.max_lr < self.lr:
+            raise ValueError(f"max_lr ({self.max_lr}) must be at least lr ({self.lr})")
+        return self
+
+
+class TrainConfig(Section):
+    """Everything one training run needs besides its data and model."""
+
+    seed: int = Field(0, ge=0, le=2**31 - 1, description="seed of every random choice (shuffling, mining samples, augmentation)")
+    device: str = Field("cpu", pattern=r"^(cpu|cuda(:\d+)?)$", description="torch device; under torchrun each process uses cuda:LOCAL_RANK")
+    num_threads: int | None = Field(None, ge=1, le=256, description="torch CPU threads per process; None = torch default")
+    checkpoint_every_subsets: int = Field(1, ge=1, le=1_000_000, description="write a resumable checkpoint after this many mined subsets")
+    keep_checkpoints: int = Field(3, ge=1, le=1000, description="periodic checkpoints kept on disk (the final one is always kept)")
+    progress: bool = Field(True, description="show a tqdm progress bar with the running losses (rank 0 only)")
+    distributed_backend: Literal["auto", "gloo", "nccl"] = Field("auto", description="torch.distributed backend under torchrun; auto = nccl on CUDA, gloo on CPU")
+    preprocess: TrainPreprocessConfig = TrainPreprocessConfig()
+    triplets: TripletConfig = TripletConfig()
+    loss: LossConfig = LossConfig()
+    augment: AugmentConfig = AugmentConfig()
+    optim: OptimConfig = OptimConfig()

@@ -1,0 +1,78 @@
+"""The training losses on hand-made cases."""
+
+import torch
+import torch.nn.functional as F
+
+from salsa_core.config.train import LossConfig
+from salsa_core.train.losses import hardest_contrastive_loss, triplet_loss
+
+
+def _unit(*rows):
+    return F.normalize(torch.tensor(rows, dtype=torch.float32), dim=1)
+
+
+def test_triplet_satisfying_the_margin_gives_zero_loss():
+    query, positive, negative = _unit([1.0, 0.0]), _unit([0.99, 0.05]), _unit([0.0, 1.0])
+    assert triplet_loss(query, positive, negative, margin=0.1).item() == 0.0
+
+
+def test_swapped_triplet_gives_the_hinge_value():
+    query, positive, negative = _unit([1.0, 0.0]), _unit([0.0, 1.0]), _unit([1.0, 0.0])
+    # |q - p|^2 = 2, |q - n|^2 = 0: loss = 2 - 0 + 0.1
+    assert abs(triplet_loss(query, positive, negative, margin=0.1).item() - 2.1) < 1e-6
+
+
+def test_triplet_inside_the_margin_is_penalised_and_gradient_pulls_the_positive():
+    query = _unit([1.0, 0.0])
+    positive = _unit([0.8, 0.6]).requires_grad_(True)
+    negative = _unit([0.6, 0.8])
+    loss = triplet_loss(query, positive, negative, margin=0.5)
+    assert loss.item() > 0.0
+    loss.backward()
+    # moving the positive towards the query (+x) must decrease the loss
+    assert positive.grad[0, 0] < 0.0
+
+
+def _pair_case(shift_negative: float):
+    xyz = torch.tensor([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [20.0, 0.0, 0.0]])
+    features = torch.eye(3) * 3.0
+    other = features.clone()
+    other[2] = features[0] + shift_negative  # voxel 2 of b looks like voxel 0 of a
+    pairs = torch.tensor([[0, 0], [1, 1], [2, 2]])
+    return features, xyz, other, xyz.clone(), pairs
+
+
+def test_local_loss_zero_when_matches_agree_and_negatives_are_far():
+    features_a, xyz_a, features_b, xyz_b, pairs = _pair_case(0.0)
+    features_b[2] = features_a[2]
+    config = LossConfig(local_negative_margin=2.0)
+    loss = hardest_contrastive_loss(features_a, xyz_a, features_b, xyz_b, pairs, config)
+    assert loss.total.item() == 0.0  # matches identical, non-matches 3*sqrt(2) > 2 apart
+    assert loss.num_pairs == 3
+
+
+def test_local_loss_penalises_a_confusable_negative():
+    features_a, xyz_a, features_b, xyz_b, pairs = _pair_case(0.0)
+    config = LossConfig(local_negative_margin=2.0, negative_exclusion_radius_m=1.0)
+    loss = hardest_contrastive_loss(features_a, xyz_a, features_b, xyz_b, pairs, config)
+    assert loss.negative.item() > 0.0
+    assert loss.positive.item() > 0.0  # pair (2, 2) no longer matches
+
+
+def test_local_loss_excludes_spatially_near_negatives():
+    # b's voxel 1 looks like a's voxel 0 but sits within the exclusion radius of the true match
+    xyz = torch.tensor([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0]])
+    features_a = torch.tensor([[3.0, 0.0], [0.0, 3.0]])
+    features_b = torch.tensor([[3.0, 0.0], [3.0, 0.0]])
+    pairs = torch.tensor([[0, 0]])
+    near = hardest_contrastive_loss(features_a, xyz, features_b, xyz, pairs, LossConfig(negative_exclusion_radius_m=1.0))
+    far = hardest_contrastive_loss(features_a, xyz, features_b, xyz, pairs, LossConfig(negative_exclusion_radius_m=0.1))
+    assert near.negative.item() < far.negative.item()
+    assert far.negative.item() > 0.0
+
+
+def test_local_loss_without_pairs_is_zero_and_differentiable():
+    features = torch.randn(4, 3, requires_grad=True)
+    loss = hardest_contrastive_loss(features, torch.zeros(4, 3), features, torch.zeros(4, 3), torch.zeros((0, 2), dtype=torch.int64), LossConfig())
+    loss.total.backward()
+    assert loss.total.item() == 0.0 and features.grad is not None
