@@ -20,15 +20,15 @@ from salsa_core.config.base import Section
 class IcpConfig(Section):
     method: Literal["point_to_plane", "point_to_point"] = Field("point_to_plane", description="ICP error metric (point-to-plane uses target normals)")
     max_iterations: int = Field(50, ge=1, le=1000, description="ICP iterations")
-    initial_correspondence_m: float = Field(3.0, gt=0.0, le=50.0, description="correspondence distance of the first iteration; it shrinks to max_correspondence_m (m)")
-    correspondence_decay: float = Field(0.7, gt=0.0, le=1.0, description="factor applied to the correspondence distance after each iteration until it reaches max_correspondence_m")
+    initial_correspondence_m: float = Field(5.0, gt=0.0, le=50.0, description="correspondence distance of the first iteration; it shrinks to max_correspondence_m (m)")
+    correspondence_decay: float = Field(0.85, gt=0.0, le=1.0, description="factor applied to the correspondence distance after each iteration until it reaches max_correspondence_m")
     max_correspondence_m: float = Field(1.0, gt=0.0, le=20.0, description="correspondences farther than this are ignored once the schedule has shrunk (m)")
-    convergence_m: float = Field(1e-4, gt=0.0, description="converged when the update translation is below this (m) and its rotation below convergence_deg")
-    convergence_deg: float = Field(1e-3, gt=0.0, description="converged when the update rotation is below this (deg) and its translation below convergence_m")
+    convergence_m: float = Field(1e-3, gt=0.0, description="converged when the update translation is below this (m) and its rotation below convergence_deg")
+    convergence_deg: float = Field(1e-2, gt=0.0, description="converged when the update rotation is below this (deg) and its translation below convergence_m")
     voxel_size_m: float = Field(0.5, gt=0.01, le=5.0, description="points subsampled on this grid before ICP (m)")
     max_source_points: int = Field(4000, ge=10, le=1_000_000, description="moving (candidate) points kept, a uniform subsample after the voxel grid, to bound the cost per iteration")
     normal_neighbours: int = Field(10, ge=3, le=100, description="target neighbours used to estimate a normal (point-to-plane)")
-    yaw_seeds: int = Field(8, ge=1, le=72, description="initial yaws tried (evenly spaced over 360 deg) when the descriptor gives no yaw hint")
+    yaw_seeds: int = Field(12, ge=1, le=72, description="initial yaws tried (evenly spaced over 360 deg) when the descriptor gives no yaw hint")
     seed: int = Field(0, ge=0, description="random seed of the source subsample")
 
 

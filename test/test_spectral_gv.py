@@ -1,0 +1,116 @@
+"""SpectralGV: the score formula, ranking of true matches, uniform subsampling, bounded memory."""
+
+import numpy as np
+import pytest
+from test_verification_scenes import box_scene, keypoint_pairs, planar_pose
+
+from salsa_core.config.verification import SpectralGVConfig
+from salsa_core.geometry import make_transform, transform_points, yaw_matrix
+from salsa_core.verification.spectral_gv import SpectralGV
+
+
+def _reference_score(query_points, query_features, candidate_points, candidate_features, d=0.4, iterations=5):
+    """Plain float64 SpectralGV straight from the paper, for small inputs."""
+    q = query_features / np.linalg.norm(query_features, axis=1, keepdims=True)
+    c = candidate_features / np.linalg.norm(candidate_features, axis=1, keepdims=True)
+    matched = candidate_points[np.argmax(q @ c.T, axis=1)]
+    length_query = np.linalg.norm(query_points[:, None] - query_points[None], axis=2)
+    length_match = np.linalg.norm(matched[:, None] - matched[None], axis=2)
+    M = np.maximum(0.0, 1.0 - (length_query - length_match) ** 2 / d**2)
+    v = np.ones(len(M))
+    for _ in range(iterations):
+        v = M @ v
+        v /= np.linalg.norm(v)
+    return v @ M @ v / len(M)
+
+
+@pytest.fixture(scope="module")
+def scene_points():
+    return box_scene(np.random.default_rng(0)).astype(np.float32)
+
+
+def test_score_matches_the_reference_formula(scene_points):
+    rng = np.random.default_rng(1)
+    pair = keypoint_pairs(scene_points, planar_pose(4.0, 1.0, 2.0), rng, count=120, outlier_fraction=0.5)
+    query, match = pair.query, pair.match
+    result = SpectralGV(SpectralGVConfig(num_points=500, candidate_points=500)).score(
+        query.keypoints, query.local_features, [match.keypoints], [match.local_features]
+    )
+    expected = _reference_score(query.keypoints.astype(np.float64), query.local_features, match.keypoints.astype(np.float64), match.local_features)
+    assert result.num_correspondences == 120
+    assert result.scores[0] == pytest.approx(expected, rel=1e-3)
+
+
+def test_true_match_ranks_first_among_distractors(scene_points):
+    rng = np.random.default_rng(2)
+    T_match_query = planar_pose(6.0, -3.0, np.radians(170.0))
+    pair = keypoint_pairs(scene_points, T_match_query, rng, count=1500, outlier_fraction=0.6)
+    query, match = pair.query, pair.match
+    keypoints, features = [match.keypoints], [match.local_features]
+    # distractors: same features on scrambled geometry (feature matches without a rigid motion),
+    # another place with random features, and a copy whose features are shuffled among points
+    keypoints.append(rng.permutation(match.keypoints))
+    features.append(match.local_features)
+    other = box_scene(rng).astype(np.float32)[:1500]
+    keypoints.append(other)
+    features.append(rng.normal(size=(1500, 16)).astype(np.float32))
+    keypoints.append(match.keypoints)
+    features.append(rng.permutation(match.local_features))
+    order = rng.permutation(len(keypoints))
+    result = SpectralGV().score(query.keypoints, query.local_features, [keypoints[i] for i in order], [features[i] for i in order])
+    true_index = int(np.flatnonzero(order == 0)[0])
+    assert result.ranking()[0] == true_index
+    distractor_best = np.delete(result.scores, true_index).max()
+    assert result.scores[true_index] > 3 * distractor_best
+
+
+def test_score_is_invariant_to_the_candidate_frame(scene_points):
+    rng = np.random.default_rng(3)
+    pair = keypoint_pairs(scene_points, planar_pose(2.0, 2.0, 0.5), rng, count=800, outlier_fraction=0.5)
+    query, match = pair.query, pair.match
+    moved = transform_points(make_transform(yaw_matrix(2.5), [30.0, -7.0, 1.0]), match.keypoints).astype(np.float32)
+    sgv = SpectralGV()
+    scores = sgv.score(query.keypoints, query.local_features, [match.keypoints, moved], [match.local_features] * 2).scores
+    assert scores[0] > 0.05
+    assert scores[1] == pytest.approx(scores[0], rel=1e-3)
+
+
+def test_subsampling_is_uniform_not_truncation_by_order(scene_points):
+    """Keypoints sorted so that the first half are all outliers: truncation would score ~0."""
+    rng = np.random.default_rng(4)
+    pair = keypoint_pairs(scene_points, planar_pose(0.0, 5.0, 1.0), rng, count=3000, outlier_fraction=0.0)
+    query, match = pair.query, pair.match
+    features = query.local_features.copy()
+    features[:1500] = rng.normal(size=(1500, 16))  # the first half by order: outliers
+    config = SpectralGVConfig(num_points=500, candidate_points=3000)
+    result = SpectralGV(config).score(query.keypoints, features, [match.keypoints], [match.local_features])
+    truncated = SpectralGV(config).score(query.keypoints[:500], features[:500], [match.keypoints], [match.local_features])
+    assert result.num_correspondences == 500
+    assert result.scores[0] > 5 * truncated.scores[0]
+
+
+def test_batching_does_not_change_scores(scene_points):
+    rng = np.random.default_rng(5)
+    keypoints, features = [], []
+    for k in range(5):
+        pair = keypoint_pairs(scene_points, planar_pose(k, 0.0, 0.3 * k), rng, count=600, outlier_fraction=0.2 * k)
+        keypoints.append(pair.match.keypoints)
+        features.append(pair.match.local_features)
+        query = pair.query if k == 0 else query
+    one = SpectralGV(SpectralGVConfig(batch_size=1)).score(query.keypoints, query.local_features, keypoints, features)
+    five = SpectralGV(SpectralGVConfig(batch_size=5)).score(query.keypoints, query.local_features, keypoints, features)
+    np.testing.assert_allclose(one.scores, five.scores, rtol=1e-5)
+    assert one.scores[0] == one.scores.max()
+
+
+def test_empty_inputs_score_zero(scene_points):
+    rng = np.random.default_rng(6)
+    pair = keypoint_pairs(scene_points, planar_pose(0.0, 0.0, 0.0), rng, count=200)
+    sgv = SpectralGV()
+    result = sgv.score(pair.query.keypoints, pair.query.local_features,
+                       [np.zeros((0, 3), np.float32), pair.match.keypoints], [np.zeros((0, 16), np.float32), pair.match.local_features])
+    assert result.scores[0] == 0.0 and result.scores[1] > 0.0
+    nothing = sgv.score(np.zeros((0, 3), np.float32), np.zeros((0, 16), np.float32), [pair.match.keypoints], [pair.match.local_features])
+    assert nothing.num_correspondences == 0 and nothing.scores.tolist() == [0.0]
+    with pytest.raises(ValueError, match="candidate keypoint sets"):
+        sgv.score(pair.query.keypoints, pair.query.local_features, [pair.match.keypoints], [])

@@ -1,0 +1,131 @@
+"""SalsaVerifier: SpectralGV re-ranking -> RANSAC -> ICP -> gates on synthetic keyframes."""
+
+import numpy as np
+import pytest
+from test_verification_scenes import box_scene, candidate, keyframe, keypoint_pairs, observe, planar_pose
+
+from salsa_core.config import PipelineConfig
+from salsa_core.config.verification import IcpGatesConfig, SalsaGatesConfig
+from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
+from salsa_core.geometry import invert_transform, make_transform, rotation_angle
+from salsa_core.types import DescriptorMatch
+from salsa_core.verification.base import Verifier
+from salsa_core.verification.salsa_verifier import SalsaVerifier
+
+
+def _pose_error(T_estimate, T_true):
+    delta = invert_transform(T_true) @ T_estimate
+    return np.linalg.norm(delta[:3, 3]), np.degrees(rotation_angle(delta))
+
+
+@pytest.fixture(scope="module")
+def world():
+    return box_scene(np.random.default_rng(0))
+
+
+def _revisit(world, rng, yaw_deg, offset_m, outlier_fraction):
+    """Match keyframe at the origin, query keyframe offset_m away turned by yaw_deg."""
+    heading = rng.uniform(0.0, 2.0 * np.pi)
+    T_world_query = planar_pose(offset_m * np.cos(heading), offset_m * np.sin(heading), np.radians(yaw_deg))
+    match_points = observe(world, np.eye(4), rng)
+    query_points = observe(world, T_world_query, rng)
+    pair = keypoint_pairs(match_points, T_world_query, rng, outlier_fraction=outlier_fraction)
+    return keyframe(50, query_points, pair.query), keyframe(3, match_points, pair.match), T_world_query
+
+
+@pytest.mark.parametrize("outlier_fraction", [0.3, 0.5, 0.7])
+@pytest.mark.parametrize("yaw_deg, offset_m", [(180.0, 10.0), (-100.0, 6.0), (20.0, 2.0)])
+def test_ransac_and_icp_recover_the_pose(world, outlier_fraction, yaw_deg, offset_m):
+    rng = np.random.default_rng(abs(int(yaw_deg)) + int(100 * outlier_fraction))
+    query, match, T_match_query = _revisit(world, rng, yaw_deg, offset_m, outlier_fraction)
+    verifier = SalsaVerifier()
+    assert isinstance(verifier, Verifier)
+    (decision,) = verifier.verify(query, [(match, candidate(50, 3))])
+    assert decision.accepted, decision.reason
+    translation_m, rotation_deg = _pose_error(decision.T_match_query, T_match_query)
+    assert translation_m < 0.1 and rotation_deg < 0.5
+    assert decision.scores["inlier_ratio"] > 0.5 * (1.0 - outlier_fraction)
+    for key in ("sgv_score", "inliers", "inlier_ratio", "overlap", "rmse_m", "icp_correspondences"):
+        assert key in decision.scores
+
+
+def test_true_match_is_re_ranked_first_and_distractors_are_rejected(world):
+    rng = np.random.default_rng(7)
+    query, match, T_match_query = _revisit(world, rng, 150.0, 5.0, 0.5)
+    elsewhere_world = box_scene(rng)
+    distractors = []
+    for k in range(4):
+        points = observe(elsewhere_world, planar_pose(8.0 * k, 0.0, 0.0), rng)
+        features = rng.permutation(match.descriptor.local_features)  # feature-alike, geometry-unlike
+        descriptor = SalsaDescriptor(np.zeros(256, np.float32), points[: len(features)], features)
+        distractors.append(keyframe(10 + k, points, descriptor))
+    pairs = [(d, candidate(50, d.id, rank=r)) for r, d in enumerate(distractors)] + [(match, candidate(50, 3, rank=4))]
+    decisions = SalsaVerifier().verify(query, pairs)
+    assert len(decisions) == 5
+    assert decisions[0].candidate.match_id == 3 and decisions[0].accepted
+    assert [d.scores["sgv_rank"] for d in decisions] == [0.0, 1.0, 2.0, 3.0, 4.0]
+    for rejected in decisions[1:]:
+        assert not rejected.accepted
+        assert rejected.failure.gate in {"max_accepted", "max_pose_candidates", "min_inliers", "min_inlier_ratio"}
+        assert rejected.failure.value is not None and rejected.failure.threshold is not None
+
+
+def test_every_gate_records_value_and_threshold(world):
+    rng = np.random.default_rng(8)
+    query, match, T_match_query = _revisit(world, rng, 60.0, 4.0, 0.5)
+    pair = [(match, candidate(50, 3))]
+    strict_sgv = SalsaVerifier(gates=SalsaGatesConfig(min_sgv_score=1e6)).verify(query, pair)[0]
+    assert strict_sgv.failure.gate == "min_sgv_score" and strict_sgv.failure.value == strict_sgv.scores["sgv_score"]
+    strict_inliers = SalsaVerifier(gates=SalsaGatesConfig(min_inliers=100000)).verify(query, pair)[0]
+    assert strict_inliers.failure.gate == "min_inliers" and strict_inliers.failure.threshold == 100000
+    assert strict_inliers.failure.value == strict_inliers.scores["inliers"]
+    strict_ratio = SalsaVerifier(gates=SalsaGatesConfig(min_inlier_ratio=0.99)).verify(query, pair)[0]
+    assert strict_ratio.failure.gate == "min_inlier_ratio"
+    strict_rmse = SalsaVerifier(icp_gates=IcpGatesConfig(max_rmse_m=0.001)).verify(query, pair)[0]
+    assert strict_rmse.failure.gate == "max_rmse_m" and strict_rmse.failure.value == strict_rmse.scores["rmse_m"]
+    assert strict_rmse.T_match_query is not None  # the pose was estimated, only the gate refused it
+
+
+def test_odometry_agreement_gate_on_the_salsa_path(world):
+    rng = np.random.default_rng(9)
+    query, match, T_match_query = _revisit(world, rng, -30.0, 3.0, 0.4)
+    pair = [(match, candidate(50, 3))]
+    verifier = SalsaVerifier(icp_gates=IcpGatesConfig(max_correction_m=1.0))
+    assert verifier.verify(query, pair, [T_match_query])[0].accepted
+    drifted = make_transform(translation=[0.0, 3.0, 0.0]) @ T_match_query
+    (decision,) = verifier.verify(query, pair, [drifted])
+    assert decision.failure.gate == "max_correction_m" and decision.failure.value == pytest.approx(3.0, abs=0.1)
+
+
+def test_max_accepted_limits_loops_per_query(world):
+    rng = np.random.default_rng(10)
+    query, match, _ = _revisit(world, rng, 10.0, 1.0, 0.3)
+    twin = keyframe(4, match.points, match.descriptor)
+    pairs = [(match, candidate(50, 3, rank=0)), (twin, candidate(50, 4, rank=1))]
+    decisions = SalsaVerifier().verify(query, pairs)
+    assert [d.accepted for d in decisions] == [True, False]
+    assert decisions[1].failure.gate == "max_accepted" and decisions[1].failure.threshold == 1.0
+    both = SalsaVerifier(gates=SalsaGatesConfig(max_accepted=2)).verify(query, pairs)
+    assert all(d.accepted for d in both)
+
+
+def test_non_salsa_descriptor_is_a_clear_error(world):
+    class Other:
+        retrieval_key = np.zeros(4, np.float32)
+
+        def compare(self, other):
+            return DescriptorMatch(0.0)
+
+    rng = np.random.default_rng(11)
+    query, match, _ = _revisit(world, rng, 0.0, 1.0, 0.3)
+    other = keyframe(5, match.points, Other())
+    with pytest.raises(TypeError, match="not a SalsaDescriptor"):
+        SalsaVerifier().verify(query, [(other, candidate(50, 5))])
+    assert SalsaVerifier().verify(query, []) == []
+
+
+def test_from_config_uses_the_pipeline_sections():
+    config = PipelineConfig(salsa_gates=SalsaGatesConfig(min_inliers=77), icp_gates=IcpGatesConfig(max_correction_m=4.0))
+    verifier = SalsaVerifier.from_config(config)
+    assert verifier.gates.min_inliers == 77 and verifier.icp_gates.max_correction_m == 4.0
+    assert verifier.spectral_gv.config == config.spectral_gv
