@@ -3,14 +3,8 @@
 Retrieval is two-staged: brute-force L2 on the descriptors' retrieval keys (one matmul over a
 contiguous key matrix) pre-selects ``preselect`` entries, then ``descriptor.compare`` ranks them.
 
-File format (version 1), little-endian::
-
-    8 bytes   magic b"SALSADB\\0"
-    uint32    format version
-    uint64    header length H
-    H bytes   UTF-8 JSON header: config, entry count, the table of arrays (dtype, shape, offset,
-              byte count), the descriptor types and their field layouts, payload size and SHA-256
-    payload   the raw bytes of every array, back to back
+File format: salsa_core.io.array_file (magic b"SALSADB\\0", version 1); the JSON header holds
+the config, the entry count and the descriptor types with their field layouts.
 
 Descriptors are stored generically through a registry of codecs keyed by class name: a codec
 turns a descriptor into named arrays and back. Fields whose arrays all have the same shape are
@@ -20,12 +14,7 @@ per-entry length array.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
-import os
-import struct
-import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,17 +25,20 @@ import numpy as np
 from salsa_core.config.database import DatabaseConfig
 from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
 from salsa_core.descriptor.scan_context import ScanContextDescriptor
+from salsa_core.io.array_file import ArrayFileError, ArrayFileFormat, pack_list, read_array_file, unpack_list, write_array_file
 from salsa_core.types import LoopCandidate, PlaceDescriptor
 
 logger = logging.getLogger(__name__)
 
 MAGIC = b"SALSADB\x00"
 FORMAT_VERSION = 1
-_PREAMBLE = struct.Struct("<8sIQ")  # magic, version, header length
 
 
-class DatabaseFileError(ValueError):
+class DatabaseFileError(ArrayFileError):
     """A database file is missing, truncated, corrupt, of another format or of a newer version."""
+
+
+FILE_FORMAT = ArrayFileFormat(MAGIC, FORMAT_VERSION, "descriptor database", DatabaseFileError)
 
 
 # --- descriptor codecs ---------------------------------------------------------------------
@@ -321,26 +313,54 @@ class DescriptorDatabase:
 
     # --- files -------------------------------------------------------------------------
 
+    def to_arrays(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Every entry as named arrays, and the metadata needed to rebuild them (JSON-able)."""
+        n = self._count
+        arrays: dict[str, np.ndarray] = {
+            "entries.keyframe_id": self._ids[:n],
+            "entries.stamp": self._stamps[:n],
+            "entries.session": self._sessions[:n],
+        }
+        types: dict[str, dict[str, str]] = {}
+        if n:
+            type_name = type(self._descriptors[0]).__name__
+            per_entry = [descriptor_to_arrays(d) for d in self._descriptors]
+            types[type_name] = {}
+            for field_name in per_entry[0]:
+                layout, field_arrays = pack_list(f"{type_name}.{field_name}", [entry[field_name] for entry in per_entry])
+                types[type_name][field_name] = layout
+                arrays.update(field_arrays)
+        return arrays, {"config": self.config.model_dump(mode="json"), "count": n, "types": types}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray], meta: dict[str, Any], config: DatabaseConfig | None = None) -> DescriptorDatabase:
+        """Inverse of ``to_arrays``; ``config`` None takes the saved one.
+
+        Raises:
+            KeyError, TypeError, ValueError, IndexError: the arrays and metadata do not agree.
+            DatabaseFileError: the descriptor type is not registered.
+        """
+        saved_config = DatabaseConfig.model_validate(meta["config"])
+        count = int(meta["count"])
+        descriptors = _decode(arrays, meta["types"], count)
+        database = cls(config or saved_config)
+        for i, descriptor in enumerate(descriptors):
+            database.add(
+                int(arrays["entries.keyframe_id"][i]),
+                float(arrays["entries.stamp"][i]),
+                descriptor,
+                int(arrays["entries.session"][i]),
+            )
+        return database
+
     def save(self, path: str | Path) -> Path:
         """Write every entry and the config to ``path`` atomically (temp file, fsync, rename).
 
         Raises:
             TypeError: a descriptor class is not registered for storage.
         """
-        path = Path(path)
-        arrays, types = self._encode()
-        payload, table = _pack(arrays)
-        header = {
-            "format": "salsa_ros.descriptor_database",
-            "config": self.config.model_dump(mode="json"),
-            "count": self._count,
-            "types": types,
-            "arrays": table,
-            "payload_bytes": len(payload),
-            "payload_sha256": hashlib.sha256(payload).hexdigest(),
-        }
-        header_bytes = json.dumps(header).encode("utf-8")
-        _write_atomically(path, [_PREAMBLE.pack(MAGIC, FORMAT_VERSION, len(header_bytes)), header_bytes, payload])
+        arrays, meta = self.to_arrays()
+        path = write_array_file(path, FILE_FORMAT, dict(meta, format="salsa_ros.descriptor_database"), arrays)
         logger.info("saved %d descriptors (%.1f MB) to %s", self._count, path.stat().st_size / 1e6, path)
         return path
 
@@ -357,46 +377,15 @@ class DescriptorDatabase:
                 written by a newer format version.
         """
         path = Path(path)
-        header, payload = _read_file(path)
+        header, arrays = read_array_file(path, FILE_FORMAT)
         try:
-            saved_config = DatabaseConfig.model_validate(header["config"])
-            count = int(header["count"])
-            arrays = _unpack(payload, header["arrays"])
-            descriptors = _decode(arrays, header["types"], count)
-            database = cls(config or saved_config)
-            for i, descriptor in enumerate(descriptors):
-                database.add(
-                    int(arrays["entries.keyframe_id"][i]),
-                    float(arrays["entries.stamp"][i]),
-                    descriptor,
-                    int(arrays["entries.session"][i]),
-                )
+            database = cls.from_arrays(arrays, header, config)
         except DatabaseFileError:
             raise
         except (KeyError, TypeError, ValueError, IndexError) as error:
             raise DatabaseFileError(f"{path} has a valid checksum but inconsistent content ({type(error).__name__}: {error})") from None
-        logger.info("loaded %d descriptors from %s", count, path)
+        logger.info("loaded %d descriptors from %s", len(database), path)
         return database
-
-    def _encode(self) -> tuple[dict[str, np.ndarray], dict[str, dict[str, str]]]:
-        """Every entry as named arrays, and {type name: {field: "stacked" | "ragged"}}."""
-        n = self._count
-        arrays: dict[str, np.ndarray] = {
-            "entries.keyframe_id": self._ids[:n],
-            "entries.stamp": self._stamps[:n],
-            "entries.session": self._sessions[:n],
-        }
-        types: dict[str, dict[str, str]] = {}
-        if n:
-            type_name = type(self._descriptors[0]).__name__
-            per_entry = [descriptor_to_arrays(d) for d in self._descriptors]
-            types[type_name] = {}
-            for field_name in per_entry[0]:
-                values = [np.asarray(entry[field_name]) for entry in per_entry]
-                layout, field_arrays = _encode_field(type_name, field_name, values)
-                types[type_name][field_name] = layout
-                arrays.update(field_arrays)
-        return arrays, types
 
 
 def _descriptor_nbytes(descriptor: PlaceDescriptor) -> int:
@@ -404,19 +393,6 @@ def _descriptor_nbytes(descriptor: PlaceDescriptor) -> int:
     if type(descriptor).__name__ in _CODECS:
         return int(sum(np.asarray(a).nbytes for a in descriptor_to_arrays(descriptor).values()))
     return int(np.asarray(descriptor.retrieval_key).nbytes)
-
-
-def _encode_field(type_name: str, field_name: str, values: list[np.ndarray]) -> tuple[str, dict[str, np.ndarray]]:
-    """One descriptor field over all entries: stacked when shapes agree, else ragged along axis 0."""
-    name = f"{type_name}.{field_name}"
-    if any(v.dtype.kind not in "biuf" for v in values):
-        raise TypeError(f"{name} has a non-numeric dtype; descriptor arrays must be numeric")
-    if len({v.shape for v in values}) == 1:
-        return "stacked", {name: np.stack(values)}
-    if len({v.shape[1:] for v in values if v.ndim}) != 1 or any(v.ndim == 0 for v in values):
-        raise ValueError(f"{name} arrays differ beyond their first dimension; they cannot be stored")
-    lengths = np.array([v.shape[0] for v in values], dtype=np.int64)
-    return "ragged", {name: np.concatenate(values), f"{name}.lengths": lengths}
 
 
 def _decode(arrays: dict[str, np.ndarray], types: dict[str, dict[str, str]], count: int) -> list[PlaceDescriptor]:
@@ -431,106 +407,5 @@ def _decode(arrays: dict[str, np.ndarray], types: dict[str, dict[str, str]], cou
             f"the file holds {type_name} descriptors, which are not registered; "
             "import the module that calls register_descriptor for them"
         )
-    per_field: dict[str, list[np.ndarray]] = {}
-    for field_name, layout in fields.items():
-        name = f"{type_name}.{field_name}"
-        data = arrays[name]
-        if layout == "stacked":
-            if data.shape[0] != count:
-                raise ValueError(f"{name} has {data.shape[0]} rows for {count} entries")
-            per_field[field_name] = list(data)
-        elif layout == "ragged":
-            lengths = arrays[f"{name}.lengths"]
-            if lengths.shape != (count,) or int(lengths.sum()) != data.shape[0] or np.any(lengths < 0):
-                raise ValueError(f"{name}.lengths does not match {name}")
-            per_field[field_name] = np.split(data, np.cumsum(lengths)[:-1])
-        else:
-            raise ValueError(f"unknown layout {layout!r} of {name}")
+    per_field = {f: unpack_list(f"{type_name}.{f}", layout, arrays, count) for f, layout in fields.items()}
     return [descriptor_from_arrays(type_name, {f: per_field[f][i] for f in fields}) for i in range(count)]
-
-
-def _pack(arrays: dict[str, np.ndarray]) -> tuple[bytes, dict[str, dict[str, Any]]]:
-    """Concatenate the arrays' bytes; returns the payload and the table to find them again."""
-    table: dict[str, dict[str, Any]] = {}
-    chunks: list[bytes] = []
-    offset = 0
-    for name, array in arrays.items():
-        array = np.ascontiguousarray(array)
-        little = array.astype(array.dtype.newbyteorder("<"), copy=False)
-        data = little.tobytes()
-        table[name] = {"dtype": little.dtype.str, "shape": list(array.shape), "offset": offset, "nbytes": len(data)}
-        chunks.append(data)
-        offset += len(data)
-    return b"".join(chunks), table
-
-
-def _unpack(payload: bytes, table: dict[str, dict[str, Any]]) -> dict[str, np.ndarray]:
-    arrays: dict[str, np.ndarray] = {}
-    for name, item in table.items():
-        dtype = np.dtype(item["dtype"])
-        shape = tuple(int(s) for s in item["shape"])
-        start, nbytes = int(item["offset"]), int(item["nbytes"])
-        if dtype.kind not in "biuf" or nbytes != dtype.itemsize * int(np.prod(shape)) or start < 0 or start + nbytes > len(payload):
-            raise ValueError(f"array {name} ({dtype}, {shape}) does not fit the payload")
-        arrays[name] = np.frombuffer(payload, dtype=dtype, count=int(np.prod(shape)), offset=start).reshape(shape).copy()
-    return arrays
-
-
-def _read_file(path: Path) -> tuple[dict[str, Any], bytes]:
-    """Check the preamble, header and checksum; returns the header and the payload."""
-    try:
-        data = path.read_bytes()
-    except OSError as error:
-        raise DatabaseFileError(f"cannot read database file {path}: {error}") from None
-    if len(data) < _PREAMBLE.size and MAGIC.startswith(data[: len(MAGIC)]):
-        raise DatabaseFileError(f"{path} is truncated: {len(data)} bytes, shorter than the {_PREAMBLE.size}-byte preamble")
-    if len(data) < _PREAMBLE.size or data[: len(MAGIC)] != MAGIC:
-        raise DatabaseFileError(f"{path} is not a salsa_ros descriptor database (wrong magic bytes)")
-    _, version, header_len = _PREAMBLE.unpack_from(data)
-    if version > FORMAT_VERSION:
-        raise DatabaseFileError(
-            f"{path} has format version {version}, newer than the supported {FORMAT_VERSION}; "
-            "upgrade salsa_ros to read it"
-        )
-    if version < 1:
-        raise DatabaseFileError(f"{path} has an invalid format version {version}")
-    header_end = _PREAMBLE.size + header_len
-    if header_end > len(data):
-        raise DatabaseFileError(f"{path} is truncated: the header needs {header_len} bytes, {len(data) - _PREAMBLE.size} remain")
-    try:
-        header = json.loads(data[_PREAMBLE.size : header_end].decode("utf-8"))
-        expected_bytes, expected_sha = int(header["payload_bytes"]), str(header["payload_sha256"])
-    except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as error:
-        raise DatabaseFileError(f"{path} has a corrupt header ({error}); the file is damaged") from None
-    payload = data[header_end:]
-    if len(payload) != expected_bytes:
-        state = "truncated" if len(payload) < expected_bytes else "longer than its header says"
-        raise DatabaseFileError(f"{path} is {state}: payload of {len(payload)} bytes, expected {expected_bytes}")
-    if hashlib.sha256(payload).hexdigest() != expected_sha:
-        raise DatabaseFileError(f"{path} is corrupt: the payload checksum does not match")
-    return header, payload
-
-
-def _write_atomically(path: Path, chunks: list[bytes]) -> None:
-    """Write ``chunks`` to a temp file beside ``path``, fsync it, then rename it over ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(handle, 0o644)
-        with os.fdopen(handle, "wb") as file:
-            for chunk in chunks:
-                file.write(chunk)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(temp_name, path)
-    except BaseException:
-        Path(temp_name).unlink(missing_ok=True)
-        raise
-    try:
-        directory = os.open(path.parent, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(directory)
-    finally:
-        os.close(directory)

@@ -1,0 +1,99 @@
+"""Score a replay against a reference trajectory: ATE/RPE before and after loop closure, and the
+precision / recall of the accepted loops."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from salsa_core.eval.loops import evaluate_loops
+from salsa_core.eval.trajectory import associate, evaluate_trajectory
+from salsa_core.io.trajectory import StampedPose
+from salsa_core.replay import ReplayRun
+
+
+@dataclass(frozen=True)
+class ReplayEvaluation:
+    """Figures of one replay against its reference (metres and degrees).
+
+    Attributes:
+        ate_odometry_m / ate_corrected_m: ATE RMSE (SE(3)-aligned, translation) of the odometry
+            and of the final loop-corrected trajectory.
+        rpe_100m_odometry_m / rpe_100m_corrected_m: RPE RMSE over 100 m deltas (translation).
+        loops_true / loops_false / loops_ambiguous: accepted loops whose keyframes lie within
+            ``true_radius_m``, beyond ``false_radius_m``, or in between, by the reference.
+        loop_precision: true / (true + false); 1.0 when no loop was accepted.
+        revisits / revisits_closed / loop_recall: keyframes that revisit a place (reference),
+            those closed by a true loop, and their ratio.
+    """
+
+    ate_odometry_m: float
+    ate_corrected_m: float
+    rpe_100m_odometry_m: float
+    rpe_100m_corrected_m: float
+    loops_true: int
+    loops_false: int
+    loops_ambiguous: int
+    loop_precision: float
+    revisits: int
+    revisits_closed: int
+    loop_recall: float
+
+    def as_dict(self) -> dict:
+        return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in asdict(self).items()}
+
+
+def evaluate_replay(
+    run: ReplayRun,
+    reference: Sequence[StampedPose],
+    *,
+    max_time_diff_s: float = 0.02,
+    true_radius_m: float = 4.0,
+    false_radius_m: float = 20.0,
+    exclusion_s: float = 30.0,
+) -> ReplayEvaluation:
+    """Compare ``run`` with ``reference`` (T_world_sensor per stamp, any world frame).
+
+    Raises:
+        ValueError: fewer than 3 scan stamps associate with the reference within
+            ``max_time_diff_s`` (check the clocks), or a keyframe stamp has no reference pose.
+    """
+    ref_stamps = np.array([p.stamp for p in reference], dtype=np.float64)
+    ref_poses = np.array([p.T_parent_child for p in reference]).reshape(-1, 4, 4)
+    order = np.argsort(ref_stamps, kind="stable")
+    ref_stamps, ref_poses = ref_stamps[order], ref_poses[order]
+    odometry = evaluate_trajectory(ref_stamps, ref_poses, run.stamps, run.T_odom_sensor, max_time_diff_s)
+    corrected = evaluate_trajectory(ref_stamps, ref_poses, run.stamps, run.corrected_trajectory(), max_time_diff_s)
+
+    kf_ids = sorted(run.keyframe_stamps, key=lambda i: run.keyframe_stamps[i])
+    kf_stamps = np.array([run.keyframe_stamps[i] for i in kf_ids], dtype=np.float64)
+    pairs = associate(ref_stamps, kf_stamps, max_time_diff_s)
+    if pairs.estimate_indices.size != len(kf_ids):
+        raise ValueError(
+            f"{len(kf_ids) - pairs.estimate_indices.size} keyframe stamps have no reference pose within "
+            f"{max_time_diff_s} s; the reference must cover the whole replay"
+        )
+    ground_truth = {kf_ids[e]: ref_poses[r] for r, e in zip(pairs.reference_indices, pairs.estimate_indices)}
+    loops = evaluate_loops(
+        [d.candidate for d in run.decisions if d.accepted],
+        ground_truth,
+        run.keyframe_stamps,
+        true_radius_m=true_radius_m,
+        false_radius_m=false_radius_m,
+        exclusion_s=exclusion_s,
+    )
+    return ReplayEvaluation(
+        ate_odometry_m=odometry.ate.translation_m.rmse,
+        ate_corrected_m=corrected.ate.translation_m.rmse,
+        rpe_100m_odometry_m=odometry.rpe_100m.translation_m.rmse,
+        rpe_100m_corrected_m=corrected.rpe_100m.translation_m.rmse,
+        loops_true=loops.num_true,
+        loops_false=loops.num_false,
+        loops_ambiguous=loops.num_ambiguous,
+        loop_precision=loops.precision,
+        revisits=loops.num_revisits,
+        revisits_closed=loops.num_revisits_closed,
+        loop_recall=loops.recall,
+    )

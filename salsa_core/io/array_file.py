@@ -1,0 +1,195 @@
+"""A small versioned container for named numpy arrays, written atomically.
+
+Layout, little-endian::
+
+    8 bytes   magic (names the kind of file)
+    uint32    format version
+    uint64    header length H
+    H bytes   UTF-8 JSON header: the caller's fields, the table of arrays (dtype, shape, offset,
+              byte count), payload size and SHA-256
+    payload   the raw bytes of every array, back to back
+
+Writing goes to a temp file beside the target, is fsynced, then renamed over it: a crash never
+leaves a half-written file under the target name. Reading checks magic, version, sizes and the
+checksum, so a truncated or damaged file is refused with a clear error.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import struct
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+_PREAMBLE = struct.Struct("<8sIQ")  # magic, version, header length
+
+
+class ArrayFileError(ValueError):
+    """A file is missing, truncated, corrupt, of another kind or of a newer version."""
+
+
+@dataclass(frozen=True)
+class ArrayFileFormat:
+    """One kind of array file.
+
+    Attributes:
+        magic: 8 bytes at the start of every file of this kind.
+        version: the format version written (files of a newer version are refused).
+        what: a human name for messages ("descriptor database").
+        error: the ArrayFileError subclass raised for bad files of this kind.
+    """
+
+    magic: bytes
+    version: int
+    what: str
+    error: type[ArrayFileError] = ArrayFileError
+
+    def __post_init__(self) -> None:
+        if len(self.magic) != 8:
+            raise ValueError(f"magic must be 8 bytes, got {self.magic!r}")
+
+
+def write_array_file(path: str | Path, fmt: ArrayFileFormat, header: dict[str, Any], arrays: dict[str, np.ndarray]) -> Path:
+    """Write ``header`` (JSON-serialisable) and numeric ``arrays`` to ``path`` atomically."""
+    path = Path(path)
+    payload, table = _pack(arrays)
+    full_header = dict(header, arrays=table, payload_bytes=len(payload), payload_sha256=hashlib.sha256(payload).hexdigest())
+    header_bytes = json.dumps(full_header).encode("utf-8")
+    _write_atomically(path, [_PREAMBLE.pack(fmt.magic, fmt.version, len(header_bytes)), header_bytes, payload])
+    return path
+
+
+def read_array_file(path: str | Path, fmt: ArrayFileFormat) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Read a file written by ``write_array_file``; returns (header, arrays).
+
+    Raises:
+        fmt.error: the file is unreadable, of another kind, truncated, corrupt or newer.
+    """
+    path = Path(path)
+    header, payload = _read_checked(path, fmt)
+    try:
+        return header, _unpack(payload, header["arrays"])
+    except (KeyError, TypeError, ValueError) as error:
+        raise fmt.error(f"{path} has a valid checksum but an inconsistent array table ({error})") from None
+
+
+def pack_list(name: str, values: list[np.ndarray]) -> tuple[str, dict[str, np.ndarray]]:
+    """Arrays of a list of entries: ``"stacked"`` when all shapes agree, else ``"ragged"`` along
+    axis 0 (concatenated, with ``{name}.lengths``)."""
+    values = [np.asarray(v) for v in values]
+    if any(v.dtype.kind not in "biuf" for v in values):
+        raise TypeError(f"{name} has a non-numeric dtype; stored arrays must be numeric")
+    if len({v.shape for v in values}) == 1:
+        return "stacked", {name: np.stack(values)}
+    if len({v.shape[1:] for v in values if v.ndim}) != 1 or any(v.ndim == 0 for v in values):
+        raise ValueError(f"{name} arrays differ beyond their first dimension; they cannot be stored")
+    lengths = np.array([v.shape[0] for v in values], dtype=np.int64)
+    return "ragged", {name: np.concatenate(values), f"{name}.lengths": lengths}
+
+
+def unpack_list(name: str, layout: str, arrays: dict[str, np.ndarray], count: int) -> list[np.ndarray]:
+    """Inverse of ``pack_list``; raises ValueError when the arrays do not hold ``count`` entries."""
+    data = arrays[name]
+    if layout == "stacked":
+        if data.shape[0] != count:
+            raise ValueError(f"{name} has {data.shape[0]} rows for {count} entries")
+        return list(data)
+    if layout == "ragged":
+        lengths = arrays[f"{name}.lengths"]
+        if lengths.shape != (count,) or int(lengths.sum()) != data.shape[0] or np.any(lengths < 0):
+            raise ValueError(f"{name}.lengths does not match {name}")
+        return np.split(data, np.cumsum(lengths)[:-1])
+    raise ValueError(f"unknown layout {layout!r} of {name}")
+
+
+def _pack(arrays: dict[str, np.ndarray]) -> tuple[bytes, dict[str, dict[str, Any]]]:
+    """Concatenate the arrays' bytes; returns the payload and the table to find them again."""
+    table: dict[str, dict[str, Any]] = {}
+    chunks: list[bytes] = []
+    offset = 0
+    for name, array in arrays.items():
+        array = np.ascontiguousarray(array)
+        if array.dtype.kind not in "biuf":
+            raise TypeError(f"array {name} has the non-numeric dtype {array.dtype}")
+        little = array.astype(array.dtype.newbyteorder("<"), copy=False)
+        data = little.tobytes()
+        table[name] = {"dtype": little.dtype.str, "shape": list(array.shape), "offset": offset, "nbytes": len(data)}
+        chunks.append(data)
+        offset += len(data)
+    return b"".join(chunks), table
+
+
+def _unpack(payload: bytes, table: dict[str, dict[str, Any]]) -> dict[str, np.ndarray]:
+    arrays: dict[str, np.ndarray] = {}
+    for name, item in table.items():
+        dtype = np.dtype(item["dtype"])
+        shape = tuple(int(s) for s in item["shape"])
+        start, nbytes = int(item["offset"]), int(item["nbytes"])
+        if dtype.kind not in "biuf" or nbytes != dtype.itemsize * int(np.prod(shape)) or start < 0 or start + nbytes > len(payload):
+            raise ValueError(f"array {name} ({dtype}, {shape}) does not fit the payload")
+        arrays[name] = np.frombuffer(payload, dtype=dtype, count=int(np.prod(shape)), offset=start).reshape(shape).copy()
+    return arrays
+
+
+def _read_checked(path: Path, fmt: ArrayFileFormat) -> tuple[dict[str, Any], bytes]:
+    """Check the preamble, header and checksum; returns the header and the payload."""
+    try:
+        data = path.read_bytes()
+    except OSError as error:
+        raise fmt.error(f"cannot read {fmt.what} file {path}: {error}") from None
+    magic = fmt.magic
+    if len(data) < _PREAMBLE.size and magic.startswith(data[: len(magic)]):
+        raise fmt.error(f"{path} is truncated: {len(data)} bytes, shorter than the {_PREAMBLE.size}-byte preamble")
+    if len(data) < _PREAMBLE.size or data[: len(magic)] != magic:
+        raise fmt.error(f"{path} is not a salsa_ros {fmt.what} file (wrong magic bytes)")
+    _, version, header_len = _PREAMBLE.unpack_from(data)
+    if version > fmt.version:
+        raise fmt.error(f"{path} has format version {version}, newer than the supported {fmt.version}; upgrade salsa_ros to read it")
+    if version < 1:
+        raise fmt.error(f"{path} has an invalid format version {version}")
+    header_end = _PREAMBLE.size + header_len
+    if header_end > len(data):
+        raise fmt.error(f"{path} is truncated: the header needs {header_len} bytes, {len(data) - _PREAMBLE.size} remain")
+    try:
+        header = json.loads(data[_PREAMBLE.size : header_end].decode("utf-8"))
+        expected_bytes, expected_sha = int(header["payload_bytes"]), str(header["payload_sha256"])
+    except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as error:
+        raise fmt.error(f"{path} has a corrupt header ({error}); the file is damaged") from None
+    payload = data[header_end:]
+    if len(payload) != expected_bytes:
+        state = "truncated" if len(payload) < expected_bytes else "longer than its header says"
+        raise fmt.error(f"{path} is {state}: payload of {len(payload)} bytes, expected {expected_bytes}")
+    if hashlib.sha256(payload).hexdigest() != expected_sha:
+        raise fmt.error(f"{path} is corrupt: the payload checksum does not match")
+    return header, payload
+
+
+def _write_atomically(path: Path, chunks: list[bytes]) -> None:
+    """Write ``chunks`` to a temp file beside ``path``, fsync it, then rename it over ``path``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        os.fchmod(handle, 0o644)
+        with os.fdopen(handle, "wb") as file:
+            for chunk in chunks:
+                file.write(chunk)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(temp_name, path)
+    except BaseException:
+        Path(temp_name).unlink(missing_ok=True)
+        raise
+    try:
+        directory = os.open(path.parent, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(directory)
+    finally:
+        os.close(directory)

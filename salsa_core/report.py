@@ -1,0 +1,182 @@
+"""Write what a replay produced: trajectories, loops.csv, a result bag, a plot, summary.json."""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from salsa_core.config import PipelineConfig, dump_config
+from salsa_core.geometry import rotation_angle
+from salsa_core.io.markers import LineMarker
+from salsa_core.io.rosbag import BagWriter
+from salsa_core.io.trajectory import StampedPose, write_kitti_poses, write_tum
+from salsa_core.replay import ReplayRun
+from salsa_core.types import LoopDecision
+
+logger = logging.getLogger(__name__)
+
+ACCEPTED_RGBA = (0.1, 0.9, 0.1, 1.0)
+REJECTED_RGBA = (0.9, 0.2, 0.1, 0.6)
+
+
+@dataclass(frozen=True)
+class Frames:
+    """Frame names written into the result bag (REP-105)."""
+
+    map: str = "map"
+    odom: str = "odom"
+    sensor: str = "sensor"
+
+
+def _stamped(stamps: np.ndarray, poses: np.ndarray) -> list[StampedPose]:
+    return [StampedPose(float(t), T) for t, T in zip(stamps, poses)]
+
+
+def write_trajectories(run: ReplayRun, out: Path) -> dict[str, Path]:
+    """odometry.tum / corrected.tum and their KITTI twins (one line per scan); returns the paths."""
+    corrected = run.corrected_trajectory()
+    paths = {
+        "odometry_tum": write_tum(out / "odometry.tum", _stamped(run.stamps, run.T_odom_sensor)),
+        "corrected_tum": write_tum(out / "corrected.tum", _stamped(run.stamps, corrected)),
+        "odometry_kitti": write_kitti_poses(out / "odometry.kitti", run.T_odom_sensor),
+        "corrected_kitti": write_kitti_poses(out / "corrected.kitti", corrected),
+    }
+    return paths
+
+
+LOOP_COLUMNS = [
+    "query_id", "match_id", "query_stamp", "match_stamp", "rank", "descriptor_distance", "yaw_hint_rad",
+    "accepted", "reason", "tx", "ty", "tz", "yaw_deg", "rotation_deg", "scores",
+]
+
+
+def write_loops_csv(run: ReplayRun, path: Path) -> Path:
+    """One row per verified candidate: ids, stamps, relative pose T_match_query, scores, verdict."""
+    with path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=LOOP_COLUMNS)
+        writer.writeheader()
+        for d in run.decisions:
+            c = d.candidate
+            T = d.T_match_query
+            writer.writerow({
+                "query_id": c.query_id,
+                "match_id": c.match_id,
+                "query_stamp": f"{run.keyframe_stamps.get(c.query_id, float('nan')):.6f}",
+                "match_stamp": f"{run.keyframe_stamps.get(c.match_id, float('nan')):.6f}",
+                "rank": c.rank,
+                "descriptor_distance": f"{c.match.distance:.6g}",
+                "yaw_hint_rad": "" if c.match.yaw_rad is None else f"{c.match.yaw_rad:.6g}",
+                "accepted": int(d.accepted),
+                "reason": d.reason,
+                "tx": "" if T is None else f"{T[0, 3]:.4f}",
+                "ty": "" if T is None else f"{T[1, 3]:.4f}",
+                "tz": "" if T is None else f"{T[2, 3]:.4f}",
+                "yaw_deg": "" if T is None else f"{np.degrees(np.arctan2(T[1, 0], T[0, 0])):.3f}",
+                "rotation_deg": "" if T is None else f"{np.degrees(rotation_angle(T)):.3f}",
+                "scores": json.dumps({k: round(float(v), 6) for k, v in d.scores.items()}),
+            })
+    return path
+
+
+def _loop_segments(decisions: list[LoopDecision], poses: dict[int, np.ndarray], accepted: bool) -> tuple[np.ndarray, np.ndarray]:
+    chosen = [d for d in decisions if d.accepted == accepted and d.candidate.query_id in poses and d.candidate.match_id in poses]
+    a = np.array([poses[d.candidate.query_id][:3, 3] for d in chosen]).reshape(-1, 3)
+    b = np.array([poses[d.candidate.match_id][:3, 3] for d in chosen]).reshape(-1, 3)
+    return a, b
+
+
+def write_result_bag(run: ReplayRun, path: Path, frames: Frames = Frames()) -> Path:
+    """MCAP bag: ~/odometry (odom frame), ~/odometry_corrected (map frame) and /tf map->odom per
+    scan; the final corrected ~/path and the loop markers at the end."""
+    with BagWriter(path, storage="mcap", overwrite=True) as bag:
+        for stamp, T_odom, T_map in zip(run.stamps, run.T_odom_sensor, run.T_map_sensor_online):
+            bag.write_odometry("/salsa/odometry", stamp, T_odom, frames.odom, frames.sensor)
+            bag.write_odometry("/salsa/odometry_corrected", stamp, T_map, frames.map, frames.sensor)
+            T_map_odom = T_map @ np.linalg.inv(T_odom)
+            bag.write_tf(stamp, T_map_odom, frames.map, frames.odom)
+            bag.write_tf(stamp, T_odom, frames.odom, frames.sensor)
+        if len(run.stamps):
+            end = float(run.stamps[-1])
+            ids = sorted(run.keyframe_poses)
+            bag.write_path("/salsa/path", end, [run.keyframe_poses[i] for i in ids], frames.map)
+            markers = []
+            for marker_id, (accepted, rgba) in enumerate(((True, ACCEPTED_RGBA), (False, REJECTED_RGBA))):
+                a, b = _loop_segments(run.decisions, run.keyframe_poses, accepted)
+                if len(a):
+                    ns = "accepted" if accepted else "rejected"
+                    markers.append(LineMarker(ns, marker_id, a, b, rgba, frames.map, 0.2))
+            if markers:
+                bag.write_markers("/salsa/loop_closures", end, markers)
+    return path
+
+
+def plot_trajectory(run: ReplayRun, path: Path, reference: np.ndarray | None = None) -> Path:
+    """Top view: odometry, corrected trajectory, optional reference, and loop edges."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    corrected = run.corrected_trajectory()
+    fig, ax = plt.subplots(figsize=(8, 8))
+    if reference is not None:
+        ax.plot(reference[:, 0], reference[:, 1], color="0.6", lw=3, label="reference", zorder=1)
+    ax.plot(run.T_odom_sensor[:, 0, 3], run.T_odom_sensor[:, 1, 3], color="tab:orange", lw=1.2, label="odometry (KISS-ICP)")
+    ax.plot(corrected[:, 0, 3], corrected[:, 1, 3], color="tab:blue", lw=1.2, label="loop-corrected")
+    for accepted, colour, label in ((False, "tab:red", "rejected candidate"), (True, "tab:green", "accepted loop")):
+        a, b = _loop_segments(run.decisions, run.keyframe_poses, accepted)
+        for i, (p, q) in enumerate(zip(a, b)):
+            ax.plot([p[0], q[0]], [p[1], q[1]], color=colour, lw=0.8 if not accepted else 1.5,
+                    alpha=0.4 if not accepted else 1.0, label=label if i == 0 else None)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title("Trajectory before and after loop closure")
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def write_report(
+    run: ReplayRun,
+    out: Path,
+    config: PipelineConfig,
+    evaluation: dict | None = None,
+    reference_xyz: np.ndarray | None = None,
+) -> dict:
+    """Write every replay output into ``out`` and return the summary (also in summary.json)."""
+    out.mkdir(parents=True, exist_ok=True)
+    dump_config(config, out / "config.yaml")
+    files = {k: str(v) for k, v in write_trajectories(run, out).items()}
+    files["loops_csv"] = str(write_loops_csv(run, out / "loops.csv"))
+    files["result_bag"] = str(write_result_bag(run, out / "result_bag"))
+    files["plot"] = str(plot_trajectory(run, out / "trajectory.png", reference_xyz))
+    stats = run.stats
+    scans = len(run.stamps)
+    duration = float(run.stamps[-1] - run.stamps[0]) if scans > 1 else 0.0
+    summary = {
+        "scans": scans,
+        "scans_skipped": len(run.skipped),
+        "keyframes": len(run.keyframe_poses),
+        "descriptor": config.descriptor,
+        "loops_accepted": sum(d.accepted for d in run.decisions),
+        "loops_rejected": sum(not d.accepted for d in run.decisions),
+        "wall_s": round(run.wall_s, 3),
+        "ms_per_scan": round(1e3 * run.wall_s / max(scans, 1), 2),
+        "realtime_factor": round(duration / run.wall_s, 3) if run.wall_s > 0 and duration > 0 else None,
+        "stage_ms_median": {k: round(v, 2) for k, v in (stats.stage_ms if stats else {}).items()},
+        "keyframes_dropped": stats.keyframes_dropped if stats else 0,
+        "evaluation": evaluation,
+        "files": files,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    logger.info("wrote results to %s", out)
+    return summary
