@@ -7,7 +7,7 @@ otherwise. ``TrainConfig`` is the one object ``salsa_core.train.trainer.train`` 
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field, model_validator
 
@@ -102,6 +102,10 @@ class TrainConfig(Section):
     keep_checkpoints: int = Field(3, ge=1, le=1000, description="periodic checkpoints kept on disk (the final one is always kept)")
     progress: bool = Field(True, description="show a tqdm progress bar with the running losses (rank 0 only)")
     distributed_backend: Literal["auto", "gloo", "nccl"] = Field("auto", description="torch.distributed backend under torchrun; auto = nccl on CUDA, gloo on CPU")
+    model: dict[str, Any] = Field(
+        default_factory=dict,
+        description="overrides of SalsaModelConfig fields (e.g. channels, num_tokens); unknown keys are refused when the model is built",
+    )
     preprocess: TrainPreprocessConfig = TrainPreprocessConfig()
     triplets: TripletConfig = TripletConfig()
     loss: LossConfig = LossConfig()

@@ -123,12 +123,14 @@ def describe_frames(
     descriptor) and a warning.
 
     Returns:
-        (F, D) float32, row i describes ``frames[i]``.
+        (F, D) float32, row i describes ``frames[i]``; (0, 0) for no frame.
 
     Raises:
-        ValueError: no frame has a voxel after preprocessing.
+        ValueError: ``frames`` is not empty but none has a voxel after preprocessing.
     """
     frames = np.asarray(frames, dtype=np.int64)
+    if frames.size == 0:
+        return np.zeros((0, 0), dtype=np.float32)
     rows: list[int] = []
     blocks: list[torch.Tensor] = []
     was_training = model.training

@@ -1,0 +1,137 @@
+"""Resumable training state on disk: model, optimiser, schedule, progress and the run's config.
+
+Files are written atomically (temporary file + rename) and read with
+``torch.load(weights_only=True, map_location=...)``: they hold only tensors and plain types.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+logger = logging.getLogger(__name__)
+
+TRAIN_STATE_FORMAT = "salsa-train-state"
+TRAIN_STATE_VERSION = 1
+_PERIODIC_PREFIX = "step_"
+
+
+class CheckpointError(ValueError):
+    """A training-state file is missing keys, of another format or of an unknown version."""
+
+
+@dataclass(frozen=True)
+class TrainProgress:
+    """Where a run stands: the next subset to train and the steps taken so far.
+
+    Attributes:
+        epoch: 0-based epoch of the next subset.
+        subset: 0-based index of the next subset within that epoch.
+        step: scheduler steps taken (trained or skipped batches).
+    """
+
+    epoch: int = 0
+    subset: int = 0
+    step: int = 0
+
+
+@dataclass(frozen=True)
+class TrainState:
+    """A training state read back from disk.
+
+    Attributes:
+        model_state: the model's state_dict.
+        model_config: the model's hyperparameters (SalsaModelConfig.to_dict()), or {}.
+        optimizer_state: Adam's state_dict.
+        scheduler_state: the one-cycle schedule's state_dict.
+        progress: the next subset to train.
+        train_config: the TrainConfig of the run (model_dump, JSON types).
+        metadata: free-form run description (data recipe, command, figures).
+    """
+
+    model_state: dict[str, torch.Tensor]
+    model_config: dict[str, Any]
+    optimizer_state: dict[str, Any]
+    scheduler_state: dict[str, Any]
+    progress: TrainProgress
+    train_config: dict[str, Any]
+    metadata: dict[str, Any]
+
+
+def model_config_of(model: nn.Module) -> dict[str, Any]:
+    """``model.config.to_dict()`` when the model has one (SalsaModel), else {}."""
+    config = getattr(model, "config", None)
+    return config.to_dict() if hasattr(config, "to_dict") else {}
+
+
+def save_train_state(path: str | Path, state: TrainState) -> Path:
+    """Write ``state`` atomically to ``path``; returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format": TRAIN_STATE_FORMAT,
+        "version": TRAIN_STATE_VERSION,
+        "model_state": state.model_state,
+        "model_config": state.model_config,
+        "optimizer_state": state.optimizer_state,
+        "scheduler_state": state.scheduler_state,
+        "progress": asdict(state.progress),
+        "train_config": state.train_config,
+        "metadata": state.metadata,
+    }
+    temporary = path.with_name(path.name + ".tmp")
+    torch.save(payload, temporary)
+    os.replace(temporary, path)
+    return path
+
+
+def load_train_state(path: str | Path, map_location: str | torch.device = "cpu") -> TrainState:
+    """Read a training state written by :func:`save_train_state`.
+
+    Raises:
+        FileNotFoundError: no such file.
+        CheckpointError: not a training state, or of an unknown version.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"training state {path} not found")
+    payload = torch.load(path, map_location=map_location, weights_only=True)
+    if not isinstance(payload, dict) or payload.get("format") != TRAIN_STATE_FORMAT:
+        raise CheckpointError(f"{path} is not a SALSA training state (format {TRAIN_STATE_FORMAT!r}); pass a file from <out>/checkpoints/")
+    if payload.get("version") != TRAIN_STATE_VERSION:
+        raise CheckpointError(f"{path} has training-state version {payload.get('version')}, this code reads {TRAIN_STATE_VERSION}")
+    return TrainState(
+        model_state=payload["model_state"],
+        model_config=payload["model_config"],
+        optimizer_state=payload["optimizer_state"],
+        scheduler_state=payload["scheduler_state"],
+        progress=TrainProgress(**payload["progress"]),
+        train_config=payload["train_config"],
+        metadata=payload["metadata"],
+    )
+
+
+def periodic_path(directory: str | Path, step: int) -> Path:
+    """``directory/step_NNNNNNNN.pt``: the periodic checkpoint after ``step`` scheduler steps."""
+    return Path(directory) / f"{_PERIODIC_PREFIX}{step:08d}.pt"
+
+
+def periodic_checkpoints(directory: str | Path) -> list[Path]:
+    """Periodic checkpoints in ``directory``, oldest first."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        return []
+    return sorted(directory.glob(f"{_PERIODIC_PREFIX}*.pt"))
+
+
+def prune_checkpoints(directory: str | Path, keep: int) -> None:
+    """Delete all but the ``keep`` newest periodic checkpoints."""
+    for old in periodic_checkpoints(directory)[:-keep]:
+        old.unlink()
+        logger.debug("removed old checkpoint %s", old)

@@ -1,0 +1,378 @@
+"""The SALSA training loop: mine a subset, train on its triplets, checkpoint, repeat.
+
+Each epoch shuffles the queries and splits them into subsets of ``queries_per_subset``. For a
+subset: the current model describes the subset's queries, one positive per query and a sample
+of negatives; every query keeps its hardest negative if that violates the margin (see
+:mod:`salsa_core.train.mining`); the kept triplets are trained in batches of ``batch_size``
+with Adam under a one-cycle schedule. The schedule advances one step per ``batch_size``
+queries of the subset, trained or skipped, so its length is known before training starts.
+
+Every random choice is seeded from ``(seed, epoch, subset, batch, rank)``, so a run resumed from
+a checkpoint (written between subsets) continues exactly as the uninterrupted run would.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
+from tqdm import tqdm
+
+from salsa_core.config.io import dump_config
+from salsa_core.config.train import TrainConfig
+from salsa_core.descriptor.model import SalsaModelConfig, build_model
+from salsa_core.train.batches import TripletBatch, build_triplet_batch, describe_frames
+from salsa_core.train.checkpoint import (
+    TrainProgress,
+    TrainState,
+    load_train_state,
+    model_config_of,
+    periodic_checkpoints,
+    periodic_path,
+    prune_checkpoints,
+    save_train_state,
+)
+from salsa_core.train.curves import StepRecord, TrainingLog, plot_curves
+from salsa_core.train.datasets import TrainingSet
+from salsa_core.train.distributed import (
+    DistributedContext,
+    all_true,
+    gather_rows,
+    init_distributed,
+    mean_over_processes,
+    shard,
+    shutdown_distributed,
+)
+from salsa_core.train.losses import hardest_contrastive_loss, triplet_loss
+from salsa_core.train.mining import MiningResult, Triplet, mine_triplets, plan_subset
+from salsa_core.train.triplets import TripletIndex, build_triplet_index
+
+logger = logging.getLogger(__name__)
+
+FINAL_CHECKPOINT = "final.pt"
+_RUNNING_DECAY = 0.9  # exponential running mean of the losses shown on the progress bar
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What a training run produced.
+
+    Attributes:
+        out_dir: the run folder.
+        checkpoint: the final training state (``out_dir/checkpoints/final.pt``).
+        log_csv: one row per optimisation step.
+        curves_png: the loss and learning-rate curves.
+        steps: scheduler steps of the whole schedule.
+        trained_steps: steps that ran an optimisation (others had no violating triplet).
+        final_loss: mean total loss of the last epoch's trained steps (None when none trained).
+        model: the trained model (unwrapped from DDP), on the training device.
+    """
+
+    out_dir: Path
+    checkpoint: Path
+    log_csv: Path
+    curves_png: Path
+    steps: int
+    trained_steps: int
+    final_loss: float | None
+    model: nn.Module
+
+
+@dataclass(frozen=True)
+class StepLosses:
+    """Losses of one optimisation step (python floats)."""
+
+    total: float
+    triplet: float
+    local: float
+    local_pairs: float
+
+
+def _subsets(queries: np.ndarray, config: TrainConfig, epoch: int) -> list[np.ndarray]:
+    """The epoch's shuffled queries split into subsets of at most ``queries_per_subset``."""
+    order = np.random.default_rng([config.seed, epoch]).permutation(queries)
+    count = max(1, math.ceil(len(queries) / config.triplets.queries_per_subset))
+    return np.array_split(order, count)
+
+
+def _budget(subset: np.ndarray, batch_size: int) -> int:
+    """Scheduler steps of one subset: one per ``batch_size`` queries."""
+    return max(1, math.ceil(len(subset) / batch_size))
+
+
+def _total_steps(queries: np.ndarray, config: TrainConfig) -> int:
+    return sum(_budget(s, config.optim.batch_size) for e in range(config.optim.epochs) for s in _subsets(queries, config, e))
+
+
+def make_optimizer(model: nn.Module, config: TrainConfig, total_steps: int) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.OneCycleLR]:
+    """Adam over the trainable parameters and its one-cycle cosine schedule of ``total_steps``."""
+    parameters = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(parameters, lr=config.optim.lr, weight_decay=config.optim.weight_decay)
+    scheduler = torch.optim.lr_scheduler.OneCycleLR(
+        optimizer,
+        max_lr=config.optim.max_lr,
+        total_steps=total_steps,
+        pct_start=config.optim.pct_start,
+        anneal_strategy="cos",
+        div_factor=config.optim.max_lr / config.optim.lr,
+        final_div_factor=config.optim.final_div_factor,
+        cycle_momentum=False,
+    )
+    return optimizer, scheduler
+
+
+def build_training_model(config: TrainConfig) -> nn.Module:
+    """The SALSA model of ``config.model`` overrides, initialised from ``config.seed``."""
+    return build_model(SalsaModelConfig.from_dict(dict(config.model)), seed=config.seed)
+
+
+def batch_losses(model: nn.Module, batch: TripletBatch, config: TrainConfig, generator: torch.Generator) -> tuple[torch.Tensor, StepLosses]:
+    """Forward a triplet batch and compute ``triplet + local_weight * local``.
+
+    Returns:
+        The total loss tensor (for backward) and its terms as floats.
+    """
+    output = model(batch.voxels)
+    size = batch.size
+    descriptors = output.raw_global
+    global_term = triplet_loss(descriptors[:size], descriptors[size : 2 * size], descriptors[2 * size :], config.loss.triplet_margin)
+    features = output.local_features_per_cloud()
+    xyz = torch.split(batch.voxels.points, list(batch.voxels.cloud_sizes))
+    local_terms = [
+        hardest_contrastive_loss(features[i], xyz[i], features[size + i], xyz[size + i], batch.pairs[i], config.loss, generator)
+        for i in range(size)
+    ]
+    local_term = torch.stack([term.total for term in local_terms]).mean()
+    total = global_term + config.loss.local_weight * local_term
+    pairs = float(np.mean([term.num_pairs for term in local_terms]))
+    return total, StepLosses(float(total.detach()), float(global_term.detach()), float(local_term.detach()), pairs)
+
+
+def _mine(
+    model: nn.Module,
+    training_set: TrainingSet,
+    index: TripletIndex,
+    subset: np.ndarray,
+    config: TrainConfig,
+    rng: np.random.Generator,
+    context: DistributedContext,
+) -> MiningResult:
+    """Describe the subset's frames (a shard per process, gathered) and mine its triplets."""
+    plan = plan_subset(index, subset, config.triplets.negatives_per_subset, rng)
+    frames = plan.frames
+    local = describe_frames(model, training_set, shard(frames, context), config.preprocess, config.triplets.mining_batch_size, context.device)
+    descriptors = gather_rows(local, len(frames), context)
+    return mine_triplets(plan, index, descriptors, frames, config.triplets.mining_margin)
+
+
+def _batches(triplets: tuple[Triplet, ...], batch_size: int, world_size: int, rng: np.random.Generator) -> list[list[Triplet]]:
+    """Shuffled batches of ``batch_size``; a last batch smaller than ``world_size`` is dropped."""
+    order = [triplets[i] for i in rng.permutation(len(triplets))]
+    batches = [order[i : i + batch_size] for i in range(0, len(order), batch_size)]
+    return [b for b in batches if len(b) >= world_size]
+
+
+class _Trainer:
+    """One run's state; :func:`train` is the public entry point."""
+
+    def __init__(self, config: TrainConfig, training_set: TrainingSet, out_dir: Path, model: nn.Module, context: DistributedContext):
+        self.config = config
+        self.training_set = training_set
+        self.out_dir = out_dir
+        self.context = context
+        self.checkpoints = out_dir / "checkpoints"
+        self.model = model.to(context.device)
+        self.index = build_triplet_index(training_set, config.triplets)
+        self.queries = self.index.queries
+        if self.queries.size == 0:
+            raise ValueError(
+                f"no frame has a positive within {config.triplets.positive_radius_m} m; "
+                "use sequences with revisits or nearby frames, raise positive_radius_m, or set self_positive"
+            )
+        self.total_steps = _total_steps(self.queries, config)
+        self.optimizer, self.scheduler = make_optimizer(self.model, config, self.total_steps)
+        self.network = DistributedDataParallel(self.model) if context.enabled else self.model
+        self.progress = TrainProgress()
+        self.trained_steps = 0
+        self.running: dict[str, float] = {}
+        self.epoch_losses: list[float] = []
+
+    def resume(self, metadata: dict[str, Any]) -> None:
+        """Continue from the newest periodic checkpoint of ``out_dir`` when there is one."""
+        found = periodic_checkpoints(self.checkpoints)
+        if not found:
+            return
+        state = load_train_state(found[-1], map_location=self.context.device)
+        if state.train_config != self.config.model_dump(mode="json"):
+            raise ValueError(
+                f"{found[-1]} was written with another TrainConfig; use a new out_dir, or pass resume=False to start over"
+            )
+        self.model.load_state_dict(state.model_state)
+        self.optimizer.load_state_dict(state.optimizer_state)
+        self.scheduler.load_state_dict(state.scheduler_state)
+        self.progress = state.progress
+        self.trained_steps = int(state.metadata.get("trained_steps", 0))
+        metadata.update({k: v for k, v in state.metadata.items() if k not in metadata})
+        logger.info("resumed from %s at epoch %d subset %d step %d", found[-1], self.progress.epoch, self.progress.subset, self.progress.step)
+
+    def _state(self, metadata: dict[str, Any]) -> TrainState:
+        return TrainState(
+            model_state=self.model.state_dict(),
+            model_config=model_config_of(self.model),
+            optimizer_state=self.optimizer.state_dict(),
+            scheduler_state=self.scheduler.state_dict(),
+            progress=self.progress,
+            train_config=self.config.model_dump(mode="json"),
+            metadata={**metadata, "trained_steps": self.trained_steps, "total_steps": self.total_steps},
+        )
+
+    def _step(self, batch: list[Triplet], rng: np.random.Generator, generator: torch.Generator) -> StepLosses | None:
+        """One optimisation step on this process's share of ``batch``; None when skipped everywhere."""
+        mine = batch[self.context.rank :: self.context.world_size]
+        prepared = build_triplet_batch(
+            self.training_set, mine, self.config.preprocess, self.config.augment, self.config.loss.correspondence_radius_m, rng, self.context.device
+        )
+        if not all_true(prepared is not None, self.context):
+            return None
+        self.optimizer.zero_grad(set_to_none=True)
+        loss, terms = batch_losses(self.network, prepared, self.config, generator)
+        loss.backward()
+        if self.config.optim.grad_clip_norm is not None:
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.optim.grad_clip_norm)
+        self.optimizer.step()
+        averaged = mean_over_processes(
+            {"total": terms.total, "triplet": terms.triplet, "local": terms.local, "local_pairs": terms.local_pairs}, self.context
+        )
+        return StepLosses(averaged["total"], averaged["triplet"], averaged["local"], averaged["local_pairs"])
+
+    def _train_subset(self, epoch: int, index: int, subset: np.ndarray, log: TrainingLog | None, bar: tqdm | None) -> None:
+        seed = (self.config.seed, epoch, index)
+        torch.manual_seed(int(np.random.default_rng([*seed, self.context.rank]).integers(2**31)))
+        mined = _mine(self.model, self.training_set, self.index, subset, self.config, np.random.default_rng([*seed, 0]), self.context)
+        batches = _batches(mined.triplets, self.config.optim.batch_size, self.context.world_size, np.random.default_rng([*seed, 1]))
+        budget = _budget(subset, self.config.optim.batch_size)
+        self.network.train()
+        for number, batch in enumerate(batches[:budget]):
+            rng = np.random.default_rng([*seed, 2, number, self.context.rank])
+            generator = torch.Generator().manual_seed(int(rng.integers(2**31)))
+            lr = self.scheduler.get_last_lr()[0]
+            losses = self._step(batch, rng, generator)
+            self.scheduler.step()
+            self.progress = TrainProgress(epoch, index, self.progress.step + 1)
+            if losses is None:
+                continue
+            self.trained_steps += 1
+            self.epoch_losses.append(losses.total)
+            for key, value in (("loss", losses.total), ("triplet", losses.triplet), ("local", losses.local)):
+                self.running[key] = value if key not in self.running else _RUNNING_DECAY * self.running[key] + (1 - _RUNNING_DECAY) * value
+            if log is not None:
+                log.append(
+                    StepRecord(
+                        step=self.progress.step, epoch=epoch, subset=index, lr=lr, loss=losses.total,
+                        triplet_loss=losses.triplet, local_loss=losses.local, triplets=len(batch),
+                        local_pairs=losses.local_pairs, mined=len(mined.triplets), skipped=mined.num_skipped,
+                    )
+                )
+            if bar is not None:
+                bar.set_postfix({k: f"{v:.4f}" for k, v in self.running.items()} | {"mined": len(mined.triplets)})
+                bar.update(1)
+        skipped_steps = budget - min(budget, len(batches))
+        for _ in range(skipped_steps):
+            self.scheduler.step()
+        self.progress = TrainProgress(epoch, index, self.progress.step + skipped_steps)
+        if bar is not None and skipped_steps:
+            bar.update(skipped_steps)
+        logger.debug("epoch %d subset %d: %d mined, %d skipped queries, %d idle steps", epoch, index, len(mined.triplets), mined.num_skipped, skipped_steps)
+
+    def run(self, metadata: dict[str, Any]) -> TrainResult:
+        main = self.context.is_main
+        log_csv = self.out_dir / "train_log.csv"
+        log = TrainingLog(log_csv, resume_step=self.progress.step) if main else None
+        bar = tqdm(total=self.total_steps, initial=self.progress.step, desc="train", unit="step") if main and self.config.progress else None
+        since_checkpoint = 0
+        try:
+            for epoch in range(self.progress.epoch, self.config.optim.epochs):
+                self.epoch_losses = []
+                subsets = _subsets(self.queries, self.config, epoch)
+                first = self.progress.subset if epoch == self.progress.epoch else 0
+                for index in range(first, len(subsets)):
+                    self._train_subset(epoch, index, subsets[index], log, bar)
+                    following = (epoch, index + 1) if index + 1 < len(subsets) else (epoch + 1, 0)
+                    self.progress = TrainProgress(*following, self.progress.step)
+                    since_checkpoint += 1
+                    if main and since_checkpoint >= self.config.checkpoint_every_subsets:
+                        save_train_state(periodic_path(self.checkpoints, self.progress.step), self._state(metadata))
+                        prune_checkpoints(self.checkpoints, self.config.keep_checkpoints)
+                        since_checkpoint = 0
+                if bar is not None:
+                    bar.write(f"epoch {epoch + 1}/{self.config.optim.epochs}: mean loss {np.mean(self.epoch_losses) if self.epoch_losses else float('nan'):.4f}")
+        finally:
+            if bar is not None:
+                bar.close()
+        final = self.checkpoints / FINAL_CHECKPOINT
+        curves = self.out_dir / "train_curves.png"
+        if main:
+            save_train_state(final, self._state(metadata))
+            plot_curves(log_csv, curves)
+        return TrainResult(
+            out_dir=self.out_dir,
+            checkpoint=final,
+            log_csv=log_csv,
+            curves_png=curves,
+            steps=self.total_steps,
+            trained_steps=self.trained_steps,
+            final_loss=float(np.mean(self.epoch_losses)) if self.epoch_losses else None,
+            model=self.model,
+        )
+
+
+def train(
+    config: TrainConfig,
+    training_set: TrainingSet,
+    out_dir: str | Path,
+    model: nn.Module | None = None,
+    resume: bool = True,
+    metadata: dict[str, Any] | None = None,
+) -> TrainResult:
+    """Train SALSA (or any model with its interface) on ``training_set``.
+
+    Launch with ``torchrun --nproc_per_node N`` for data-parallel training (one process per
+    GPU, or CPU processes on gloo); a plain call trains in this process.
+
+    Args:
+        config: the training settings; written to ``out_dir/train_config.yaml``.
+        training_set: sequences with poses.
+        out_dir: run folder: ``checkpoints/`` (periodic ``step_*.pt`` and ``final.pt``),
+            ``train_log.csv``, ``train_curves.png``, ``train_config.yaml``.
+        model: the network (``VoxelBatch -> SalsaOutput``); None builds ``SalsaModel`` from
+            ``config.model`` and ``config.seed``.
+        resume: continue from the newest periodic checkpoint in ``out_dir`` if there is one.
+        metadata: run description stored in every checkpoint (data recipe, command line).
+
+    Returns:
+        Paths, step counts and the trained model.
+
+    Raises:
+        ValueError: no frame has a positive, or ``out_dir`` holds a checkpoint of another config.
+    """
+    out_dir = Path(out_dir)
+    context = init_distributed(config.device, config.distributed_backend)
+    try:
+        if config.num_threads is not None:
+            torch.set_num_threads(config.num_threads)
+        metadata = {"data": training_set.describe(), "seed": config.seed, "world_size": context.world_size, **(metadata or {})}
+        trainer = _Trainer(config, training_set, out_dir, model if model is not None else build_training_model(config), context)
+        if resume:
+            trainer.resume(metadata)
+        if context.is_main:
+            dump_config(config, out_dir / "train_config.yaml")
+        return trainer.run(metadata)
+    finally:
+        shutdown_distributed(context)

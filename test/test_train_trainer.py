@@ -1,0 +1,120 @@
+"""The trainer on a tiny fixed set (stand-in model): the loss goes down, runs resume exactly, logs are written."""
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from salsa_core.config.train import TrainConfig
+from salsa_core.geometry import make_transform
+from salsa_core.train.batches import build_triplet_batch
+from salsa_core.train.checkpoint import load_train_state, periodic_checkpoints
+from salsa_core.train.datasets import ArraySequence, TrainingSet
+from salsa_core.train.mining import Triplet
+from salsa_core.train.toy import PointMlpModel, toy_sequence
+from salsa_core.train.trainer import batch_losses, train
+
+TINY_MODEL = {
+    "channels": [16, 16],
+    "head_dim": 8,
+    "block_reps": 1,
+    "num_tokens": 16,
+    "fuser_depth": 1,
+    "mixer_tokens": 8,
+    "mixer_channels": 4,
+    "local_dim": 8,
+    "pca_dim": 16,
+    "drop_path_rate": 0.0,
+}
+
+
+def tiny_config(**overrides):
+    data = {
+        "seed": 1,
+        "progress": False,
+        "num_threads": 1,
+        "model": TINY_MODEL,
+        "preprocess": {"ground_height_m": None},
+        "triplets": {"positive_radius_m": 3.0, "negative_radius_m": 8.0, "queries_per_subset": 6, "negatives_per_subset": 8, "mining_margin": 4.0},
+        "loss": {"max_positive_pairs": 64, "hard_negative_samples": 64},
+        "augment": {"enabled": False},
+        "optim": {"epochs": 2, "batch_size": 3, "lr": 1e-3, "max_lr": 5e-3},
+    }
+    for key, value in overrides.items():
+        data[key] = {**data[key], **value} if isinstance(value, dict) else value
+    return TrainConfig.model_validate(data)
+
+
+def _fixed_loss(model, training_set, config):
+    triplets = [Triplet(0, 9, 4), Triplet(2, 7, 0), Triplet(4, 5, 1)]
+    batch = build_triplet_batch(training_set, triplets, config.preprocess, config.augment, config.loss.correspondence_radius_m, np.random.default_rng(0))
+    model.train()
+    with torch.no_grad():
+        loss, _ = batch_losses(model, batch, config, torch.Generator().manual_seed(0))
+    return float(loss)
+
+
+def test_a_few_steps_reduce_the_loss(tmp_path):
+    training_set = TrainingSet([toy_sequence(0), toy_sequence(1)])
+    config = tiny_config(optim={"epochs": 12})
+    torch.manual_seed(0)
+    model = PointMlpModel()
+    before = _fixed_loss(model, training_set, config)
+    result = train(config, training_set, tmp_path, model=model)
+    after = _fixed_loss(result.model, training_set, config)
+    assert result.trained_steps > 0
+    assert after < 0.8 * before, f"loss {before:.4f} -> {after:.4f}"
+    rows = list(csv.DictReader(result.log_csv.open()))
+    assert len(rows) == result.trained_steps
+    assert result.curves_png.stat().st_size > 1000
+    assert (tmp_path / "train_config.yaml").is_file()
+    state = load_train_state(result.checkpoint)
+    assert state.progress.step == result.steps and state.metadata["data"][0]["name"] == "toy0"
+
+
+def test_resume_continues_exactly(tmp_path):
+    training_set = TrainingSet([toy_sequence(0)])
+    config = tiny_config()
+    torch.manual_seed(0)
+    initial = PointMlpModel().state_dict()
+
+    def fresh():
+        model = PointMlpModel()
+        model.load_state_dict(initial)
+        return model
+
+    straight = train(config, training_set, tmp_path / "straight", model=fresh())
+    # interrupt a run after its earliest kept periodic checkpoint, then resume it
+    interrupted = tmp_path / "interrupted"
+    first = train(config, training_set, interrupted, model=fresh())
+    checkpoints = periodic_checkpoints(interrupted / "checkpoints")
+    assert checkpoints, "periodic checkpoints must be written"
+    for later in checkpoints[1:]:
+        later.unlink()
+    resumed = train(config, training_set, interrupted, model=fresh())
+    for name, value in straight.model.state_dict().items():
+        torch.testing.assert_close(resumed.model.state_dict()[name], value, rtol=0, atol=0, msg=name)
+    steps = [int(r["step"]) for r in csv.DictReader(resumed.log_csv.open())]
+    assert steps == sorted(set(steps)) and len(steps) == first.trained_steps
+
+
+def test_no_positive_is_refused(tmp_path):
+    far = ArraySequence("far", "w", [np.ones((50, 3), np.float32)] * 2, np.stack([np.eye(4), make_transform(translation=[100, 0, 0])]), np.arange(2.0))
+    with pytest.raises(ValueError, match="no frame has a positive"):
+        train(tiny_config(), TrainingSet([far]), tmp_path, model=PointMlpModel())
+
+
+def test_checkpoint_of_another_config_is_refused(tmp_path):
+    training_set = TrainingSet([toy_sequence(0)])
+    train(tiny_config(optim={"epochs": 1}), training_set, tmp_path, model=PointMlpModel())
+    with pytest.raises(ValueError, match="another TrainConfig"):
+        train(tiny_config(optim={"epochs": 1}, seed=5), training_set, tmp_path, model=PointMlpModel())
+
+
+def test_default_model_is_the_salsa_network_of_the_config(tmp_path):
+    config = tiny_config(optim={"epochs": 1})
+    result = train(config, TrainingSet([toy_sequence(0)]), tmp_path)
+    state = load_train_state(result.checkpoint)
+    assert state.model_config["channels"] == TINY_MODEL["channels"]
+    assert result.trained_steps > 0 and np.isfinite(result.final_loss)
