@@ -33,6 +33,7 @@ import numpy as np
 
 from salsa_core.config.pose_graph import PoseGraphConfig
 from salsa_core.geometry import as_transform, invert_transform
+from salsa_core.io.array_file import ArrayFileError, ArrayFileFormat, read_array_file, write_array_file
 
 logger = logging.getLogger(__name__)
 
@@ -41,6 +42,13 @@ _SESSION_KEY_SHIFT = 32  # gtsam key = session << 32 | keyframe id
 
 class PoseGraphError(ValueError):
     """A pose-graph call refers to unknown keyframes or loops, or passes invalid values."""
+
+
+class PoseGraphFileError(ArrayFileError):
+    """A pose-graph file is missing, of another kind, truncated or corrupt."""
+
+
+FILE_FORMAT = ArrayFileFormat(b"SALSAPG\0", 1, "pose graph", PoseGraphFileError)
 
 
 @dataclass(frozen=True)
@@ -76,7 +84,7 @@ class LoopRecord:
 
 
 class PoseGraphState(TypedDict):
-    """Everything needed to rebuild a PoseGraph; every value is a numpy array (np.savez-able).
+    """Everything needed to rebuild a PoseGraph; every value is a numeric numpy array.
 
     K keyframes in insertion order, S sessions in order of first appearance, L loops.
     """
@@ -96,7 +104,7 @@ class PoseGraphState(TypedDict):
     loop_match_ids: np.ndarray  # (L,) int64
     T_match_query: np.ndarray  # (L, 4, 4) float64
     loop_information: np.ndarray  # (L, 6, 6) float64
-    next_loop_handle: np.ndarray  # () int64
+    next_loop_handle: np.ndarray  # (1,) int64, the handle the next add_loop returns
 
 
 class PoseGraph:
@@ -314,7 +322,7 @@ class PoseGraph:
             loop_match_ids=np.array([r.match.id for r in loops], dtype=np.int64),
             T_match_query=np.array([r.T_match_query for r in loops], dtype=np.float64).reshape(-1, 4, 4),
             loop_information=np.array([r.information for r in loops], dtype=np.float64).reshape(-1, 6, 6),
-            next_loop_handle=np.array(self._next_handle, dtype=np.int64),
+            next_loop_handle=np.array([self._next_handle], dtype=np.int64),
         )
 
     @classmethod
@@ -367,28 +375,23 @@ class PoseGraph:
                 information=np.array(state["loop_information"][i], dtype=np.float64),
             )
             graph._loops[record.handle] = record
-        graph._next_handle = int(state["next_loop_handle"])
+        graph._next_handle = int(np.asarray(state["next_loop_handle"]).reshape(-1)[0])
         graph._rebuild(initial)
         return graph
 
     def save(self, path: str | Path) -> Path:
-        """Write ``to_state()`` to an .npz file (the suffix is added when absent); returns the path."""
-        path = Path(path)
-        if path.suffix != ".npz":
-            path = path.with_name(path.name + ".npz")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez(path, **self.to_state())
-        return path
+        """Write ``to_state()`` to ``path`` (salsa_core.io.array_file, atomic); returns the path."""
+        return write_array_file(path, FILE_FORMAT, {"format": "salsa_ros.pose_graph"}, dict(self.to_state()))
 
     @classmethod
     def load(cls, path: str | Path, config: PoseGraphConfig, session_offset: int = 0) -> PoseGraph:
-        """Rebuild a graph saved by ``save`` (see ``from_state``)."""
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"pose-graph file {path} not found; write one with PoseGraph.save")
-        with np.load(path) as data:
-            state = {name: data[name] for name in data.files}
-        return cls.from_state(config, state, session_offset)  # type: ignore[arg-type]
+        """Rebuild a graph saved by ``save`` (see ``from_state``).
+
+        Raises:
+            PoseGraphFileError: the file is missing, of another kind, truncated or corrupt.
+        """
+        _, arrays = read_array_file(path, FILE_FORMAT)
+        return cls.from_state(config, arrays, session_offset)  # type: ignore[arg-type]
 
     # ------------------------------------------------------------------ internals
 

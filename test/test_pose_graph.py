@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from salsa_core.config.pose_graph import PoseGraphConfig
 from salsa_core.geometry import invert_transform, make_transform, rotation_angle, yaw_matrix
-from salsa_core.pose_graph import PoseGraph, PoseGraphError
+from salsa_core.pose_graph import PoseGraph, PoseGraphError, PoseGraphFileError
 
 NUM_KEYFRAMES = 150
 RADIUS_M = 25.0
@@ -165,8 +165,7 @@ def test_save_load_round_trip_gives_identical_estimates(scenario, config, tmp_pa
     graph = build(config, scenario, false_loops=True)
     graph.remove_loop(graph.loops[1].handle)
     graph.optimize()
-    path = graph.save(tmp_path / "session")
-    assert path.suffix == ".npz"
+    path = graph.save(tmp_path / "graph.bin")
     loaded = PoseGraph.load(path, config)
     original, restored = graph.estimates(), loaded.estimates()
     assert restored.keys() == original.keys()
@@ -195,7 +194,7 @@ def test_second_session_floats_until_its_first_loop(scenario, config):
     np.testing.assert_allclose(graph.T_map_odom, np.eye(4), atol=1e-6)  # not tied to the map yet
     np.testing.assert_allclose(graph.estimates(session=1)[10], odom1[10], atol=1e-6)
     measured = invert_transform(scenario.truth[start + 20]) @ scenario.truth[start + 20]
-    graph.add_loop(20, start + 20, measured, query_session=1, match_session=0)
+    joining = graph.add_loop(20, start + 20, measured, query_session=1, match_session=0)
     np.testing.assert_allclose(graph.T_map_odom, T_map_odom1, atol=1e-4)
     np.testing.assert_allclose(graph.correction(session=1), T_map_odom1, atol=1e-4)
     for k, T in graph.estimates(session=1).items():
@@ -203,9 +202,23 @@ def test_second_session_floats_until_its_first_loop(scenario, config):
     for k, T in graph.estimates(session=0).items():
         np.testing.assert_allclose(T, scenario.truth[k], atol=1e-4)  # the map did not move
     # a saved map loads as another session, and a live session joins it
-    state = graph.to_state()
-    merged = PoseGraph.from_state(config, state, session_offset=5)
+    merged = PoseGraph.from_state(config, graph.to_state(), session_offset=5)
     np.testing.assert_allclose(merged.correction(session=6), T_map_odom1, atol=1e-4)
+    merged.add_keyframe(0, np.eye(4))  # live session 0: floats at its odometry until its first loop
+    np.testing.assert_allclose(merged.T_map_odom, np.eye(4), atol=1e-6)
+    merged.add_loop(0, 3, invert_transform(scenario.truth[3]) @ scenario.truth[5], match_session=5)
+    np.testing.assert_allclose(merged.T_map_sensor(0), scenario.truth[5], atol=1e-4)
+    # without its joining loop session 1 stays where the loop put it (its weak prior moved along)
+    graph.remove_loop(joining)
+    graph.optimize()
+    np.testing.assert_allclose(graph.correction(session=1), T_map_odom1, atol=1e-3)
+
+
+def test_damaged_file_is_refused(scenario, config, tmp_path):
+    path = build(config, scenario, false_loops=False).save(tmp_path / "graph.bin")
+    path.write_bytes(path.read_bytes()[:-10])
+    with pytest.raises(PoseGraphFileError, match="truncated"):
+        PoseGraph.load(path, config)
 
 
 def test_invalid_calls_raise_clear_errors(config):
@@ -230,8 +243,8 @@ def test_invalid_calls_raise_clear_errors(config):
         graph.remove_loop(99)
     with pytest.raises(PoseGraphError, match="lacks"):
         PoseGraph.from_state(config, {"keyframe_ids": np.zeros(1)})  # type: ignore[arg-type]
-    with pytest.raises(FileNotFoundError, match="PoseGraph.save"):
-        PoseGraph.load("/nonexistent/graph.npz", config)
+    with pytest.raises(PoseGraphFileError, match="cannot read pose graph"):
+        PoseGraph.load("/nonexistent/graph.bin", config)
 
 
 def test_empty_graph_has_identity_correction(config):
