@@ -40,6 +40,7 @@
       max_time_gap_s: 10.0
       voxel_size_m: 0.5
       max_points: 20000
+      seed: 0
     scan_context:
       num_rings: 20
       num_sectors: 60
@@ -63,15 +64,15 @@
     icp:
       method: point_to_plane
       max_iterations: 50
-      initial_correspondence_m: 3.0
-      correspondence_decay: 0.7
+      initial_correspondence_m: 5.0
+      correspondence_decay: 0.85
       max_correspondence_m: 1.0
-      convergence_m: 0.0001
-      convergence_deg: 0.001
+      convergence_m: 0.001
+      convergence_deg: 0.01
       voxel_size_m: 0.5
       max_source_points: 4000
       normal_neighbours: 10
-      yaw_seeds: 8
+      yaw_seeds: 12
       seed: 0
     icp_gates:
       min_overlap: 0.5
@@ -108,7 +109,10 @@
       loop_sigma_rot_rad: 0.02
       loop_sigma_trans_m: 0.1
       prior_sigma: 1.0e-06
+      session_prior_sigma_rot_rad: 10.0
+      session_prior_sigma_trans_m: 1000.0
       robust_kernel: cauchy
-      robust_kernel_param: 1.0
+      robust_kernel_param: 3.0
       relinearize_threshold: 0.01
+      relinearize_skip: 1
       extra_iterations: 2

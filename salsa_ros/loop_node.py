@@ -90,11 +90,11 @@ class LoopNode(Node):
 
     def __init__(self, pipeline_factory: PipelineFactory = make_pipeline, node_name: str = NODE_NAME, **node_kwargs):
         super().__init__(node_name, **node_kwargs)
-        self._parameters = NodeParameters(self, on_change=self._on_parameters_changed)
-        settings = self._parameters.node
+        self._config = NodeParameters(self, on_change=self._on_parameters_changed)
+        settings = self._config.node
         self._pipeline_factory = pipeline_factory
         self._pipeline_lock = threading.Lock()
-        self._pipeline = pipeline_factory(self._parameters.pipeline, settings.map_file or None)
+        self._pipeline = pipeline_factory(self._config.pipeline, settings.map_file or None)
         self._gate = InputGate(settings.max_points)
         self._warnings = Throttle(settings.warn_throttle_s)
         self._counters = {name: 0 for name in ("scans_received", "scans_published", "scans_clipped")}
@@ -124,14 +124,14 @@ class LoopNode(Node):
         self.create_subscription(PointCloud2, settings.input_topic, self._on_cloud, cloud_qos, callback_group=scan_group)
         self.get_logger().info(
             f"listening on {self.resolve_topic_name(settings.input_topic)} ({settings.qos_reliability}, depth "
-            f"{settings.qos_depth}); descriptor {self._parameters.pipeline.descriptor}; TF backend {self._tf.backend}"
+            f"{settings.qos_depth}); descriptor {self._config.pipeline.descriptor}; TF backend {self._tf.backend}"
             + (f"; loaded session {settings.map_file}" if settings.map_file else "")
         )
 
     @property
     def settings(self) -> NodeConfig:
         """The validated node-level parameters (current values)."""
-        return self._parameters.node
+        return self._config.node
 
     # --- scans ----------------------------------------------------------------------------
 
@@ -156,7 +156,7 @@ class LoopNode(Node):
             except OdometryError as error:
                 self._skip(Skipped(SkipReason.ODOMETRY_FAILED, f"odometry could not register the scan at {cloud.stamp:.3f} s: {error}"))
                 return
-        settings = self._parameters.node
+        settings = self._config.node
         child = settings.sensor_frame or cloud.frame_id
         stamp = msg.header.stamp
         self._odometry_pub.publish(odometry_msg(result.T_odom_sensor, stamp, settings.odom_frame, child))
@@ -189,8 +189,10 @@ class LoopNode(Node):
         held = self._warnings.allow(skipped.reason)
         if held is not None:
             suffix = f" ({held} more skipped for this reason since the last warning)" if held else ""
-            log = self.get_logger().error if skipped.reason is SkipReason.INTERNAL_ERROR else self.get_logger().warning
-            log(f"skipped a scan: {skipped.detail}{suffix}")
+            if skipped.reason is SkipReason.INTERNAL_ERROR:
+                self.get_logger().error(f"skipped a scan: {skipped.detail}{suffix}")
+            else:
+                self.get_logger().warning(f"skipped a scan: {skipped.detail}{suffix}")
 
     # --- map outputs (service group) ------------------------------------------------------
 
@@ -199,7 +201,7 @@ class LoopNode(Node):
         poses = pipeline.corrected_keyframe_poses()
         live = pipeline.odometry_keyframe_poses()
         stamps = pipeline.keyframe_stamps()
-        settings = self._parameters.node
+        settings = self._config.node
         stamp = self.get_clock().now().to_msg()
         self._path_pub.publish(path_msg({k: T for k, T in poses.items() if k in live}, stamps, stamp, settings.map_frame))
         with self._edges_lock:
@@ -213,7 +215,7 @@ class LoopNode(Node):
     # --- services and parameters ----------------------------------------------------------
 
     def _save(self) -> str:
-        path = self._parameters.node.session_file
+        path = self._config.node.session_file
         self._pipeline.save(path)
         return path
 
@@ -231,11 +233,11 @@ class LoopNode(Node):
         return response
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        settings = self._parameters.node
+        settings = self._config.node
         try:
             with self._pipeline_lock:
                 self._pipeline.close()
-                self._pipeline = self._pipeline_factory(self._parameters.pipeline, settings.map_file or None)
+                self._pipeline = self._pipeline_factory(self._config.pipeline, settings.map_file or None)
                 self._gate.reset()
                 with self._edges_lock:
                     self._edges = []
@@ -250,7 +252,7 @@ class LoopNode(Node):
         return response
 
     def _on_parameters_changed(self, names: set[str]) -> None:
-        settings = self._parameters.node
+        settings = self._config.node
         self._gate.max_points = settings.max_points
         self._warnings.period_s = settings.warn_throttle_s
         pipeline_names = sorted(n for n in names if n not in NodeConfig.model_fields)
@@ -262,7 +264,7 @@ class LoopNode(Node):
     def close(self) -> None:
         """Finish queued keyframes, save the session when ``save_on_shutdown``, stop the worker."""
         with self._pipeline_lock:
-            if self._parameters.node.save_on_shutdown:
+            if self._config.node.save_on_shutdown:
                 try:
                     self.get_logger().info(f"saved the session to {self._save()}")
                 except (OSError, ValueError) as error:

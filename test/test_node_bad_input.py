@@ -22,7 +22,7 @@ from salsa_ros.probe import NodeProbe, spawn_loop_node  # noqa: E402
 from test_node_smoke import STARTUP_S, room_points, scan_at  # noqa: E402
 
 DOMAIN_ID = 44  # this module's private ROS domain
-MAX_POINTS = 20_000
+MAX_POINTS = 50_000
 SHM = Path("/dev/shm")
 
 
@@ -41,23 +41,24 @@ def _mapped_somewhere(name: str) -> bool:
 
 
 def _bad_inputs(world: np.ndarray):
-    """(description, message, expected counter) in order; stamps interleave with the good scans."""
-    empty = cloud_msg(PointCloud(points=np.zeros((0, 3)), stamp=200.05, frame_id="lidar"))
-    all_nan = cloud_msg(PointCloud(points=np.full((500, 3), np.nan), stamp=200.15, frame_id="lidar"))
-    missing_z = cloud_msg(PointCloud(points=np.ones((500, 3)), stamp=200.25, frame_id="lidar"))
+    """(description, message, expected counter); the k-th is sent 0.05 s after the k-th good scan."""
+    scan = scan_at(world, 0)[0].points
+
+    def at(k: int, points: np.ndarray, frame_id: str = "lidar"):
+        return cloud_msg(PointCloud(points=points, stamp=200.05 + 0.1 * k, frame_id=frame_id))
+
+    missing_z = at(2, np.ones((500, 3)))
     missing_z.fields = [f for f in missing_z.fields if f.name != "z"] + [PointField(name="w", offset=8, datatype=PointField.FLOAT32, count=1)]
-    truncated = cloud_msg(scan_at(world, 4)[0])
-    truncated.header.stamp.sec, truncated.header.stamp.nanosec = 200, 350_000_000
+    truncated = at(3, scan)
     truncated.data = array.array("B", bytes(truncated.data)[:-7])
-    backwards = cloud_msg(PointCloud(points=scan_at(world, 4)[0].points, stamp=150.0, frame_id="lidar"))
-    other_frame = cloud_msg(PointCloud(points=scan_at(world, 4)[0].points, stamp=200.45, frame_id="another_lidar"))
+    backwards = cloud_msg(PointCloud(points=scan, stamp=150.0, frame_id="lidar"))
     return [
-        ("empty", empty, "skipped_empty"),
-        ("all NaN", all_nan, "skipped_empty"),
+        ("empty", at(0, np.zeros((0, 3))), "skipped_empty"),
+        ("all NaN", at(1, np.full((500, 3), np.nan)), "skipped_empty"),
         ("no z field", missing_z, "skipped_malformed"),
         ("data length mismatch", truncated, "skipped_malformed"),
         ("stamp going backwards", backwards, "skipped_stamp_not_increasing"),
-        ("frame_id changed", other_frame, "skipped_frame_id_changed"),
+        ("frame_id changed", at(5, scan, frame_id="another_lidar"), "skipped_frame_id_changed"),
     ]
 
 
@@ -88,7 +89,8 @@ def test_bad_inputs_are_skipped_and_the_node_keeps_publishing(tmp_path: Path):
         assert probe.wait_for(lambda: len(probe.odometry) == good_sent, 10.0), log_path.read_text()
         assert process.poll() is None, "the node died"
 
-        expected = {"skipped_empty": 2, "skipped_malformed": 2, "skipped_stamp_not_increasing": 1, "skipped_frame_id_changed": 1, "scans_clipped": 1}
+        expected = {counter: sum(c == counter for *_, c in bad) for *_, counter in bad} | {"scans_clipped": 1}
+        assert expected["skipped_empty"] == 2 and expected["skipped_malformed"] == 2
         assert probe.wait_for(lambda: all(probe.latest_diagnostics().get(k) == str(v) for k, v in expected.items()), 10.0), (
             probe.latest_diagnostics(), log_path.read_text()
         )

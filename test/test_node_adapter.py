@@ -1,0 +1,167 @@
+"""The node's adapter logic over a scripted fake pipeline, in one process: what is published when,
+loop markers, odometry failures and internal errors counted, parameter changes, reset, save."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from salsa_core.geometry import make_transform
+from salsa_core.odometry import OdometryError
+from salsa_core.pipeline import PipelineStats
+from salsa_core.types import DescriptorMatch, LoopCandidate, LoopDecision, PointCloud, ScanResult
+
+rclpy = pytest.importorskip("rclpy")
+
+from rclpy.executors import MultiThreadedExecutor  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+
+from salsa_ros.loop_node import LoopNode  # noqa: E402
+from salsa_ros.messages import cloud_msg  # noqa: E402
+from salsa_ros.probe import NodeProbe  # noqa: E402
+
+DOMAIN_ID = 46  # this module's private ROS domain
+LOOP_SCAN = 6
+CORRECTION = make_transform(translation=[0.0, 0.5, 0.0])
+
+
+class FakePipeline:
+    """Odometry moves 1 m along x per scan; every even scan is a keyframe; scan LOOP_SCAN closes
+    a loop to keyframe 0 (and a rejected candidate to keyframe 2) and shifts map->odom."""
+
+    instances: list[FakePipeline] = []
+
+    def __init__(self, config, map_file):
+        self.config, self.map_file = config, map_file
+        self.scans, self.poses, self.stamps = 0, {}, {}
+        self.T_map_odom = np.eye(4)
+        self.saved: list[str] = []
+        self.closed = False
+        FakePipeline.instances.append(self)
+
+    def process_scan(self, points, times, stamp):
+        if len(points) < 10:
+            raise OdometryError(f"only {len(points)} points")
+        if points[0, 0] == 999.0:
+            raise RuntimeError("scripted failure")
+        T_odom_sensor = make_transform(translation=[float(self.scans), 0.0, 0.0])
+        keyframe = self.scans if self.scans % 2 == 0 else None
+        loops = ()
+        if keyframe is not None:
+            self.poses[keyframe], self.stamps[keyframe] = T_odom_sensor, stamp
+        if self.scans == LOOP_SCAN:
+            self.T_map_odom = CORRECTION
+            loops = (
+                LoopDecision(LoopCandidate(LOOP_SCAN, 0, 0, DescriptorMatch(0.1)), True, np.eye(4)),
+                LoopDecision(LoopCandidate(LOOP_SCAN, 2, 1, DescriptorMatch(0.2)), False),
+            )
+        self.scans += 1
+        return ScanResult(stamp, T_odom_sensor, self.T_map_odom.copy(), self.T_map_odom @ T_odom_sensor, keyframe, loops)
+
+    def corrected_keyframe_poses(self):
+        return {k: self.T_map_odom @ T for k, T in self.poses.items()}
+
+    def odometry_keyframe_poses(self):
+        return dict(self.poses)
+
+    def keyframe_stamps(self):
+        return dict(self.stamps)
+
+    def stats(self):
+        return PipelineStats(scans=self.scans, keyframes=len(self.poses), queue_depth=0, keyframes_dropped=0, loops_accepted=1, loops_rejected=1)
+
+    def save(self, path):
+        Path(path).write_text("session")
+        self.saved.append(str(path))
+
+    def close(self):
+        self.closed = True
+
+
+def _cloud(k: int, n: int = 100, first_x: float = 1.0) -> PointCloud:
+    points = np.random.default_rng(k).uniform(-10, 10, (n, 3))
+    points[0, 0] = first_x
+    return PointCloud(points=points, stamp=50.0 + 0.1 * k, frame_id="velodyne")
+
+
+@pytest.fixture
+def running(tmp_path: Path):
+    FakePipeline.instances.clear()
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=DOMAIN_ID)
+    node = LoopNode(
+        pipeline_factory=FakePipeline,
+        context=context,
+        cli_args=["--ros-args", "-p", "qos_reliability:=reliable", "-p", "qos_depth:=50", "-p", f"session_file:={tmp_path / 's.bin'}",
+                  "-p", "diagnostics_period_s:=0.2", "-p", "sensor_frame:=base_link"],
+    )
+    executor = MultiThreadedExecutor(num_threads=3, context=context)
+    executor.add_node(node)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    probe = NodeProbe(DOMAIN_ID)
+    assert probe.wait_for_node(30.0)
+    yield node, probe, tmp_path
+    probe.close()
+    executor.shutdown()
+    spinner.join()
+    node.close()
+    node.destroy_node()
+    rclpy.shutdown(context=context)
+
+
+def test_outputs_follow_the_pipeline(running):
+    node, probe, _ = running
+    for k in range(LOOP_SCAN + 2):
+        probe.publish(cloud_msg(_cloud(k)))
+        assert probe.wait_for(lambda: len(probe.corrected) == k + 1, 5.0)
+    odometry, corrected = probe.odometry[-1].msg, probe.corrected[-1].msg
+    assert (odometry.header.frame_id, odometry.child_frame_id) == ("odom", "base_link")
+    assert odometry.pose.pose.position.x == LOOP_SCAN + 1 and odometry.pose.pose.position.y == 0.0
+    assert corrected.header.frame_id == "map" and corrected.pose.pose.position.y == 0.5  # map->odom applied
+    assert probe.corrected[LOOP_SCAN - 1].msg.pose.pose.position.y == 0.0  # before the loop
+
+    assert probe.wait_for(lambda: probe.markers and probe.markers[-1].msg.markers[0].points, 5.0)
+    accepted = probe.markers[-1].msg.markers[0]
+    assert [(p.x, p.y) for p in accepted.points] == [(6.0, 0.5), (0.0, 0.5)]
+    assert len(probe.markers[-1].msg.markers) == 1, "rejected candidates are hidden by default"
+    assert probe.wait_for(lambda: probe.paths and len(probe.paths[-1].msg.poses) == 4, 5.0)
+    path = probe.paths[-1].msg
+    assert [p.pose.position.x for p in path.poses] == [0.0, 2.0, 4.0, 6.0]
+    assert all(p.pose.position.y == 0.5 for p in path.poses) and path.poses[1].header.stamp.nanosec == 200_000_000
+
+    result = node.set_parameters([Parameter("publish_rejected", value=True)])[0]
+    assert result.successful
+    probe.publish(cloud_msg(_cloud(LOOP_SCAN + 2)))  # a keyframe: map outputs again, now with rejected edges
+    assert probe.wait_for(lambda: len(probe.markers[-1].msg.markers) == 2, 5.0)
+    rejected = probe.markers[-1].msg.markers[1]
+    assert rejected.ns == "rejected" and [(p.x, p.y) for p in rejected.points] == [(6.0, 0.5), (2.0, 0.5)]
+
+
+def test_failures_are_counted_and_the_node_goes_on(running):
+    _, probe, _ = running
+    probe.publish(cloud_msg(_cloud(0, n=5)))  # odometry refuses it
+    probe.publish(cloud_msg(_cloud(1, first_x=999.0)))  # the pipeline raises an unexpected error
+    probe.publish(cloud_msg(_cloud(2)))
+    assert probe.wait_for(lambda: len(probe.odometry) == 1, 5.0)
+    assert probe.wait_for(
+        lambda: probe.latest_diagnostics().get("skipped_odometry_failed") == "1" and probe.latest_diagnostics().get("skipped_internal_error") == "1",
+        5.0,
+    ), probe.latest_diagnostics()
+
+
+def test_reset_applies_changed_pipeline_parameters_and_save_writes_the_file(running):
+    node, probe, tmp_path = running
+    assert node.set_parameters([Parameter("odometry.voxel_size_m", value=0.25)])[0].successful
+    assert FakePipeline.instances[-1].config.odometry.voxel_size_m == 1.0, "pipeline parameters wait for ~/reset"
+    saved = probe.call("save_session")
+    assert saved.success and (tmp_path / "s.bin").read_text() == "session"
+    first = FakePipeline.instances[-1]
+    reset = probe.call("reset")
+    assert reset.success, reset.message
+    assert first.closed and FakePipeline.instances[-1] is not first
+    assert FakePipeline.instances[-1].config.odometry.voxel_size_m == 0.25
+    assert probe.wait_for(lambda: probe.paths and len(probe.paths[-1].msg.poses) == 0, 5.0), "reset publishes an empty path"
