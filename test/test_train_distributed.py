@@ -1,0 +1,79 @@
+"""Data-parallel training: torchrun with 2 CPU processes on gloo trains the same model as 1 process."""
+
+import csv
+import json
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import torch
+
+from salsa_core.config.train import TrainConfig
+from salsa_core.train.checkpoint import load_train_state
+
+WORKER = textwrap.dedent(
+    """
+    import json, os, sys
+    import torch
+    from salsa_core.config.train import TrainConfig
+    from salsa_core.train.datasets import TrainingSet
+    from salsa_core.train.toy import PointMlpModel, toy_sequence
+    from salsa_core.train.trainer import train
+
+    config = TrainConfig.model_validate(json.loads(open(sys.argv[1]).read()))
+    torch.manual_seed(0)
+    result = train(config, TrainingSet([toy_sequence(0), toy_sequence(1)]), sys.argv[2], model=PointMlpModel())
+    torch.save(result.model.state_dict(), f"{sys.argv[2]}/rank{os.environ.get('RANK', '0')}.pt")
+    """
+)
+
+
+def _config(tmp_path):
+    config = TrainConfig.model_validate(
+        {
+            "seed": 3,
+            "progress": False,
+            "num_threads": 1,
+            "preprocess": {"ground_height_m": None},
+            # every query kept (margin 4 on unit vectors): batches of 4, 4, 2 split evenly over 2 processes
+            "triplets": {"positive_radius_m": 3.0, "negative_radius_m": 8.0, "queries_per_subset": 10, "negatives_per_subset": 8, "mining_margin": 4.0},
+            # no subsampling inside the local loss, so both runs see the same pairs
+            "loss": {"max_positive_pairs": 100000, "hard_negative_samples": 100000},
+            "augment": {"enabled": False},
+            "optim": {"epochs": 2, "batch_size": 4},
+        }
+    )
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(config.model_dump(mode="json")))
+    return path
+
+
+def _run(command, tmp_path):
+    completed = subprocess.run(command, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert completed.returncode == 0, completed.stdout[-3000:] + completed.stderr[-3000:]
+
+
+def test_torchrun_two_cpu_processes_match_one_process(tmp_path):
+    script = tmp_path / "worker.py"
+    script.write_text(WORKER)
+    config = _config(tmp_path)
+    _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script), str(config), str(tmp_path / "ddp")], tmp_path)
+    _run([sys.executable, str(script), str(config), str(tmp_path / "single")], tmp_path)
+
+    rank0 = torch.load(tmp_path / "ddp" / "rank0.pt", weights_only=True)
+    rank1 = torch.load(tmp_path / "ddp" / "rank1.pt", weights_only=True)
+    single = torch.load(tmp_path / "single" / "rank0.pt", weights_only=True)
+    for name, value in rank0.items():
+        torch.testing.assert_close(rank1[name], value, rtol=0, atol=0, msg=f"ranks disagree on {name}")
+        # Adam turns float-rounding differences of near-zero gradients into ~1e-4 weight differences
+        torch.testing.assert_close(value, single[name], rtol=0, atol=1e-3, msg=f"DDP and single-process differ on {name}")
+    ddp_log = list(csv.DictReader((tmp_path / "ddp" / "train_log.csv").open()))
+    single_log = list(csv.DictReader((tmp_path / "single" / "train_log.csv").open()))
+    assert [r["step"] for r in ddp_log] == [r["step"] for r in single_log] and len(ddp_log) >= 6
+    for ours, reference in zip(ddp_log, single_log):
+        assert float(ours["loss"]) == pytest.approx(float(reference["loss"]), rel=1e-4)
+    assert float(ddp_log[-1]["loss"]) < float(ddp_log[0]["loss"])
+    state = load_train_state(tmp_path / "ddp" / "checkpoints" / "final.pt")
+    assert state.metadata["world_size"] == 2 and state.metadata["trained_steps"] > 0
+    assert TrainConfig.model_validate(state.train_config).optim.batch_size == 4
