@@ -211,3 +211,19 @@ def test_config_fields_reach_kiss_icp():
     assert kiss.registration.max_num_iterations == 42 and kiss.registration.convergence_criterion == 0.002
     assert kiss.adaptive_threshold.initial_threshold == 1.5 and kiss.adaptive_threshold.min_motion_th == 0.2
     assert kiss.adaptive_threshold.fixed_threshold == 0.9
+
+
+@pytest.mark.parametrize("first", [94, 198])
+def test_real_kitti_frame_pair_matches_ground_truth(shared_data, first):
+    from salsa_core.io.kitti import read_kitti_bin
+    from salsa_core.io.trajectory import read_kitti_poses
+    from salsa_core.sim.trajectory import KITTI_T_CAM_VELO
+
+    poses = read_kitti_poses(shared_data / "kitti00" / "poses.txt")  # T_cam0_cam
+    odometry = KissOdometry(OdometryConfig())
+    for frame in (first, first + 1):
+        result = odometry.register(read_kitti_bin(shared_data / "kitti00" / "velodyne" / f"{frame:06d}.bin").points)
+    truth = invert_transform(KITTI_T_CAM_VELO) @ invert_transform(poses[first]) @ poses[first + 1] @ KITTI_T_CAM_VELO
+    error = invert_transform(truth) @ result.T_odom_sensor
+    assert np.linalg.norm(truth[:3, 3]) > 0.3  # the car moved
+    assert np.linalg.norm(error[:3, 3]) < 0.1 and np.rad2deg(rotation_angle(error)) < 0.5
