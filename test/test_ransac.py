@@ -6,7 +6,8 @@ import pytest
 from salsa_core.config.verification import RansacConfig
 from salsa_core.geometry import invert_transform, make_transform, rotation_angle, transform_points, yaw_matrix
 from salsa_core.verification.kabsch import kabsch_transform
-from salsa_core.verification.matching import mutual_nearest_neighbours, normalize_features, uniform_subsample
+from salsa_core.verification.matching import mutual_nearest_neighbours, normalize_features
+from salsa_core.verification.sampling import uniform_subsample
 from salsa_core.verification.ransac import ransac_pose, required_iterations
 
 

@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 from salsa_core.config.verification import IcpConfig
 from salsa_core.geometry import as_transform, rotation_angle, transform_points, voxel_downsample
 from salsa_core.verification.kabsch import kabsch_transform
-from salsa_core.verification.matching import uniform_subsample
+from salsa_core.verification.sampling import uniform_subsample
 
 logger = logging.getLogger(__name__)
 

@@ -1,12 +1,17 @@
-"""Correspondences in local-feature space and uniform subsampling of keypoints."""
+"""Correspondences in local-feature space (cosine similarity of L2-normalised features).
+
+The similarity products run in torch: numpy's threaded BLAS slows down by an order of magnitude
+when it competes with torch's OpenMP worker threads in the same process (measured on 2 cores).
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
-_ROW_BLOCK = 1024  # rows of the similarity matrix held at once: memory _ROW_BLOCK * Nb * 4 bytes
+_ROW_BLOCK = 1024  # rows of the similarity matrix held at once: memory _ROW_BLOCK * Nt * 4 bytes
 
 
 @dataclass(frozen=True)
@@ -34,16 +39,6 @@ def normalize_features(features: np.ndarray) -> np.ndarray:
     return features / np.maximum(norms, np.finfo(np.float32).tiny)
 
 
-def uniform_subsample(count: int, limit: int, rng: np.random.Generator) -> np.ndarray:
-    """(min(count, limit),) int64 sorted indices drawn uniformly without replacement from range(count).
-
-    Every point has the same chance of being kept (no truncation by input order).
-    """
-    if count <= limit:
-        return np.arange(count, dtype=np.int64)
-    return np.sort(rng.choice(count, size=limit, replace=False)).astype(np.int64)
-
-
 def nearest_neighbours(query_features: np.ndarray, reference_features: np.ndarray) -> np.ndarray:
     """For each query row, the index of the most similar reference row (cosine similarity).
 
@@ -52,9 +47,13 @@ def nearest_neighbours(query_features: np.ndarray, reference_features: np.ndarra
         reference_features: (Nr, D) L2-normalised float32, Nr >= 1.
 
     Returns:
-        (Nq,) int64 indices into ``reference_features``. Memory: Nq * Nr * 4 bytes.
+        (Nq,) int64 indices into ``reference_features`` (ties: any of the best). Memory: 1024 * Nr * 4 bytes.
     """
-    return np.argmax(query_features @ reference_features.T, axis=1).astype(np.int64)
+    query = torch.from_numpy(np.ascontiguousarray(query_features, dtype=np.float32))
+    reference = torch.from_numpy(np.ascontiguousarray(reference_features, dtype=np.float32))
+    # torch.max(dim=1) measured several times faster than torch.argmax(dim=1) here
+    nearest = [torch.max(block @ reference.T, dim=1).indices for block in torch.split(query, _ROW_BLOCK)]
+    return torch.cat(nearest).numpy().astype(np.int64) if nearest else np.zeros(0, dtype=np.int64)
 
 
 def mutual_nearest_neighbours(source_features: np.ndarray, target_features: np.ndarray) -> Correspondences:
@@ -65,24 +64,14 @@ def mutual_nearest_neighbours(source_features: np.ndarray, target_features: np.n
         target_features: (Nt, D) L2-normalised float32.
 
     Returns:
-        Correspondences with K <= min(Ns, Nt) pairs, sorted by source index. The similarity
-        matrix is processed in row blocks: memory 1024 * Nt * 4 bytes.
+        Correspondences with K <= min(Ns, Nt) pairs, sorted by source index. Two row-blocked
+        similarity passes (source -> target, target -> source): memory 1024 * max(Ns, Nt) * 4 bytes.
     """
-    ns, nt = source_features.shape[0], target_features.shape[0]
-    if ns == 0 or nt == 0:
+    if source_features.shape[0] == 0 or target_features.shape[0] == 0:
         empty = np.zeros(0, dtype=np.int64)
         return Correspondences(empty, empty)
-    source_to_target = np.empty(ns, dtype=np.int64)
-    best_similarity = np.full(nt, -np.inf, dtype=np.float32)
-    target_to_source = np.zeros(nt, dtype=np.int64)
-    for start in range(0, ns, _ROW_BLOCK):
-        similarity = source_features[start:start + _ROW_BLOCK] @ target_features.T  # (b, Nt)
-        source_to_target[start:start + similarity.shape[0]] = np.argmax(similarity, axis=1)
-        block_best = np.argmax(similarity, axis=0)  # (Nt,)
-        block_value = similarity[block_best, np.arange(nt)]
-        improved = block_value > best_similarity
-        best_similarity[improved] = block_value[improved]
-        target_to_source[improved] = block_best[improved] + start
-    source = np.arange(ns, dtype=np.int64)
-    mutual = target_to_source[source_to_target] == source
-    return Correspondences(source[mutual], source_to_target[mutual])
+    source_to_target = nearest_neighbours(source_features, target_features)
+    target_to_source = nearest_neighbours(target_features, source_features)
+    index = np.arange(source_features.shape[0], dtype=np.int64)
+    mutual = target_to_source[source_to_target] == index
+    return Correspondences(index[mutual], source_to_target[mutual])

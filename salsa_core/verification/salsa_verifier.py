@@ -25,7 +25,8 @@ from salsa_core.types import GateFailure, Keyframe, LoopCandidate, LoopDecision
 from salsa_core.verification.gates import alignment_failure, odometry_failure, per_candidate_odometry
 from salsa_core.geometry import invert_transform
 from salsa_core.verification.icp import IcpTarget, alignment_quality, icp_align, prepare_source, prepare_target
-from salsa_core.verification.matching import mutual_nearest_neighbours, normalize_features, uniform_subsample
+from salsa_core.verification.matching import mutual_nearest_neighbours, normalize_features
+from salsa_core.verification.sampling import uniform_subsample
 from salsa_core.verification.ransac import RansacResult, ransac_pose
 from salsa_core.verification.spectral_gv import SpectralGV
 

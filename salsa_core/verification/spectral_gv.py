@@ -23,7 +23,8 @@ import numpy as np
 import torch
 
 from salsa_core.config.verification import SpectralGVConfig
-from salsa_core.verification.matching import nearest_neighbours, normalize_features, uniform_subsample
+from salsa_core.verification.matching import nearest_neighbours, normalize_features
+from salsa_core.verification.sampling import uniform_subsample
 
 logger = logging.getLogger(__name__)
 

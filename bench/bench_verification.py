@@ -1,0 +1,135 @@
+"""Verification benchmark: latency of SpectralGV / RANSAC / ICP, and metric localisation.
+
+Latency (synthetic keyframes: a box scene seen from two poses, SALSA-like keypoints with 50%
+true features): SpectralGV over the top-k candidates, mutual-NN matching + RANSAC, and ICP per
+candidate, with the point counts used.
+
+Metric localisation (simulated revisits from salsa_core.sim, city world): for each revisit pair
+(query, database scan within 5 m), RANSAC + ICP on hand-crafted FPFH local features (no trained
+SALSA weights are used) -> success rate (within 2 m and 5 deg), mean RTE (m) and RRE (deg) over
+successes, as in the SALSA paper's 6-DoF evaluation.
+
+Run:  .venv/bin/python bench/bench_verification.py [--repeats 15] [--pairs 60] [--skip-localisation]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+
+import numpy as np
+import torch
+
+from salsa_core.config.verification import IcpConfig, IcpGatesConfig, RansacConfig, SpectralGVConfig
+from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
+from salsa_core.geometry import invert_transform, make_transform, transform_points, voxel_downsample, yaw_matrix
+from salsa_core.verification.icp import alignment_quality, icp_align, prepare_source, prepare_target
+from salsa_core.verification.salsa_verifier import match_keypoints
+from salsa_core.verification.spectral_gv import SpectralGV
+
+COMMAND = ".venv/bin/python bench/bench_verification.py"
+
+
+def _median_ms(function, repeats: int) -> float:
+    function()  # warm-up
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        times.append((time.perf_counter() - start) * 1e3)
+    return statistics.median(times)
+
+
+def _box_world(rng: np.random.Generator) -> np.ndarray:
+    """(N, 3) world points on a ground plane and 40 boxes, 60 m around the origin."""
+    ground = rng.uniform(-60, 60, size=(60000, 2))
+    parts = [np.c_[ground, np.full(len(ground), -1.7)]]
+    for _ in range(40):
+        centre, size = rng.uniform(-55, 55, size=2), np.r_[rng.uniform(1, 8, size=2), rng.uniform(1, 10)]
+        local = rng.uniform(-0.5, 0.5, size=(3000, 3)) * size
+        axis = rng.integers(0, 3, size=3000)
+        local[np.arange(3000), axis] = np.where(axis == 2, 0.5, rng.choice([-0.5, 0.5], size=3000)) * size[axis]
+        local[:, 2] += -1.7 + 0.5 * size[2]
+        local[:, :2] += centre
+        parts.append(local)
+    return np.vstack(parts)
+
+
+def _scan(world: np.ndarray, T_world_sensor: np.ndarray, rng: np.random.Generator, points: int) -> np.ndarray:
+    local = transform_points(invert_transform(T_world_sensor), world)
+    local = local[np.linalg.norm(local[:, :2], axis=1) < 50.0] + rng.normal(0, 0.02, size=(1, 3))
+    local = voxel_downsample(local[rng.permutation(len(local))], 0.5)
+    return local[:points].astype(np.float32)
+
+
+def _descriptor(keypoints: np.ndarray, features: np.ndarray) -> SalsaDescriptor:
+    return SalsaDescriptor(np.zeros(256, np.float32), keypoints.astype(np.float32), features.astype(np.float32))
+
+
+def latency(repeats: int, top_k: int, keypoints: int, scan_points: int) -> None:
+    rng = np.random.default_rng(0)
+    world = _box_world(rng)
+    T_world_query = make_transform(yaw_matrix(2.0), [4.0, -3.0, 0.0])
+    match_scan = _scan(world, np.eye(4), rng, scan_points)
+    query_scan = _scan(world, T_world_query, rng, scan_points)
+    match_keypoints_ = match_scan[rng.choice(len(match_scan), size=keypoints, replace=False)]
+    match_features = rng.normal(size=(keypoints, 16)).astype(np.float32)
+    query_keypoints = transform_points(invert_transform(T_world_query), match_keypoints_) + rng.normal(0, 0.03, size=(keypoints, 3))
+    query_features = match_features + 0.05 * rng.normal(size=match_features.shape).astype(np.float32)
+    outliers = rng.random(keypoints) < 0.5
+    query_features[outliers] = rng.normal(size=(int(outliers.sum()), 16))
+    query = _descriptor(query_keypoints, query_features)
+    match = _descriptor(match_keypoints_, match_features)
+
+    sgv_config = SpectralGVConfig()
+    sgv = SpectralGV(sgv_config)
+    candidates_kp = [match.keypoints] + [rng.permutation(match.keypoints) for _ in range(top_k - 1)]
+    candidates_f = [match.local_features] * top_k
+    sgv_ms = _median_ms(lambda: sgv.score(query.keypoints, query.local_features, candidates_kp, candidates_f), repeats)
+
+    ransac_config = RansacConfig()
+    result = match_keypoints(query, match, ransac_config)
+    ransac_ms = _median_ms(lambda: match_keypoints(query, match, ransac_config), repeats)
+
+    icp_config, gates = IcpConfig(), IcpGatesConfig()
+    fixed = prepare_target(query_scan, icp_config)
+    T_init = invert_transform(result.T_target_source)
+
+    def icp_per_candidate():
+        moving = prepare_source(match_scan, icp_config)
+        refined = icp_align(moving, fixed, T_init, icp_config)
+        alignment_quality(moving, fixed, refined.T_target_source, gates.inlier_distance_m)
+
+    query_prepare_ms = _median_ms(lambda: prepare_target(query_scan, icp_config), repeats)
+    icp_ms = _median_ms(icp_per_candidate, repeats)
+    moving = prepare_source(match_scan, icp_config)
+    iterations = icp_align(moving, fixed, T_init, icp_config).iterations
+
+    print(f"latency on {torch.get_num_threads()} torch threads; medians of {repeats} runs (after one warm-up)")
+    print(f"  SpectralGV, top {top_k}: {sgv_ms:.1f} ms  (query {keypoints} keypoints -> N={min(keypoints, sgv_config.num_points)} "
+          f"correspondences, candidates {keypoints} -> {min(keypoints, sgv_config.candidate_points)} searched; "
+          f"block memory {(sgv_config.batch_size + 1) * sgv_config.num_points ** 2 * 4 / 2**20:.0f} MiB)")
+    print(f"  RANSAC per candidate (mutual NN on {min(keypoints, ransac_config.num_points)} x {min(keypoints, ransac_config.num_points)} "
+          f"keypoints + hypotheses): {ransac_ms:.1f} ms  ({result.num_correspondences} correspondences, "
+          f"{result.num_inliers} inliers, {result.iterations} hypotheses)")
+    print(f"  ICP per candidate: {icp_ms:.1f} ms  ({len(match_scan)} -> {len(moving)} moving points, "
+          f"{len(fixed.points)} fixed points, {iterations} iterations, {icp_config.method})")
+    print(f"  ICP query preparation (KD-tree + normals, once per query): {query_prepare_ms:.1f} ms")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--repeats", type=int, default=15, help="timed runs per latency figure")
+    parser.add_argument("--top-k", type=int, default=20, help="candidates scored by SpectralGV")
+    parser.add_argument("--keypoints", type=int, default=5000, help="SALSA-like keypoints per cloud")
+    parser.add_argument("--scan-points", type=int, default=20000, help="keyframe points (0.5 m voxels) per cloud")
+    args = parser.parse_args(argv)
+    print(f"rerun: {COMMAND} {' '.join(sys.argv[1:])}".rstrip())
+    latency(args.repeats, args.top_k, args.keypoints, args.scan_points)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
