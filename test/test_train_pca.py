@@ -1,0 +1,56 @@
+"""PCA whitening fitted on training descriptors, stored in the checkpoint, reproduced exactly on reload."""
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from salsa_core.config.train import TrainConfig
+from salsa_core.descriptor.model import SalsaModel, SalsaModelConfig, VoxelBatch
+from salsa_core.train.batches import describe_frames, prepare_cloud
+from salsa_core.train.checkpoint import TrainProgress, TrainState, load_train_state, model_config_of, save_train_state
+from salsa_core.train.datasets import TrainingSet
+from salsa_core.train.pca import fit_pca
+from salsa_core.train.toy import toy_sequence
+from salsa_core.train.trainer import build_training_model
+
+TINY = {"channels": [16, 16], "head_dim": 8, "block_reps": 1, "num_tokens": 16, "fuser_depth": 1, "mixer_tokens": 8, "mixer_channels": 4, "local_dim": 8, "pca_dim": 6}
+
+
+@pytest.fixture
+def setup(tmp_path):
+    config = TrainConfig.model_validate({"model": TINY, "preprocess": {"ground_height_m": None}})
+    model = build_training_model(config)
+    state = TrainState(model.state_dict(), model_config_of(model), {}, {}, TrainProgress(), config.model_dump(mode="json"), {"note": "x"})
+    path = save_train_state(tmp_path / "trained.pt", state)
+    return config, model, path, TrainingSet([toy_sequence(0, scans=8), toy_sequence(1, scans=8)])
+
+
+def test_fit_pca_whitens_the_training_descriptors_and_round_trips(setup, tmp_path):
+    config, _, path, training_set = setup
+    fit = fit_pca(path, training_set, tmp_path / "pca.pt", batch_size=8)
+    assert (fit.num_descriptors, fit.in_dim, fit.out_dim) == (16, 32, 6)
+
+    state = load_train_state(fit.checkpoint)
+    assert state.metadata["note"] == "x" and state.metadata["pca"]["num_descriptors"] == 16
+    model = SalsaModel(SalsaModelConfig.from_dict(state.model_config))
+    model.load_state_dict(state.model_state)
+    raw = describe_frames(model, training_set, np.arange(16), config.preprocess, 8)
+    projected = F.linear(torch.from_numpy(raw).double(), model.pca.weight.double(), model.pca.bias.double()).numpy()
+    np.testing.assert_allclose(projected.mean(axis=0), 0.0, atol=1e-4)
+    np.testing.assert_allclose(np.cov(projected.T), np.eye(6), atol=1e-3)
+
+    again = SalsaModel(SalsaModelConfig.from_dict(load_train_state(fit.checkpoint).model_config))
+    again.load_state_dict(load_train_state(fit.checkpoint).model_state)
+    batch = VoxelBatch.from_clouds([prepare_cloud(training_set.load(i), config.preprocess) for i in range(3)])
+    model.eval(), again.eval()
+    with torch.no_grad():
+        first, second = model(batch), again(batch)
+    assert torch.equal(first.global_descriptor, second.global_descriptor)
+    assert torch.equal(first.local_features, second.local_features)
+
+
+def test_fit_pca_needs_more_frames_than_dimensions(setup, tmp_path):
+    _, _, path, _ = setup
+    with pytest.raises(ValueError, match="needs more than 6 frames"):
+        fit_pca(path, TrainingSet([toy_sequence(0, scans=6)]), tmp_path / "pca.pt")
