@@ -1,0 +1,152 @@
+"""Active voxels of a batch of clouds at one U-Net level, and their cached neighbour maps.
+
+Voxels are addressed by (cloud index, x, y, z) packed into one int64 key; neighbours are found
+by ``searchsorted`` on the sorted keys. Each map is computed once per level and reused by every
+convolution of that level (and, transposed, by the inverse convolution).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from functools import cached_property
+
+import torch
+
+_AXIS_BITS = 18  # bits per grid axis in a voxel key (coordinates + 1 must stay below 2**18)
+_BATCH_BITS = 63 - 3 * _AXIS_BITS  # bits left for the cloud index
+
+
+@dataclass(frozen=True)
+class KernelMap:
+    """Input -> output voxel pairs of a sparse convolution, grouped by kernel offset.
+
+    Pairs of kernel offset ``k`` are ``in_index[bounds[k]:bounds[k+1]]`` ->
+    ``out_index[bounds[k]:bounds[k+1]]``: output voxel ``o`` receives ``W[k]`` applied to input
+    voxel ``i``. Offset ``k`` enumerates the kernel cells x-major: ``k = (dx * s + dy) * s + dz``
+    for a kernel of side ``s`` with ``dx, dy, dz`` in ``[0, s)``.
+
+    Attributes:
+        in_index: (P,) int64 input voxel of each pair.
+        out_index: (P,) int64 output voxel of each pair.
+        bounds: (K + 1,) python ints, start of each offset's pairs, then P.
+        num_in: number of input voxels.
+        num_out: number of output voxels.
+    """
+
+    in_index: torch.Tensor
+    out_index: torch.Tensor
+    bounds: tuple[int, ...]
+    num_in: int
+    num_out: int
+
+    @property
+    def kernel_volume(self) -> int:
+        return len(self.bounds) - 1
+
+    def transposed(self) -> KernelMap:
+        """The same pairs with inputs and outputs swapped (for the inverse convolution)."""
+        return KernelMap(self.out_index, self.in_index, self.bounds, self.num_out, self.num_in)
+
+
+def _group_by_offset(offset: torch.Tensor, in_index: torch.Tensor, out_index: torch.Tensor, volume: int, num_in: int, num_out: int) -> KernelMap:
+    """Sort pairs by their kernel offset (stable, so each group keeps its output order)."""
+    order = torch.argsort(offset, stable=True)
+    counts = torch.bincount(offset, minlength=volume)
+    bounds = [0] + torch.cumsum(counts, 0).tolist()
+    return KernelMap(in_index[order], out_index[order], tuple(bounds), num_in, num_out)
+
+
+class SparseLevel:
+    """The active voxels of one level, for a batch of clouds.
+
+    Args:
+        coords: (N, 3) int64 non-negative voxel grid coordinates of this level.
+        batch: (N,) int64 cloud index of each voxel, in [0, num_clouds).
+        xyz: (N, 3) float32 position of each voxel in metres, sensor frame (the kept point at the
+            first level, the mean of the merged voxels' positions below).
+        num_clouds: number of clouds in the batch.
+
+    Voxels must be unique per cloud. Neighbour maps are built on first use and cached.
+    """
+
+    def __init__(self, coords: torch.Tensor, batch: torch.Tensor, xyz: torch.Tensor, num_clouds: int) -> None:
+        if coords.shape[0] and int(coords.max()) + 2 >= 1 << _AXIS_BITS:
+            raise ValueError(f"voxel coordinates reach {int(coords.max())}; at most {(1 << _AXIS_BITS) - 3} fit the key")
+        if coords.shape[0] and int(coords.min()) < 0:
+            raise ValueError("voxel coordinates must be non-negative; shift each cloud's coordinates to start at 0")
+        if num_clouds >= 1 << _BATCH_BITS:
+            raise ValueError(f"at most {(1 << _BATCH_BITS) - 1} clouds fit in one batch, got {num_clouds}")
+        self.coords = coords
+        self.batch = batch
+        self.xyz = xyz
+        self.num_clouds = num_clouds
+
+    def __len__(self) -> int:
+        return int(self.coords.shape[0])
+
+    @staticmethod
+    def _key(coords: torch.Tensor, batch: torch.Tensor) -> torch.Tensor:
+        """(N,) int64 key of (batch, coords + 1); the +1 leaves room for offsets of -1."""
+        shifted = coords + 1
+        return (
+            (batch << (3 * _AXIS_BITS))
+            | (shifted[:, 0] << (2 * _AXIS_BITS))
+            | (shifted[:, 1] << _AXIS_BITS)
+            | shifted[:, 2]
+        )
+
+    @cached_property
+    def keys(self) -> torch.Tensor:
+        """(N,) int64 key of each voxel (unique, ordered like the voxels)."""
+        return self._key(self.coords, self.batch)
+
+    @cached_property
+    def _sorted_keys(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return torch.sort(self.keys)
+
+    @cached_property
+    def submanifold_map(self) -> KernelMap:
+        """Pairs of the 3x3x3 submanifold convolution: output voxel p reads input p + d - 1."""
+        sorted_keys, order = self._sorted_keys
+        n = len(self)
+        device = self.coords.device
+        deltas = torch.tensor(
+            [(dx << (2 * _AXIS_BITS)) + (dy << _AXIS_BITS) + dz for dx, dy, dz in itertools.product((-1, 0, 1), repeat=3)],
+            dtype=torch.int64,
+            device=device,
+        )
+        query = self.keys.unsqueeze(0) + deltas.unsqueeze(1)  # (27, N)
+        position = torch.searchsorted(sorted_keys, query).clamp_(max=max(n - 1, 0))
+        found = sorted_keys[position] == query
+        offset, out_index = found.nonzero(as_tuple=True)  # row-major: grouped by offset already
+        in_index = order[position[offset, out_index]]
+        counts = torch.bincount(offset, minlength=27)
+        bounds = [0] + torch.cumsum(counts, 0).tolist()
+        return KernelMap(in_index, out_index, tuple(bounds), n, n)
+
+    @cached_property
+    def _downsampled(self) -> tuple[SparseLevel, KernelMap]:
+        coarse = torch.div(self.coords, 2, rounding_mode="floor")
+        coarse_key = self._key(coarse, self.batch)
+        unique_key, parent = torch.unique(coarse_key, sorted=True, return_inverse=True)
+        m = unique_key.numel()
+        device = self.coords.device
+        first = torch.full((m,), len(self), dtype=torch.int64, device=device)
+        first.scatter_reduce_(0, parent, torch.arange(len(self), device=device), reduce="amin")
+        counts = torch.bincount(parent, minlength=m).unsqueeze(1).to(self.xyz.dtype)
+        xyz = torch.zeros((m, 3), dtype=self.xyz.dtype, device=device).index_add_(0, parent, self.xyz) / counts
+        cell = self.coords - 2 * coarse
+        offset = (cell[:, 0] * 2 + cell[:, 1]) * 2 + cell[:, 2]
+        kernel_map = _group_by_offset(offset, torch.arange(len(self), device=device), parent, 8, len(self), m)
+        return SparseLevel(coarse[first], self.batch[first], xyz, self.num_clouds), kernel_map
+
+    @property
+    def downsampled(self) -> SparseLevel:
+        """The next level: voxels of twice the size, ``floor(coords / 2)``, positions averaged."""
+        return self._downsampled[0]
+
+    @property
+    def downsample_map(self) -> KernelMap:
+        """Pairs of the 2x2x2 stride-2 convolution into :attr:`downsampled` (one per input)."""
+        return self._downsampled[1]

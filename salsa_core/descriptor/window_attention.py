@@ -1,0 +1,313 @@
+"""Window self-attention over sparse points with contextual relative position encoding.
+
+Points are grouped into windows: the window index of a point is ``floor((p - origin) / size)``
+per axis, with ``origin`` the per-cloud minimum of the coordinates, so windows never cross
+clouds. Inside a window every point attends to every other one. The coordinates are either
+Cartesian (cubic windows) or spherical (radial windows: azimuth deg, polar angle deg, range m).
+
+Relative position encoding (the "contextual" encoding of SphereFormer): the position of a point
+inside its window is quantised into ``grid_length`` cells per axis; for a query i and key j the
+cell difference per axis picks a row of three learned tables (L, 3, heads, head_dim) that are
+added to the query, key and value terms:
+
+    logit_ij = q_i . k_j + sum_a q_i . Tq[r_ija, a] + sum_a k_j . Tk[r_ija, a]
+    out_i    = sum_j softmax_j(logit_ij) (v_j + sum_a Tv[r_ija, a])
+
+with ``r_ija = cell_ia - cell_ja + grid_length - 1``. On radial windows the range axis uses an
+exponential split of the range difference instead (fine bins near 0, doubling every two bins).
+
+Windows are sorted, split into chunks of at most ``max_points`` points (windows larger than that
+attend within their chunks only), and chunks are padded into a few buckets of fixed size so
+that attention runs as batched matrix products without Python loops over windows.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+_WINDOW_BITS = 16  # bits per axis of a window key
+_MIN_BUCKET = 4  # smallest padded chunk size
+
+
+@dataclass(frozen=True)
+class WindowBucket:
+    """Chunks of windows padded to one size K.
+
+    Attributes:
+        index: (B, K) int64 point of each slot (padding slots repeat a valid point).
+        padding: (B, K) bool, True on padding slots.
+        range_rows: (B, K, K) int64 RPE table row of the range axis for query slot i and key
+            slot j (radial windows only; None for cubic windows).
+    """
+
+    index: torch.Tensor
+    padding: torch.Tensor
+    range_rows: torch.Tensor | None
+
+
+@dataclass(frozen=True)
+class WindowPartition:
+    """Points of one level grouped into attention windows.
+
+    The A "cell axes" are those whose table row is a cell difference (all 3 for cubic windows,
+    azimuth and polar angle for radial ones).
+
+    Attributes:
+        buckets: the padded chunks, one entry per distinct chunk size.
+        one_hot: (N, A * G) float32 one-hot cell of each point inside its window, per cell axis.
+        query_rows: (N, A, G) int64 table row ``c_i - m + G - 1`` of a key in cell m, per cell axis.
+        key_rows: (N, A, G) int64 table row ``m - c_j + G - 1`` of a query in cell m.
+        restore: (N,) int64; ``concat(valid slots of every bucket)[restore]`` is in point order.
+        grid_length: G, cells per window axis.
+        table_length: L, rows of the RPE tables (2G - 1 cubic, 2G radial).
+    """
+
+    buckets: tuple[WindowBucket, ...]
+    one_hot: torch.Tensor
+    query_rows: torch.Tensor
+    key_rows: torch.Tensor
+    restore: torch.Tensor
+    grid_length: int
+    table_length: int
+
+    @property
+    def num_points(self) -> int:
+        return int(self.restore.shape[0])
+
+    @property
+    def cell_axes(self) -> int:
+        return int(self.query_rows.shape[1])
+
+    @property
+    def has_range_axis(self) -> bool:
+        return self.cell_axes < 3
+
+
+def cartesian_to_spherical(xyz: torch.Tensor) -> torch.Tensor:
+    """(N, 3) x, y, z (m) -> (N, 3) azimuth in [0, 360) deg, polar angle in [0, 180] deg, range (m).
+
+    Azimuth is ``atan2(y, x) + 180 deg``; the polar angle is measured from +z.
+    """
+    x, y, z = xyz.unbind(dim=1)
+    azimuth = torch.rad2deg(torch.atan2(y, x) + math.pi)
+    polar = torch.rad2deg(torch.atan2(torch.sqrt(x * x + y * y), z))
+    return torch.stack([azimuth, polar, xyz.norm(dim=1)], dim=1)
+
+
+def exponential_split(difference: torch.Tensor, unit: float) -> torch.Tensor:
+    """Signed bin of a range difference (m) with bins that widen with distance.
+
+    Bins for d >= 0: [0, a) -> 0, [a, 2a) -> 1, [2a, 4a) -> 2, [4a, 6a) -> 3, [6a, 10a) -> 4, ...
+    (the bin width doubles every two bins); negative differences mirror to -1, -2, ...
+
+    Args:
+        difference: (...) float range differences in metres.
+        unit: a, the width of the first bins in metres.
+
+    Returns:
+        (...) int64 signed bin.
+    """
+    magnitude = difference.abs()
+    level = 2 * torch.floor(torch.log2((magnitude + 2 * unit) / unit)) - 2
+    level += (3 * torch.exp2(torch.floor(level / 2)) - 2) * unit <= magnitude
+    return torch.where(difference >= 0, level, -level - 1).long()
+
+
+def _cloud_minimum(positions: torch.Tensor, batch: torch.Tensor, num_clouds: int) -> torch.Tensor:
+    """(num_clouds, 3) per-cloud minimum of (N, 3) positions."""
+    minimum = positions.new_full((num_clouds, 3), float("inf"))
+    return minimum.scatter_reduce_(0, batch.unsqueeze(1).expand(-1, 3), positions, reduce="amin")
+
+
+def _bucket_size(chunk_size: torch.Tensor) -> torch.Tensor:
+    """Padded size of each chunk: the next power of two, at least ``_MIN_BUCKET``."""
+    exponent = torch.ceil(torch.log2(chunk_size.clamp(min=_MIN_BUCKET).double())).long()
+    return torch.pow(2, exponent)
+
+
+def partition_windows(
+    positions: torch.Tensor,
+    batch: torch.Tensor,
+    num_clouds: int,
+    sort_key: torch.Tensor,
+    window_size: Sequence[float],
+    grid_length: int,
+    max_points: int,
+    range_split_unit: float | None = None,
+) -> WindowPartition:
+    """Group points into windows and precompute what their position encoding needs.
+
+    Args:
+        positions: (N, 3) float window coordinates (x, y, z in m; or azimuth deg, polar deg, range m).
+        batch: (N,) int64 cloud index.
+        num_clouds: number of clouds.
+        sort_key: (N,) int64 unique per point (the voxel key); orders points inside a window so
+            that chunks do not depend on the point order.
+        window_size: window extent per axis (same units as ``positions``).
+        grid_length: quantisation cells per axis and window (G); quantisation step ``size / G``.
+        max_points: largest chunk; larger windows are split into near-equal chunks.
+        range_split_unit: when set, axis 2 uses :func:`exponential_split` of the coordinate
+            difference with this unit (m) and tables of length 2G; otherwise 2G - 1.
+
+    Returns:
+        The partition, reusable by every attention call on these points.
+    """
+    n = positions.shape[0]
+    device = positions.device
+    size = torch.tensor(list(window_size), dtype=positions.dtype, device=device)
+    local = positions - _cloud_minimum(positions, batch, num_clouds)[batch]
+    cell = torch.div(local, size, rounding_mode="floor").long()
+    if n and int(cell.max()) >= 1 << _WINDOW_BITS:
+        raise ValueError(f"points span more than {1 << _WINDOW_BITS} windows of {list(window_size)} along an axis")
+    quantised = torch.div(torch.remainder(local, size), size / grid_length, rounding_mode="floor").long()
+    quantised.clamp_(0, grid_length - 1)
+
+    window_key = (batch << (3 * _WINDOW_BITS)) | (cell[:, 0] << (2 * _WINDOW_BITS)) | (cell[:, 1] << _WINDOW_BITS) | cell[:, 2]
+    order = torch.argsort(sort_key)
+    order = order[torch.argsort(window_key[order], stable=True)]
+    _, window_count = torch.unique_consecutive(window_key[order], return_counts=True)
+
+    pieces = torch.div(window_count + max_points - 1, max_points, rounding_mode="floor")
+    piece_window = torch.repeat_interleave(torch.arange(window_count.numel(), device=device), pieces)
+    piece_rank = torch.arange(piece_window.numel(), device=device) - torch.repeat_interleave(torch.cumsum(pieces, 0) - pieces, pieces)
+    base, extra = window_count[piece_window] // pieces[piece_window], window_count[piece_window] % pieces[piece_window]
+    chunk_size = base + (piece_rank < extra).long()
+    chunk_start = torch.cumsum(chunk_size, 0) - chunk_size
+    capacity = _bucket_size(chunk_size)
+
+    table_length = 2 * grid_length - 1 if range_split_unit is None else 2 * grid_length
+    buckets = []
+    valid_points = []
+    for k in torch.unique(capacity).tolist():
+        chosen = capacity == k
+        slots = torch.arange(k, device=device)
+        padding = slots.unsqueeze(0) >= chunk_size[chosen].unsqueeze(1)  # (B, K)
+        start = chunk_start[chosen].unsqueeze(1)
+        index = order[torch.where(padding, start, start + slots.unsqueeze(0))]
+        range_rows = None
+        if range_split_unit is not None:
+            ranges = positions[index, 2]
+            split = exponential_split(ranges.unsqueeze(2) - ranges.unsqueeze(1), range_split_unit)
+            range_rows = (split + grid_length).clamp_(0, table_length - 1)  # (B, K, K)
+        buckets.append(WindowBucket(index=index, padding=padding, range_rows=range_rows))
+        valid_points.append(index[~padding])
+    restore = torch.empty(n, dtype=torch.int64, device=device)
+    restore[torch.cat(valid_points)] = torch.arange(n, device=device)
+
+    cells = quantised if range_split_unit is None else quantised[:, :2]
+    other = torch.arange(grid_length, device=device)
+    query_rows = cells.unsqueeze(-1) - other + grid_length - 1
+    return WindowPartition(
+        buckets=tuple(buckets),
+        one_hot=torch.nn.functional.one_hot(cells, grid_length).flatten(1).float(),
+        query_rows=query_rows,
+        key_rows=2 * (grid_length - 1) - query_rows,
+        restore=restore,
+        grid_length=grid_length,
+        table_length=table_length,
+    )
+
+
+def _bucket_attention(
+    query: torch.Tensor,
+    key: torch.Tensor,
+    value: torch.Tensor,
+    query_on_range: torch.Tensor | None,
+    key_on_range: torch.Tensor | None,
+    range_value: torch.Tensor | None,
+    bucket: WindowBucket,
+) -> torch.Tensor:
+    """Attention inside the padded chunks of one bucket.
+
+    Args:
+        query, key: (H, N, E) widened vectors.
+        value: (H, N, F) widened values.
+        query_on_range, key_on_range: (H, N, L) projections on the range tables, or None.
+        range_value: (H, L, D) range value table, or None.
+        bucket: the chunks.
+
+    Returns:
+        (H, V, F [+ D]) output of the V valid slots of the bucket (plus the range value term).
+    """
+    b, k = bucket.index.shape
+    h = query.shape[0]
+    q, kk, v = query[:, bucket.index], key[:, bucket.index], value[:, bucket.index]  # (H, B, K, .)
+    logits = q @ kk.transpose(-1, -2)  # (H, B, K, K)
+    if bucket.range_rows is not None:
+        rows = bucket.range_rows.expand(h, b, k, k)
+        logits = logits + torch.gather(query_on_range[:, bucket.index], -1, rows)
+        logits = logits + torch.gather(key_on_range[:, bucket.index], -1, rows.transpose(-1, -2)).transpose(-1, -2)
+    weights = torch.softmax(logits.masked_fill(bucket.padding.view(1, b, 1, k), float("-inf")), dim=-1)
+    out = weights @ v
+    if bucket.range_rows is not None:
+        mass = weights.new_zeros((h, b, k, range_value.shape[1])).scatter_add_(-1, rows, weights)
+        out = torch.cat([out, mass @ range_value.unsqueeze(1)], dim=-1)
+    return out[:, ~bucket.padding]
+
+
+def window_attention(
+    query: torch.Tensor,
+    key: torch.Tensor,
+    value: torch.Tensor,
+    partition: WindowPartition,
+    table_query: torch.Tensor,
+    table_key: torch.Tensor,
+    table_value: torch.Tensor,
+) -> torch.Tensor:
+    """Self-attention of every point with the points of its window chunk.
+
+    The cell-axis terms of the encoding are folded into wider vectors: ``q_i . Tq[c_i - c_j + G - 1]``
+    depends on the key only through its cell ``c_j``, so it is the dot product of a per-query
+    vector over the G cells with the key's one-hot cell (likewise for the key term), and
+    appending the one-hot cells to the values yields each query's attention mass per key cell,
+    from which the value term follows. Only the range axis of radial windows is done pairwise.
+
+    Args:
+        query: (N, H, D) float, already scaled by 1 / sqrt(D).
+        key: (N, H, D) float.
+        value: (N, H, D) float.
+        partition: windows of the N points (table length L).
+        table_query, table_key, table_value: (L, 3, H, D) relative position tables.
+
+    Returns:
+        (N, H, D) attention output in point order.
+    """
+    length, g, axes = partition.table_length, partition.grid_length, partition.cell_axes
+    if table_query.shape[0] != length:
+        raise ValueError(f"RPE tables have {table_query.shape[0]} rows but the partition indexes {length}")
+    n, h, d = query.shape
+    query, key, value = query.transpose(0, 1), key.transpose(0, 1), value.transpose(0, 1)  # (H, N, D)
+    query_on_table = torch.einsum("hnd,lahd->hnal", query, table_query)  # (H, N, 3, L)
+    key_on_table = torch.einsum("hnd,lahd->hnal", key, table_key)
+    query_rows = partition.query_rows.expand(h, n, axes, g)
+    key_rows = partition.key_rows.expand(h, n, axes, g)
+    query_by_cell = torch.gather(query_on_table[:, :, :axes], -1, query_rows).flatten(2)  # (H, N, A G)
+    key_by_cell = torch.gather(key_on_table[:, :, :axes], -1, key_rows).flatten(2)
+    one_hot = partition.one_hot.to(query.dtype).expand(h, n, axes * g)
+    wide_query = torch.cat([query, query_by_cell, one_hot], dim=-1)
+    wide_key = torch.cat([key, one_hot, key_by_cell], dim=-1)
+    wide_value = torch.cat([value, one_hot], dim=-1)
+
+    query_on_range = key_on_range = range_value = None
+    if partition.has_range_axis:
+        query_on_range, key_on_range = query_on_table[:, :, 2], key_on_table[:, :, 2]
+        range_value = table_value[:, 2].transpose(0, 1)  # (H, L, D)
+    outputs = [
+        _bucket_attention(wide_query, wide_key, wide_value, query_on_range, key_on_range, range_value, bucket)
+        for bucket in partition.buckets
+    ]
+    out = torch.cat(outputs, dim=1)[:, partition.restore]  # (H, N, D + A G [+ D])
+
+    # value term of the cell axes: the attention mass on key cell m goes to table row c_i - m + G - 1
+    mass_by_cell = out[..., d : d + axes * g].reshape(h, n, axes, g)
+    rows = 2 * g - 1
+    mass_by_row = mass_by_cell.new_zeros((h, n, axes, rows)).scatter_(-1, query_rows, mass_by_cell)
+    cell_table = table_value[:rows, :axes].permute(2, 1, 0, 3).reshape(h, axes * rows, d)
+    result = out[..., :d] + mass_by_row.flatten(2) @ cell_table
+    if partition.has_range_axis:
+        result = result + out[..., d + axes * g :]
+    return result.transpose(0, 1)
