@@ -34,6 +34,7 @@ class TripletConfig(Section):
     mining_batch_size: int = Field(16, ge=1, le=4096, description="clouds per forward pass while computing mining descriptors")
     min_positive_time_gap_s: float = Field(0.0, ge=0.0, le=1e6, description="positives must be at least this far in time from the query (s); 0 allows neighbours in time")
     max_positive_time_gap_s: float | None = Field(None, gt=0.0, le=1e6, description="positives must be at most this far in time from the query (s); None = any time (weak labels set it)")
+    max_negative_time_gap_s: float | None = Field(None, gt=0.0, le=1e6, description="negatives must come from the query's sequence within this time (s); None = any frame (weak labels set it: far in odometry is only trusted where drift is small)")
     self_positive: bool = Field(False, description="a query with no positive uses an independently augmented view of itself as its positive")
 
     @model_validator(mode="after")

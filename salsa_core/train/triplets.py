@@ -2,8 +2,10 @@
 
 Positives of a query: frames of the same place whose sensor lies within ``positive_radius_m``.
 Time gaps apply within one sequence; with a maximum gap set (weak labels, whose poses drift
-apart between sequences) positives come from the query's own sequence only. Negatives: frames of another place, or of the same
-place beyond ``negative_radius_m``. Frames in between are neither.
+apart between sequences) positives come from the query's own sequence only.
+Negatives: frames of another place, or of the same place beyond ``negative_radius_m``
+(optionally only from the query's own sequence within a time window). Frames in between are
+neither.
 """
 
 from __future__ import annotations
@@ -25,14 +27,21 @@ class TripletIndex:
         positives: N arrays (P_i,) int64 sorted frame indices of each frame's positives.
         positions: (N, 3) float64 sensor positions (m), each in its place's world frame.
         places: (N,) int64 place id of each frame.
+        stamps: (N,) float64 seconds.
+        sequences: (N,) int64 sequence index of each frame.
         negative_radius_m: same-place frames closer than this are not negatives (m).
+        max_negative_time_gap_s: negatives come from the query's own sequence within this time
+            (s); None = any frame.
         self_positive: queries without positives use an augmented view of themselves.
     """
 
     positives: tuple[np.ndarray, ...]
     positions: np.ndarray
     places: np.ndarray
+    stamps: np.ndarray
+    sequences: np.ndarray
     negative_radius_m: float
+    max_negative_time_gap_s: float | None
     self_positive: bool
 
     def __len__(self) -> int:
@@ -58,7 +67,12 @@ class TripletIndex:
         candidates = np.asarray(candidates, dtype=np.int64)
         same_place = self.places[queries][:, None] == self.places[candidates][None, :]
         distance = np.linalg.norm(self.positions[queries][:, None, :] - self.positions[candidates][None, :, :], axis=2)
-        return ~same_place | (distance > self.negative_radius_m)
+        valid = ~same_place | (distance > self.negative_radius_m)
+        if self.max_negative_time_gap_s is not None:
+            same_sequence = self.sequences[queries][:, None] == self.sequences[candidates][None, :]
+            gap = np.abs(self.stamps[queries][:, None] - self.stamps[candidates][None, :])
+            valid &= same_sequence & (gap <= self.max_negative_time_gap_s)
+        return valid
 
     def positive_mask(self, queries: np.ndarray, candidates: np.ndarray) -> np.ndarray:
         """(Q, K) bool: candidate k is one of query q's positive choices."""
@@ -92,6 +106,9 @@ def build_triplet_index(training_set: TrainingSet, config: TripletConfig) -> Tri
         positives=tuple(positives),
         positions=training_set.positions,
         places=training_set.places,
+        stamps=training_set.stamps,
+        sequences=training_set.sequence_of,
         negative_radius_m=config.negative_radius_m,
+        max_negative_time_gap_s=config.max_negative_time_gap_s,
         self_positive=config.self_positive,
     )
