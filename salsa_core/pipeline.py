@@ -108,11 +108,13 @@ class LoopClosurePipeline:
         Args:
             points: (N, 3) float64 sensor-frame points (m), raw (not deskewed).
             times: (N,) float64 per-point times (s, relative to the earliest point) or None.
-            stamp: sweep stamp (s).
+            stamp: sweep stamp (s): the time of the earliest point (``times == 0``).
 
         Returns:
             ScanResult with the odometry and corrected poses; ``loops`` holds every decision
-            completed since the previous call.
+            completed since the previous call. Its stamp is the time the poses hold at: the
+            sweep stamp plus the sweep duration when deskewed (KISS-ICP expresses the pose and the
+            deskewed points at the latest point).
 
         Raises:
             salsa_core.odometry.OdometryError: the scan cannot be registered (skip it).
@@ -122,12 +124,12 @@ class LoopClosurePipeline:
         self._record("odometry", t0)
         self._scans += 1
         T_odom_sensor = odometry.T_odom_sensor
+        stamp = stamp + odometry.time_offset_s  # the pose (and deskewed points) hold at this time
         keyframe_id = None
         if self._selector.should_add(stamp, T_odom_sensor).add:
             keyframe_id = self._next_id
             self._next_id += 1
-            keyframe = self._selector.make_keyframe(keyframe_id, stamp, T_odom_sensor, odometry.points)
-            keyframe.session = self._session
+            keyframe = self._selector.make_keyframe(keyframe_id, stamp, T_odom_sensor, odometry.points, session=self._session)
             self._submit(_KeyframeJob(keyframe, odometry.points))
         with self._lock:
             T_map_odom = self._T_map_odom.copy()

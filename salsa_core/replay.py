@@ -23,7 +23,7 @@ class ReplayRun:
     """Everything a replay produced.
 
     Attributes:
-        stamps: (S,) scan stamps (s) of the scans odometry accepted.
+        stamps: (S,) pose stamps (s) of the scans odometry accepted (ScanResult.stamp).
         T_odom_sensor: (S, 4, 4) odometry pose per scan.
         T_map_sensor_online: (S, 4, 4) corrected pose as published at that scan.
         keyframe_of_scan: (S,) id of the latest keyframe at or before each scan (-1 before the first).
@@ -80,7 +80,7 @@ def replay(
             continue
         if result.keyframe_id is not None:
             latest_kf = result.keyframe_id
-        stamps.append(cloud.stamp)
+        stamps.append(result.stamp)
         odom.append(result.T_odom_sensor)
         online.append(result.T_map_sensor)
         kf_of_scan.append(latest_kf)

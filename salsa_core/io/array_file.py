@@ -114,7 +114,7 @@ def _pack(arrays: dict[str, np.ndarray]) -> tuple[bytes, dict[str, dict[str, Any
     chunks: list[bytes] = []
     offset = 0
     for name, array in arrays.items():
-        array = np.ascontiguousarray(array)
+        array = np.require(np.asarray(array), requirements="C")  # keeps 0-d shapes
         if array.dtype.kind not in "biuf":
             raise TypeError(f"array {name} has the non-numeric dtype {array.dtype}")
         little = array.astype(array.dtype.newbyteorder("<"), copy=False)
