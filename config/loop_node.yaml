@@ -12,7 +12,7 @@
     publish_tf: true
     publish_rejected: false
     map_file: ''
-    session_file: salsa_session.npz
+    session_file: salsa_session.bin
     save_on_shutdown: false
     max_points: 300000
     diagnostics_period_s: 1.0

@@ -25,7 +25,7 @@ class NodeConfig(Section):
     publish_tf: bool = Field(True, description="broadcast map->odom and odom->sensor on /tf when a TF backend is importable")
     publish_rejected: bool = Field(False, description="also draw rejected loop candidates on ~/loop_closures (red)")
     map_file: str = Field("", description="session file loaded at start (multi-session relocalisation); empty = start empty")
-    session_file: str = Field("salsa_session.npz", min_length=1, description="file written by the ~/save_session service and on shutdown")
+    session_file: str = Field("salsa_session.bin", min_length=1, description="file written by the ~/save_session service and on shutdown")
     save_on_shutdown: bool = Field(False, description="write session_file when the node shuts down")
     max_points: int = Field(
         300_000, ge=1000, le=10_000_000, description="clouds with more points are subsampled to this many (points)"

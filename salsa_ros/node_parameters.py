@@ -60,11 +60,11 @@ class NodeParameters:
             try:
                 parameter = self._ros_node.declare_parameter(spec.name, spec.default, spec.descriptor)
             except InvalidParameterTypeException as error:
-                hint = " (write a decimal point for a double, e.g. 1.0)" if spec.kind is float else ""
-                errors.append(f"  {spec.name}: {error}{hint}")
+                hint = "; write a decimal point for a double, e.g. 1.0" if spec.kind is float else ""
+                errors.append(f"  {spec.name}: {str(error).removesuffix(f": {spec.name}")}{hint}")
                 continue
             except InvalidParameterValueException as error:
-                errors.append(f"  {spec.name}: {error} ({spec.descriptor.additional_constraints})")
+                errors.append(f"  {spec.name}: {str(error).removesuffix(f": {spec.name}")} (allowed: {spec.descriptor.additional_constraints})")
                 continue
             values[spec.name] = parameter.value
         if errors:
