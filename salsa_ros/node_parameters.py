@@ -23,6 +23,11 @@ from salsa_ros.parameters import RosValue, build_config, node_specs, pipeline_sp
 logger = logging.getLogger(__name__)
 
 
+def _reason(error: Exception, name: str) -> str:
+    """rclpy's message without the parameter name it appends."""
+    return str(error).removesuffix(f": {name}")
+
+
 class NodeParameters:
     """The validated node and pipeline configuration behind a node's ROS parameters.
 
@@ -61,10 +66,10 @@ class NodeParameters:
                 parameter = self._ros_node.declare_parameter(spec.name, spec.default, spec.descriptor)
             except InvalidParameterTypeException as error:
                 hint = "; write a decimal point for a double, e.g. 1.0" if spec.kind is float else ""
-                errors.append(f"  {spec.name}: {str(error).removesuffix(f": {spec.name}")}{hint}")
+                errors.append(f"  {spec.name}: {_reason(error, spec.name)}{hint}")
                 continue
             except InvalidParameterValueException as error:
-                errors.append(f"  {spec.name}: {str(error).removesuffix(f": {spec.name}")} (allowed: {spec.descriptor.additional_constraints})")
+                errors.append(f"  {spec.name}: {_reason(error, spec.name)} (allowed: {spec.descriptor.additional_constraints})")
                 continue
             values[spec.name] = parameter.value
         if errors:
