@@ -116,8 +116,12 @@ def describe_frames(
     preprocess: TrainPreprocessConfig,
     batch_size: int,
     device: torch.device | str = "cpu",
+    whitened: bool = False,
 ) -> np.ndarray:
-    """Raw (pre-PCA) global descriptors of ``frames``, without augmentation, in eval mode.
+    """Global descriptors of ``frames``, without augmentation, in eval mode.
+
+    ``whitened`` False gives the raw (pre-PCA) descriptors mining and PCA fitting use; True the
+    PCA-whitened descriptors the pipeline retrieves with.
 
     Frames whose cloud has no voxel get a zero descriptor (squared distance 1 to every unit
     descriptor) and a warning.
@@ -140,7 +144,8 @@ def describe_frames(
             clouds = [prepare_cloud(training_set.load(int(f)), preprocess) for f in frames[start : start + batch_size]]
             present = [i for i, cloud in enumerate(clouds) if len(cloud)]
             if present:
-                blocks.append(forward_clouds(model, [clouds[i] for i in present], device).raw_global.float().cpu())
+                output = forward_clouds(model, [clouds[i] for i in present], device)
+                blocks.append((output.global_descriptor if whitened else output.raw_global).float().cpu())
                 rows.extend(start + i for i in present)
     finally:
         model.train(was_training)

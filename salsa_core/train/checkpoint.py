@@ -15,6 +15,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from salsa_core.descriptor.model import SalsaModel, SalsaModelConfig
+
 logger = logging.getLogger(__name__)
 
 TRAIN_STATE_FORMAT = "salsa-train-state"
@@ -135,3 +137,17 @@ def prune_checkpoints(directory: str | Path, keep: int) -> None:
     for old in periodic_checkpoints(directory)[:-keep]:
         old.unlink()
         logger.debug("removed old checkpoint %s", old)
+
+
+def load_trained_model(checkpoint: str | Path, map_location: str | torch.device = "cpu") -> tuple[SalsaModel, TrainState]:
+    """The SALSA model of a training state, with its weights, in eval mode.
+
+    Raises:
+        CheckpointError: not a training state, or it holds no SALSA model config (a stand-in model).
+    """
+    state = load_train_state(checkpoint, map_location)
+    if not state.model_config:
+        raise CheckpointError(f"{checkpoint} holds no SALSA model config; it was trained with another model class")
+    model = SalsaModel(SalsaModelConfig.from_dict(state.model_config)).to(map_location)
+    model.load_state_dict(state.model_state)
+    return model.eval(), state

@@ -11,9 +11,8 @@ import torch
 from torch import nn
 
 from salsa_core.config.train import TrainConfig, TrainPreprocessConfig
-from salsa_core.descriptor.model import SalsaModel, SalsaModelConfig
 from salsa_core.train.batches import describe_frames
-from salsa_core.train.checkpoint import TrainState, load_train_state, save_train_state
+from salsa_core.train.checkpoint import load_trained_model, save_train_state
 from salsa_core.train.datasets import TrainingSet
 
 logger = logging.getLogger(__name__)
@@ -86,14 +85,10 @@ def fit_pca(
     weights and ``metadata["pca"]`` describing the fit.
 
     Raises:
-        CheckpointError: ``checkpoint`` is not a training state.
-        ValueError: the checkpoint holds no SALSA model config, or there are too few frames.
+        CheckpointError: ``checkpoint`` is not a training state of a SALSA model.
+        ValueError: too few frames.
     """
-    state = load_train_state(checkpoint)
-    if not state.model_config:
-        raise ValueError(f"{checkpoint} holds no SALSA model config; fit the PCA of other models with fit_model_pca")
-    model = SalsaModel(SalsaModelConfig.from_dict(state.model_config))
-    model.load_state_dict(state.model_state)
+    model, state = load_trained_model(checkpoint)
     preprocess = TrainConfig.model_validate(state.train_config).preprocess
     fit = fit_model_pca(model, training_set, preprocess, max_frames, batch_size, device)
     metadata = {**state.metadata, "pca": {"num_descriptors": fit.num_descriptors, "data": training_set.describe()}}

@@ -1,0 +1,91 @@
+"""Benchmark: SALSA training step cost (forward + backward + losses) per cloud, to size a run.
+
+Rerun: .venv/bin/python bench/bench_train.py [--threads 2] [--repeats 3] [--max-voxels 4000 8000 0]
+       [--crop 50] [--model '{"channels": [16, 32, 64]}']
+Uses the KITTI 00 scans of ../shared/data (a triplet: scans 94, 95 and 198) when present, else a
+random cloud. Prints medians (ms) over the repeats; nothing is asserted. max-voxels 0 = no cap.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from salsa_core.config.train import TrainConfig
+from salsa_core.descriptor.model import SalsaModelConfig, build_model, count_parameters
+from salsa_core.geometry import make_transform
+from salsa_core.train.batches import build_triplet_batch
+from salsa_core.train.datasets import ArraySequence, TrainingSet
+from salsa_core.train.mining import Triplet
+from salsa_core.train.trainer import batch_losses
+
+KITTI = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti00" / "velodyne"
+
+
+def triplet_set() -> tuple[TrainingSet, str]:
+    names = ("000094.bin", "000095.bin", "000198.bin")
+    if all((KITTI / n).is_file() for n in names):
+        clouds = [np.fromfile(KITTI / n, np.float32).reshape(-1, 4)[:, :3] for n in names]
+        source = "KITTI 00 scans 94/95/198"
+    else:
+        rng = np.random.default_rng(0)
+        clouds = [rng.uniform(-60, 60, (120_000, 3)).astype(np.float32) for _ in names]
+        source = "random 120k-point clouds"
+    poses = np.stack([np.eye(4), make_transform(translation=[1.0, 0.0, 0.0]), make_transform(translation=[300.0, 0.0, 0.0])])
+    return TrainingSet([ArraySequence("bench", "bench", clouds, poses, np.arange(3.0))]), source
+
+
+def median_ms(times: list[float]) -> float:
+    return 1e3 * float(np.median(times))
+
+
+def bench(model_overrides: dict, max_voxels: int | None, crop_m: float | None, repeats: int, training_set: TrainingSet) -> None:
+    config = TrainConfig.model_validate(
+        {"model": model_overrides, "preprocess": {"max_voxels": max_voxels, "crop_radius_m": crop_m}, "augment": {"enabled": True}}
+    )
+    model = build_model(SalsaModelConfig.from_dict(model_overrides), seed=0)
+    model.train()
+    rng = np.random.default_rng(0)
+    prepare, forward_backward, voxels = [], [], []
+    for _ in range(repeats + 1):
+        start = time.perf_counter()
+        batch = build_triplet_batch(training_set, [Triplet(0, 1, 2)], config.preprocess, config.augment, config.loss.correspondence_radius_m, rng)
+        prepared = time.perf_counter()
+        loss, _ = batch_losses(model, batch, config, torch.Generator().manual_seed(0))
+        loss.backward()
+        done = time.perf_counter()
+        model.zero_grad(set_to_none=True)
+        prepare.append(prepared - start)
+        forward_backward.append(done - prepared)
+        voxels.append(len(batch.voxels.points) / 3)
+    prepare, forward_backward = prepare[1:], forward_backward[1:]  # the first step warms caches up
+    parameters = count_parameters(model).total
+    print(
+        f"model {json.dumps(model_overrides) or 'default'} ({parameters / 1e6:.2f} M params), max_voxels {max_voxels}, crop {crop_m} m: "
+        f"{np.mean(voxels):.0f} voxels/cloud; per cloud: load+augment+voxelize {median_ms(prepare) / 3:.0f} ms, "
+        f"forward+losses+backward {median_ms(forward_backward) / 3:.0f} ms"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--max-voxels", type=int, nargs="+", default=[4000, 8000, 0])
+    parser.add_argument("--crop", type=float, default=50.0, help="crop radius (m); 0 = none")
+    parser.add_argument("--model", type=str, default="{}", help="SalsaModelConfig overrides as JSON")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    training_set, source = triplet_set()
+    print(f"{source}, {args.threads} torch threads, median of {args.repeats} steps (one triplet = 3 clouds each)")
+    for cap in args.max_voxels:
+        bench(json.loads(args.model), cap or None, args.crop or None, args.repeats, training_set)
+
+
+if __name__ == "__main__":
+    main()

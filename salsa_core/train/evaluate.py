@@ -1,0 +1,99 @@
+"""Place-recognition figures of a descriptor on a sequence with poses (for ``salsa evaluate``).
+
+The same protocol for any descriptor (SALSA, Scan Context, ...): Recall@1/5 at 5 m and 20 m and
+MRR on a map/query split by time, and F1max of sequential top-1 retrieval with an exclusion
+window (see design/EVALUATION.md; the metrics are salsa_core.eval.retrieval's).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from salsa_core.config.train import TrainPreprocessConfig
+from salsa_core.eval.retrieval import F1Result, RetrievalResult, evaluate_retrieval, f1_max, sequential_retrieval
+from salsa_core.train.batches import describe_frames
+from salsa_core.train.datasets import ScanSequence, TrainingSet
+from salsa_core.types import PlaceDescriptor
+
+
+@dataclass(frozen=True)
+class DescriptorEvaluation:
+    """Figures of one descriptor on one sequence.
+
+    Attributes:
+        descriptor: descriptor name (e.g. ``salsa``, ``scan_context``).
+        sequence: sequence name.
+        retrieval: map/query retrieval metrics.
+        f1: sequential top-1 precision/recall and its F1 maximum.
+    """
+
+    descriptor: str
+    sequence: str
+    retrieval: RetrievalResult
+    f1: F1Result
+
+    def row(self) -> dict[str, float | int | str]:
+        """One table row: R@1 / R@5 at 5 m and 20 m, MRR, F1max (fractions in [0, 1])."""
+        r = self.retrieval
+        return {
+            "sequence": self.sequence,
+            "descriptor": self.descriptor,
+            "queries": r.num_queries,
+            "R@1_5m": r.recall_at_1_5m,
+            "R@5_5m": r.recall_at_5_5m,
+            "R@1_20m": r.recall_at_1_20m,
+            "R@5_20m": r.recall_at_5_20m,
+            "MRR": r.mrr,
+            "F1max": self.f1.f1_max,
+        }
+
+
+def sequence_descriptors(
+    model: nn.Module, sequence: ScanSequence, preprocess: TrainPreprocessConfig, batch_size: int = 16, device: torch.device | str = "cpu"
+) -> np.ndarray:
+    """(N, D) float32 PCA-whitened global descriptors of every scan of ``sequence``."""
+    return describe_frames(model, TrainingSet([sequence]), np.arange(len(sequence)), preprocess, batch_size, device, whitened=True)
+
+
+def evaluate_descriptors(
+    descriptors: np.ndarray | Sequence[PlaceDescriptor],
+    sequence: ScanSequence,
+    descriptor: str,
+    map_duration_s: float = 170.0,
+    exclusion_s: float = 30.0,
+    tp_radius_m: float = 3.0,
+    fp_radius_m: float = 20.0,
+    **retrieval_options,
+) -> DescriptorEvaluation:
+    """Retrieval and sequential loop-closure figures of per-scan descriptors of ``sequence``.
+
+    Args:
+        descriptors: (N, D) global descriptors compared by L2, or N PlaceDescriptor.
+        sequence: the scans' poses (positions in metres) and stamps (s).
+        descriptor: name shown in the table.
+        map_duration_s: the first seconds form the map, the rest are queries (s).
+        exclusion_s: sequential retrieval ignores scans newer than this before the query (s).
+        tp_radius_m: accepted matches within this are true (m).
+        fp_radius_m: accepted matches beyond this are false (m).
+        retrieval_options: passed to ``evaluate_map_query`` (e.g. ``rerank`` for SpectralGV).
+    """
+    positions = sequence.poses[:, :3, 3]
+    retrieval = evaluate_retrieval(descriptors, positions, sequence.stamps, map_duration_s=map_duration_s, **retrieval_options)
+    sequential = sequential_retrieval(descriptors, positions, sequence.stamps, exclusion_s=exclusion_s)
+    return DescriptorEvaluation(descriptor, sequence.name, retrieval, f1_max(sequential, tp_radius_m=tp_radius_m, fp_radius_m=fp_radius_m))
+
+
+def format_table(evaluations: Sequence[DescriptorEvaluation]) -> str:
+    """A plain-text table, one row per evaluation, percentages for the fractions."""
+    header = ["sequence", "descriptor", "queries", "R@1_5m", "R@5_5m", "R@1_20m", "R@5_20m", "MRR", "F1max"]
+    lines = [" | ".join(header)]
+    for evaluation in evaluations:
+        row = evaluation.row()
+        cells = [str(row[k]) if isinstance(row[k], (str, int)) else f"{100 * row[k]:.1f}" for k in header]
+        lines.append(" | ".join(cells))
+    return "\n".join(lines)
