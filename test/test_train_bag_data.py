@@ -29,11 +29,11 @@ def test_odometry_poses_follow_the_drive():
 def test_weak_label_rules_limit_positives_and_negatives_in_time():
     drive, clouds = _clouds()
     weak = odometry_sequence(clouds, OdometryConfig(voxel_size_m=0.5, max_num_threads=1), "mine")
-    rules = weak_label_triplets(TripletConfig(positive_radius_m=2.5, negative_radius_m=5.0), time_window_s=100.0)
+    rules = weak_label_triplets(TripletConfig(positive_radius_m=2.5, negative_radius_m=5.0), positive_window_s=30.0, negative_window_s=100.0)
     index = build_triplet_index(TrainingSet([weak]), rules)
     stamps = weak.stamps
     for query in range(len(weak)):
-        assert np.all(np.abs(stamps[index.positives[query]] - stamps[query]) <= 100.0)
+        assert np.all(np.abs(stamps[index.positives[query]] - stamps[query]) <= 30.0)
     mask = index.negative_mask(np.array([0]), np.arange(len(weak)))[0]
     assert mask.any() and np.all(np.abs(stamps[mask] - stamps[0]) <= 100.0)
     assert index.queries.size == len(weak)  # self-views for any query without a positive

@@ -93,6 +93,25 @@ class OptimConfig(Section):
         return self
 
 
+class DataSourceConfig(Section):
+    """One training sequence: a KITTI-format folder, a bag with a reference trajectory, or a bag
+    labelled by its own KISS-ICP odometry (weak labels)."""
+
+    kind: Literal["kitti", "bag", "bag_weak"] = Field(..., description="kitti: velodyne/ + poses.txt + calib.txt; bag: bag + TUM reference; bag_weak: bag only, odometry as labels")
+    path: str = Field(..., min_length=1, description="KITTI sequence folder, or bag folder / file")
+    reference: str | None = Field(None, description="TUM trajectory of the clouds' frame (kind bag only)")
+    topic: str = Field("/points", min_length=1, description="PointCloud2 topic (bags)")
+    name: str | None = Field(None, description="sequence name; default the folder / bag name")
+    place: str | None = Field(None, description="sequences with the same place share one world frame; default the name")
+    max_points: int | None = Field(None, ge=100, description="per-cloud point cap when reading bags; None = all")
+
+    @model_validator(mode="after")
+    def _reference_matches_kind(self) -> DataSourceConfig:
+        if (self.kind == "bag") != (self.reference is not None):
+            raise ValueError("a reference trajectory is required for kind 'bag' and only allowed there (use 'bag_weak' without one)")
+        return self
+
+
 class TrainConfig(Section):
     """Everything one training run needs besides its data and model."""
 
@@ -107,6 +126,9 @@ class TrainConfig(Section):
         default_factory=dict,
         description="overrides of SalsaModelConfig fields (e.g. channels, num_tokens); unknown keys are refused when the model is built",
     )
+    data: list[DataSourceConfig] = Field(default_factory=list, description="training sequences used by run_training (the data recipe)")
+    weak_positive_window_s: float = Field(10.0, gt=0.0, le=1e5, description="with any bag_weak source: positives come from within this time of the query, where odometry drift is small (s)")
+    weak_negative_window_s: float = Field(60.0, gt=0.0, le=1e5, description="with any bag_weak source: negatives come from within this time of the query, so a drifted revisit is never a negative (s)")
     preprocess: TrainPreprocessConfig = TrainPreprocessConfig()
     triplets: TripletConfig = TripletConfig()
     loss: LossConfig = LossConfig()

@@ -99,8 +99,9 @@ def weak_label_bag_sequence(
     return odometry_sequence(read_pointclouds(bag, topic, max_points=max_points), odometry, name)
 
 
-def weak_label_triplets(triplets: TripletConfig, time_window_s: float) -> TripletConfig:
-    """``triplets`` with the weak-label rules: positives and negatives within ``time_window_s``
-    of the query in its own sequence, and augmented self-views for queries without a positive."""
-    rules = {"max_positive_time_gap_s": time_window_s, "max_negative_time_gap_s": time_window_s, "self_positive": True}
+def weak_label_triplets(triplets: TripletConfig, positive_window_s: float, negative_window_s: float) -> TripletConfig:
+    """``triplets`` with the weak-label rules: positives within ``positive_window_s`` and
+    negatives within ``negative_window_s`` of the query in its own sequence (s), and augmented
+    self-views for queries without a positive."""
+    rules = {"max_positive_time_gap_s": positive_window_s, "max_negative_time_gap_s": negative_window_s, "self_positive": True}
     return TripletConfig.model_validate({**triplets.model_dump(), **rules})

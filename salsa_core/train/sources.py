@@ -1,0 +1,62 @@
+"""The data recipe of a TrainConfig (``data:``) turned into a training set, and a run from it."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from salsa_core.config.odometry import OdometryConfig
+from salsa_core.config.train import DataSourceConfig, TrainConfig
+from salsa_core.train.bag_data import reference_bag_sequence, weak_label_bag_sequence, weak_label_triplets
+from salsa_core.train.datasets import KittiScanSequence, ScanSequence, TrainingSet
+from salsa_core.train.trainer import TrainResult, train
+
+logger = logging.getLogger(__name__)
+
+
+def load_source(source: DataSourceConfig, odometry: OdometryConfig) -> ScanSequence:
+    """One sequence of the recipe (bags are read into memory; weak labels run KISS-ICP)."""
+    if source.kind == "kitti":
+        return KittiScanSequence(source.path, name=source.name, place=source.place)
+    if source.kind == "bag":
+        return reference_bag_sequence(source.path, source.reference, source.topic, source.name, source.place, source.max_points)
+    return weak_label_bag_sequence(source.path, odometry, source.topic, source.name, source.max_points)
+
+
+def effective_config(config: TrainConfig) -> TrainConfig:
+    """``config`` with the weak-label triplet rules when any source is ``bag_weak``."""
+    if not any(source.kind == "bag_weak" for source in config.data):
+        return config
+    return config.model_copy(update={"triplets": weak_label_triplets(config.triplets, config.weak_positive_window_s, config.weak_negative_window_s)})
+
+
+def build_training_set(config: TrainConfig, odometry: OdometryConfig | None = None) -> TrainingSet:
+    """Every source of ``config.data`` as one training set.
+
+    Raises:
+        ValueError: ``config.data`` is empty.
+    """
+    if not config.data:
+        raise ValueError("the training config lists no data; add entries under 'data:' (kind kitti, bag or bag_weak)")
+    odometry = odometry or OdometryConfig()
+    sequences = [load_source(source, odometry) for source in config.data]
+    for sequence in sequences:
+        logger.info("training sequence %s (place %s): %d scans", sequence.name, sequence.place, len(sequence))
+    return TrainingSet(sequences)
+
+
+def run_training(
+    config: TrainConfig, out_dir: str | Path, resume: bool = True, odometry: OdometryConfig | None = None, command: str | None = None
+) -> TrainResult:
+    """Train the SALSA model of ``config.model`` on the recipe ``config.data``.
+
+    Args:
+        config: the run (data, model, triplets, losses, augmentation, optimisation).
+        out_dir: run folder (see :func:`salsa_core.train.trainer.train`).
+        resume: continue from the newest periodic checkpoint in ``out_dir``.
+        odometry: KISS-ICP settings for ``bag_weak`` sources; None = defaults.
+        command: the command line that started the run, stored in the checkpoint metadata.
+    """
+    training_set = build_training_set(config, odometry)
+    metadata = {"command": command} if command else {}
+    return train(effective_config(config), training_set, out_dir, resume=resume, metadata=metadata)

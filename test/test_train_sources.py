@@ -1,0 +1,72 @@
+"""The data recipe: KITTI-format folders and bags with a reference trajectory become training sets."""
+
+import numpy as np
+import pytest
+
+from salsa_core.config.train import TrainConfig
+from salsa_core.io.rosbag import BagWriter
+from salsa_core.io.trajectory import StampedPose, write_kitti_poses, write_tum
+from salsa_core.train.bag_data import reference_bag_sequence
+from salsa_core.train.checkpoint import load_train_state
+from salsa_core.train.sources import build_training_set, effective_config, run_training
+from salsa_core.train.toy import toy_sequence
+from salsa_core.types import PointCloud
+
+TINY = {"channels": [16, 16], "head_dim": 8, "block_reps": 1, "num_tokens": 16, "fuser_depth": 1, "mixer_tokens": 8, "mixer_channels": 4, "local_dim": 8, "pca_dim": 6, "drop_path_rate": 0.0}
+
+
+def _kitti_folder(root, drive):
+    (root / "velodyne").mkdir(parents=True)
+    for i in range(len(drive)):
+        cloud = drive.load(i)
+        np.hstack([cloud, np.zeros((len(cloud), 1), np.float32)]).astype("<f4").tofile(root / "velodyne" / f"{i:06d}.bin")
+    write_kitti_poses(root / "poses.txt", drive.poses)  # identity calibration: camera = LiDAR
+    (root / "calib.txt").write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")
+
+
+def test_kitti_folder_trains_through_the_recipe(tmp_path):
+    drive = toy_sequence(0)
+    _kitti_folder(tmp_path / "seq", drive)
+    config = TrainConfig.model_validate(
+        {
+            "progress": False,
+            "model": TINY,
+            "data": [{"kind": "kitti", "path": str(tmp_path / "seq"), "name": "toy"}],
+            "preprocess": {"ground_height_m": None},
+            "triplets": {"positive_radius_m": 3.0, "negative_radius_m": 8.0, "negatives_per_subset": 8, "mining_margin": 4.0},
+            "loss": {"max_positive_pairs": 64, "hard_negative_samples": 64},
+            "optim": {"epochs": 1, "batch_size": 5},
+        }
+    )
+    training_set = build_training_set(config)
+    np.testing.assert_allclose(training_set.poses, drive.poses, atol=1e-9)
+    np.testing.assert_array_equal(training_set.load(3), drive.load(3))
+    result = run_training(config, tmp_path / "run", command="salsa train --config x.yaml")
+    metadata = load_train_state(result.checkpoint).metadata
+    assert metadata["command"] == "salsa train --config x.yaml" and metadata["data"] == [{"name": "toy", "place": "toy", "scans": 10}]
+    assert result.trained_steps > 0
+
+
+def test_bag_with_reference_gets_interpolated_poses(tmp_path):
+    drive = toy_sequence(1, scans=6)
+    with BagWriter(tmp_path / "bag") as bag:
+        for i in range(len(drive)):
+            bag.write_pointcloud("/points", PointCloud(points=drive.load(i).astype(np.float64), stamp=float(drive.stamps[i]) + 5.0))
+    write_tum(tmp_path / "ref.tum", [StampedPose(float(t), T) for t, T in zip(drive.stamps, drive.poses)])
+    sequence = reference_bag_sequence(tmp_path / "bag", tmp_path / "ref.tum", name="bagged")
+    # the last cloud lies 5 s after the reference ends and is dropped; the others sit midway
+    assert len(sequence) == 5
+    np.testing.assert_allclose(sequence.poses[0, :3, 3], 0.5 * (drive.poses[0, :3, 3] + drive.poses[1, :3, 3]), atol=1e-6)
+    np.testing.assert_allclose(sequence.load(0), drive.load(0), atol=1e-6)
+
+
+def test_weak_sources_switch_the_triplet_rules():
+    config = TrainConfig.model_validate({"data": [{"kind": "bag_weak", "path": "my_bag"}], "weak_positive_window_s": 5.0})
+    rules = effective_config(config).triplets
+    assert (rules.max_positive_time_gap_s, rules.max_negative_time_gap_s, rules.self_positive) == (5.0, 60.0, True)
+    assert effective_config(TrainConfig()).triplets == TrainConfig().triplets
+
+
+def test_empty_recipe_is_refused():
+    with pytest.raises(ValueError, match="lists no data"):
+        build_training_set(TrainConfig())
