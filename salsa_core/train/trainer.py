@@ -198,7 +198,10 @@ class _Trainer:
             )
         self.total_steps = _total_steps(self.queries, config)
         self.optimizer, self.scheduler = make_optimizer(self.model, config, self.total_steps)
-        self.network = DistributedDataParallel(self.model) if context.enabled else self.model
+        self.network = self.model
+        if context.enabled:
+            device_ids = [context.device.index] if context.device.type == "cuda" else None
+            self.network = DistributedDataParallel(self.model, device_ids=device_ids)
         self.progress = TrainProgress()
         self.trained_steps = 0
         self.running: dict[str, float] = {}
