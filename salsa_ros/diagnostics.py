@@ -47,6 +47,7 @@ class DiagnosticsReporter:
         stats: PipelineStats,
         counters: Mapping[str, int],
         callback_ms: LatencyWindow,
+        loop_ms: LatencyWindow | None = None,
     ) -> DiagnosticArray:
         """The DiagnosticArray of this period.
 
@@ -55,6 +56,7 @@ class DiagnosticsReporter:
             stats: the pipeline's counters and per-stage median latencies (ms).
             counters: the node's scan counters (``scans_received``, ``skipped_<reason>``, ...).
             callback_ms: scan-in to odometry-out latency of the scan callback (ms).
+            loop_ms: keyframe scan-in to accepted-loop-out latency (ms), when measured.
         """
         values: dict[str, str] = {
             "queue_depth": str(stats.queue_depth),
@@ -66,10 +68,11 @@ class DiagnosticsReporter:
         values.update({name: str(count) for name, count in sorted(counters.items())})
         for stage, ms in sorted(stats.stage_ms.items()):
             values[f"stage_ms.{stage}"] = f"{ms:.1f}"
-        for label, q in (("median", 50.0), ("p95", 95.0)):
-            latency = callback_ms.percentile(q)
-            if latency is not None:
-                values[f"scan_to_odometry_ms.{label}"] = f"{latency:.1f}"
+        for name, window in (("scan_to_odometry_ms", callback_ms), ("keyframe_to_loop_ms", loop_ms)):
+            for label, q in (("median", 50.0), ("p95", 95.0)):
+                latency = window.percentile(q) if window is not None else None
+                if latency is not None:
+                    values[f"{name}.{label}"] = f"{latency:.1f}"
         problems = {name: int(count) for name, count in counters.items() if name.startswith("skipped_")}
         problems["keyframes_dropped"] = stats.keyframes_dropped
         new = {name: count - self._previous_problems.get(name, 0) for name, count in problems.items()}

@@ -15,6 +15,7 @@ import signal
 import threading
 import time
 import traceback
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Protocol
@@ -50,6 +51,8 @@ OUTPUT_QOS_DEPTH = 10
 EXECUTOR_THREADS = 3
 """Scan callback, services + timers, and the parameter services each get a thread."""
 STOP_POLL_S = 0.5
+KEYFRAMES_TIMED = 1000
+"""Keyframes whose creation time is kept to measure keyframe-to-loop latency."""
 
 
 class Pipeline(Protocol):
@@ -100,6 +103,8 @@ class LoopNode(Node):
         self._counters = {name: 0 for name in ("scans_received", "scans_published", "scans_clipped")}
         self._counters.update({f"skipped_{reason.value}": 0 for reason in SkipReason})
         self._callback_ms = LatencyWindow()
+        self._loop_ms = LatencyWindow()
+        self._keyframe_t0: OrderedDict[int, float] = OrderedDict()
         self._edges: list[LoopEdge] = []
         self._edges_lock = threading.Lock()
         self._diagnostics = DiagnosticsReporter(hardware_id=self.get_fully_qualified_name())
@@ -167,11 +172,24 @@ class LoopNode(Node):
         ])
         self._callback_ms.add((time.perf_counter() - t0) * 1e3)
         self._counters["scans_published"] += 1
+        self._time_loops(result, t0)
         if result.loops:
             with self._edges_lock:
                 self._edges += [LoopEdge(d.candidate.query_id, d.candidate.match_id, d.accepted) for d in result.loops]
         if result.is_keyframe or result.loops:
             self._map_update.trigger()
+
+    def _time_loops(self, result: ScanResult, t0: float) -> None:
+        """Keyframe-to-loop latency: from the arrival of a keyframe's scan to the publication of its
+        accepted loop (ms)."""
+        if result.keyframe_id is not None:
+            self._keyframe_t0[result.keyframe_id] = t0
+            if len(self._keyframe_t0) > KEYFRAMES_TIMED:
+                self._keyframe_t0.popitem(last=False)
+        for decision in result.accepted_loops:
+            start = self._keyframe_t0.pop(decision.candidate.query_id, None)
+            if start is not None:
+                self._loop_ms.add((time.perf_counter() - start) * 1e3)
 
     def _note_clipping(self, admitted: Admitted) -> None:
         if admitted.clipped_from is None:
@@ -210,7 +228,8 @@ class LoopNode(Node):
 
     def _publish_diagnostics(self) -> None:
         stamp = self.get_clock().now().to_msg()
-        self._diagnostics_pub.publish(self._diagnostics.report(stamp, self._pipeline.stats(), dict(self._counters), self._callback_ms))
+        report = self._diagnostics.report(stamp, self._pipeline.stats(), dict(self._counters), self._callback_ms, self._loop_ms)
+        self._diagnostics_pub.publish(report)
 
     # --- services and parameters ----------------------------------------------------------
 
@@ -239,6 +258,7 @@ class LoopNode(Node):
                 self._pipeline.close()
                 self._pipeline = self._pipeline_factory(self._config.pipeline, settings.map_file or None)
                 self._gate.reset()
+                self._keyframe_t0.clear()
                 with self._edges_lock:
                     self._edges = []
         except (OSError, ValueError) as error:

@@ -133,6 +133,8 @@ def test_outputs_follow_the_pipeline(running):
     assert [p.pose.position.x for p in path.poses] == [0.0, 2.0, 4.0, 6.0]
     assert all(p.pose.position.y == 0.5 for p in path.poses) and path.poses[1].header.stamp.nanosec == 200_000_000
 
+    assert probe.wait_for(lambda: "keyframe_to_loop_ms.median" in probe.latest_diagnostics(), 5.0)
+
     result = node.set_parameters([Parameter("publish_rejected", value=True)])[0]
     assert result.successful
     probe.publish(cloud_msg(_cloud(LOOP_SCAN + 2)))  # a keyframe: map outputs again, now with rejected edges

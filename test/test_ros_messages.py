@@ -75,11 +75,12 @@ def test_diagnostics_report_values_and_warn_only_on_new_problems():
     for ms in range(1, 101):
         latency.add(float(ms))
     counters = {"scans_received": 5, "skipped_empty": 1}
-    first = reporter.report(time_msg(1.0), _stats(), counters, latency).status[0]
+    first = reporter.report(time_msg(1.0), _stats(), counters, latency, LatencyWindow()).status[0]
     values = {kv.key: kv.value for kv in first.values}
     assert values["queue_depth"] == "2" and values["loops_rejected"] == "3"
     assert values["stage_ms.odometry"] == "55.5" and values["skipped_empty"] == "1"
     assert float(values["scan_to_odometry_ms.median"]) == 50.5 and float(values["scan_to_odometry_ms.p95"]) > 94
+    assert "keyframe_to_loop_ms.median" not in values, "no loop yet, no figure"
     assert first.level == DiagnosticStatus.WARN and "skipped_empty +1" in first.message
     second = reporter.report(time_msg(2.0), _stats(), counters, latency).status[0]
     assert second.level == DiagnosticStatus.OK
