@@ -39,6 +39,7 @@ class IcpGatesConfig(Section):
     inlier_distance_m: float = Field(0.5, gt=0.0, le=10.0, description="distance under which a correspondence is an inlier (m)")
     max_correction_m: float | None = Field(None, gt=0.0, description="reject when the loop implies a translation correction of the odometry larger than this (m); None = no check. Applied only to candidates given an odometry-implied pose")
     max_correction_deg: float | None = Field(None, gt=0.0, le=180.0, description="same bound on the rotation correction (deg); None = no check")
+    max_ambiguity_m: float | None = Field(2.0, gt=0.0, description="reject all of a query's accepted candidates when the query poses they imply lie farther apart than this (repeated geometry) (m); None = no check")
 
 
 class SpectralGVConfig(Section):
@@ -63,7 +64,7 @@ class RansacConfig(Section):
 
 class SalsaGatesConfig(Section):
     min_sgv_score: float = Field(0.0, ge=0.0, description="minimum SpectralGV score")
-    max_pose_candidates: int = Field(3, ge=1, le=100, description="only the best this many candidates after SpectralGV re-ranking get RANSAC + ICP")
-    max_accepted: int = Field(1, ge=1, le=100, description="stop verifying once this many candidates of one query are accepted")
+    max_pose_candidates: int = Field(3, ge=1, le=100, description="only the best this many candidates after SpectralGV re-ranking get RANSAC + ICP (all of them, so that their agreement can be checked)")
+    max_accepted: int = Field(1, ge=1, le=100, description="accepted candidates kept per query (best SpectralGV score first); further ones are rejected")
     min_inliers: int = Field(30, ge=3, description="minimum RANSAC inliers")
     min_inlier_ratio: float = Field(0.1, ge=0.0, le=1.0, description="minimum RANSAC inlier ratio (inliers / mutual nearest-neighbour correspondences)")

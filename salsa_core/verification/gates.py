@@ -1,19 +1,20 @@
-"""Acceptance gates shared by the verifiers: post-ICP alignment and odometry agreement.
+"""Acceptance gates shared by the verifiers: post-ICP alignment, odometry agreement, and the
+ambiguity of a query's accepted candidates.
 
-Each check returns the first GateFailure (gate = config field name, measured value, threshold)
-or None, and writes every number it looked at into the ``scores`` dict it is given.
+The per-candidate checks return the first GateFailure (gate = config field name, measured value,
+threshold) or None, and write every number they looked at into the ``scores`` dict given.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from salsa_core.config.verification import IcpGatesConfig
 from salsa_core.geometry import invert_transform, rotation_angle
-from salsa_core.types import GateFailure
+from salsa_core.types import GateFailure, Keyframe, LoopDecision
 from salsa_core.verification.icp import AlignmentQuality
 
 
@@ -81,3 +82,48 @@ def per_candidate_odometry(T_match_query_odom: Sequence[np.ndarray | None] | Non
     if len(priors) != count:
         raise ValueError(f"T_match_query_odom has {len(priors)} entries for {count} candidates; pass one (or None) per candidate")
     return priors
+
+
+def _implied_query_position(decision: LoopDecision, match: Keyframe, prior: np.ndarray | None) -> np.ndarray:
+    """(3,) query position the decision implies, in a frame shared by its group: the verified pose
+    relative to the prediction (query frame) when a prior exists, else the match's odometry pose
+    composed with ``T_match_query`` (that session's odometry frame)."""
+    base = invert_transform(prior) if prior is not None else np.asarray(match.T_odom_sensor, dtype=np.float64)
+    return (base @ decision.T_match_query)[:3, 3]
+
+
+def ambiguity_check(
+    decisions: Sequence[LoopDecision],
+    matches: Sequence[Keyframe],
+    priors: Sequence[np.ndarray | None],
+    gates: IcpGatesConfig,
+) -> list[LoopDecision]:
+    """Reject every accepted decision of a query whose accepted candidates disagree on where the
+    query is (repeated geometry: corridors, identical bays, parking decks).
+
+    Each accepted decision implies a query pose; within a group sharing a frame (candidates with an
+    odometry prior, or candidates of one session) the largest pairwise distance between implied
+    query positions is the ambiguity (m). Above ``gates.max_ambiguity_m`` all accepted decisions
+    are turned into rejections with gate ``max_ambiguity_m``; accepted decisions get the score
+    ``ambiguity_m``. ``decisions``, ``matches`` and ``priors`` are aligned.
+    """
+    accepted = [i for i, d in enumerate(decisions) if d.accepted]
+    if gates.max_ambiguity_m is None or len(accepted) < 2:
+        return list(decisions)
+    groups: dict[str, list[np.ndarray]] = {}
+    for i in accepted:
+        key = "prior" if priors[i] is not None else f"session {matches[i].session}"
+        groups.setdefault(key, []).append(_implied_query_position(decisions[i], matches[i], priors[i]))
+    spread = 0.0
+    for positions in groups.values():
+        stacked = np.stack(positions)
+        spread = max(spread, float(np.linalg.norm(stacked[:, None] - stacked[None], axis=2).max()))
+    result = list(decisions)
+    for i in accepted:
+        scores = {**decisions[i].scores, "ambiguity_m": spread}
+        if spread > gates.max_ambiguity_m:
+            failure = GateFailure("max_ambiguity_m", spread, gates.max_ambiguity_m)
+            result[i] = replace(decisions[i], accepted=False, scores=scores, failure=failure)
+        else:
+            result[i] = replace(decisions[i], scores=scores)
+    return result

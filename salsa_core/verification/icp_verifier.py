@@ -19,7 +19,7 @@ from salsa_core.config import PipelineConfig
 from salsa_core.config.verification import IcpConfig, IcpGatesConfig
 from salsa_core.geometry import invert_transform, make_transform, yaw_matrix
 from salsa_core.types import GateFailure, Keyframe, LoopCandidate, LoopDecision
-from salsa_core.verification.gates import alignment_failure, odometry_failure, per_candidate_odometry
+from salsa_core.verification.gates import alignment_failure, ambiguity_check, odometry_failure, per_candidate_odometry
 from salsa_core.verification.icp import IcpTarget, alignment_quality, icp_align, prepare_source, prepare_target
 
 logger = logging.getLogger(__name__)
@@ -49,12 +49,17 @@ class IcpVerifier:
         candidates: Sequence[tuple[Keyframe, LoopCandidate]],
         T_match_query_odom: Sequence[np.ndarray | None] | None = None,
     ) -> list[LoopDecision]:
-        """See salsa_core.verification.base.Verifier; decisions keep the retrieval order."""
+        """See salsa_core.verification.base.Verifier; decisions keep the retrieval order.
+
+        Every candidate is aligned and gated on its own, then the accepted ones must agree on
+        where the query is (``icp_gates.max_ambiguity_m``).
+        """
         priors = per_candidate_odometry(T_match_query_odom, len(candidates))
         if not candidates:
             return []
         fixed = prepare_target(query.points, self.icp) if len(query.points) else None
-        return [self._verify_one(fixed, match, candidate, prior) for (match, candidate), prior in zip(candidates, priors)]
+        decisions = [self._verify_one(fixed, match, candidate, prior) for (match, candidate), prior in zip(candidates, priors)]
+        return ambiguity_check(decisions, [match for match, _ in candidates], priors, self.gates)
 
     def _verify_one(self, fixed: IcpTarget | None, match: Keyframe, candidate: LoopCandidate, prior: np.ndarray | None) -> LoopDecision:
         moving = prepare_source(match.points, self.icp)

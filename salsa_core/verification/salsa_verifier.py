@@ -1,10 +1,12 @@
 """The SALSA verifier: SpectralGV re-ranking -> RANSAC on local features -> ICP -> gates.
 
 Order of the gates (the first that fails is recorded, with every score measured so far):
-``min_sgv_score``, ``max_pose_candidates`` (re-ranked position), ``max_accepted`` (budget),
-``min_inliers`` and ``min_inlier_ratio`` (RANSAC), then the post-ICP ``icp_gates``
-(``min_correspondences``, ``min_overlap``, ``max_rmse_m``) and the odometry agreement
-(``max_correction_m``, ``max_correction_deg``) where an odometry-implied pose is given.
+``min_sgv_score``, ``max_pose_candidates`` (re-ranked position), ``min_inliers`` and
+``min_inlier_ratio`` (RANSAC), then the post-ICP ``icp_gates`` (``min_correspondences``,
+``min_overlap``, ``max_rmse_m``) and the odometry agreement (``max_correction_m``,
+``max_correction_deg``) where an odometry-implied pose is given. Then across the query's
+candidates: ``max_ambiguity_m`` (accepted candidates must agree on where the query is) and
+``max_accepted`` (only the best that many stay accepted).
 
 ``T_match_query`` maps query-sensor points into the match sensor frame: RANSAC aligns the query's
 keypoints to the match's, and ICP refines that pose on the keyframes' points (the query is ICP's
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 
@@ -22,7 +25,7 @@ from salsa_core.config import PipelineConfig
 from salsa_core.config.verification import IcpConfig, IcpGatesConfig, RansacConfig, SalsaGatesConfig, SpectralGVConfig
 from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
 from salsa_core.types import GateFailure, Keyframe, LoopCandidate, LoopDecision
-from salsa_core.verification.gates import alignment_failure, odometry_failure, per_candidate_odometry
+from salsa_core.verification.gates import alignment_failure, ambiguity_check, odometry_failure, per_candidate_odometry
 from salsa_core.geometry import invert_transform
 from salsa_core.verification.icp import IcpTarget, alignment_quality, icp_align, prepare_source, prepare_target
 from salsa_core.verification.matching import mutual_nearest_neighbours, normalize_features
@@ -102,33 +105,41 @@ class SalsaVerifier:
             [d.keypoints for d in match_descriptors],
             [d.local_features for d in match_descriptors],
         )
-        fixed = None
-        accepted = 0
+        fixed = prepare_target(query.points, self.icp) if len(query.points) else None
+        order = sgv.ranking()
         decisions = []
-        for position, index in enumerate(sgv.ranking()):
+        for position, index in enumerate(order):
             match, candidate = candidates[index]
             scores = {"sgv_score": float(sgv.scores[index]), "sgv_rank": float(position)}
-            failure = self._ranking_failure(scores["sgv_score"], position, accepted)
+            failure = self._ranking_failure(scores["sgv_score"], position)
             if failure is not None:
-                decision = LoopDecision(candidate, False, None, scores, failure)
+                decisions.append(LoopDecision(candidate, False, None, scores, failure))
             else:
-                if fixed is None and len(query.points):
-                    fixed = prepare_target(query.points, self.icp)
-                decision = self._verify_pose(candidate, query_descriptor, match_descriptors[index], fixed, match, priors[index], scores)
-            accepted += decision.accepted
-            logger.debug("SALSA verification %d -> %d: %s", candidate.query_id, candidate.match_id, decision.reason)
-            decisions.append(decision)
+                decisions.append(self._verify_pose(candidate, query_descriptor, match_descriptors[index], fixed, match, priors[index], scores))
+        decisions = ambiguity_check(decisions, [candidates[i][0] for i in order], [priors[i] for i in order], self.icp_gates)
+        decisions = self._limit_accepted(decisions)
+        for decision in decisions:
+            logger.debug("SALSA verification %d -> %d: %s", decision.candidate.query_id, decision.candidate.match_id, decision.reason)
         return decisions
 
-    def _ranking_failure(self, sgv_score: float, position: int, accepted: int) -> GateFailure | None:
-        """Gates decided before any pose is estimated: score, re-ranked position, budget."""
+    def _ranking_failure(self, sgv_score: float, position: int) -> GateFailure | None:
+        """Gates decided before any pose is estimated: SpectralGV score and re-ranked position."""
         if sgv_score < self.gates.min_sgv_score:
             return GateFailure("min_sgv_score", sgv_score, self.gates.min_sgv_score)
         if position >= self.gates.max_pose_candidates:
             return GateFailure("max_pose_candidates", float(position), float(self.gates.max_pose_candidates))
-        if accepted >= self.gates.max_accepted:
-            return GateFailure("max_accepted", float(accepted), float(self.gates.max_accepted))
         return None
+
+    def _limit_accepted(self, decisions: list[LoopDecision]) -> list[LoopDecision]:
+        """Keep the first ``max_accepted`` accepted decisions (SpectralGV order); reject the rest."""
+        kept, limited = 0, []
+        for decision in decisions:
+            if decision.accepted and kept >= self.gates.max_accepted:
+                failure = GateFailure("max_accepted", float(kept), float(self.gates.max_accepted))
+                decision = replace(decision, accepted=False, failure=failure)
+            kept += decision.accepted
+            limited.append(decision)
+        return limited
 
     def _verify_pose(
         self,
