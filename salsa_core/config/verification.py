@@ -37,8 +37,8 @@ class IcpGatesConfig(Section):
     max_rmse_m: float = Field(0.3, gt=0.0, le=10.0, description="RMS point-to-plane residual of the inliers to the query surface after ICP (point-to-point for method point_to_point) (m)")
     min_correspondences: int = Field(500, ge=3, description="inlier correspondences after ICP")
     inlier_distance_m: float = Field(0.5, gt=0.0, le=10.0, description="distance under which a correspondence is an inlier (m)")
-    max_correction_m: float | None = Field(None, gt=0.0, description="reject when the loop implies a translation correction of the odometry larger than this (m); None = no check. Applied only to candidates given an odometry-implied pose")
-    max_correction_deg: float | None = Field(None, gt=0.0, le=180.0, description="same bound on the rotation correction (deg); None = no check")
+    max_correction_m: float | None = Field(5.0, gt=0.0, description="reject when the loop implies a translation correction of the odometry-implied pose larger than this (m): the drift the caller trusts its prediction to (about 1% of an unclosed 500 m loop); None = no check. Applied only to candidates given an odometry-implied pose")
+    max_correction_deg: float | None = Field(15.0, gt=0.0, le=180.0, description="reject when the loop implies a rotation correction of the odometry larger than this (deg; heading drift stays small, a flipped alignment in symmetric places does not); None = no check. Applied only to candidates given an odometry-implied pose")
     max_ambiguity_m: float | None = Field(2.0, gt=0.0, description="reject all of a query's accepted candidates when the query poses they imply lie farther apart than this (repeated geometry) (m); None = no check")
 
 
