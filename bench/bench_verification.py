@@ -4,10 +4,13 @@ Latency (synthetic keyframes: a box scene seen from two poses, SALSA-like keypoi
 true features): SpectralGV over the top-k candidates, mutual-NN matching + RANSAC, and ICP per
 candidate, with the point counts used.
 
-Metric localisation (simulated revisits from salsa_core.sim, city world): for each revisit pair
-(query, database scan within 5 m), RANSAC + ICP on hand-crafted FPFH local features (no trained
-SALSA weights are used) -> success rate (within 2 m and 5 deg), mean RTE (m) and RRE (deg) over
-successes, as in the SALSA paper's 6-DoF evaluation.
+Metric localisation (simulated revisits, salsa_core.sim ``demo`` city and route): revisit pairs
+(a later scan and its closest earlier scan within 5 m, at least 30 s apart) rendered from the
+ground-truth poses (static sweeps: as if perfectly deskewed); keypoints = 0.5 m voxels above the
+ground cut, local features = hand-crafted FPFH (no trained SALSA weights are used). Success
+within 2 m and 5 deg, mean RTE (m) and RRE (deg) over successes, as in the SALSA paper's 6-DoF
+evaluation, for the RANSAC pose (the paper's protocol) and after ICP; plus how many pairs the
+SALSA verifier's default gates accept.
 
 Run:  .venv/bin/python bench/bench_verification.py [--repeats 15] [--pairs 60] [--skip-localisation]
 """
@@ -15,6 +18,7 @@ Run:  .venv/bin/python bench/bench_verification.py [--repeats 15] [--pairs 60] [
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -24,9 +28,17 @@ import torch
 
 from salsa_core.config.verification import IcpConfig, IcpGatesConfig, RansacConfig, SpectralGVConfig
 from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
+from salsa_core.eval.localization import evaluate_localization
 from salsa_core.geometry import invert_transform, make_transform, transform_points, voxel_downsample, yaw_matrix
+from salsa_core.sim.config import simulation_preset
+from salsa_core.sim.scanner import render_scan
+from salsa_core.sim.sensors import make_sensor
+from salsa_core.sim.trajectory import Trajectory, plan_city_route, true_revisits
+from salsa_core.sim.world import build_city
+from salsa_core.types import DescriptorMatch, Keyframe, LoopCandidate
+from salsa_core.verification.fpfh import fpfh_features
 from salsa_core.verification.icp import alignment_quality, icp_align, prepare_source, prepare_target
-from salsa_core.verification.salsa_verifier import match_keypoints
+from salsa_core.verification.salsa_verifier import SalsaVerifier, match_keypoints
 from salsa_core.verification.spectral_gv import SpectralGV
 
 COMMAND = ".venv/bin/python bench/bench_verification.py"
@@ -107,7 +119,8 @@ def latency(repeats: int, top_k: int, keypoints: int, scan_points: int) -> None:
     moving = prepare_source(match_scan, icp_config)
     iterations = icp_align(moving, fixed, T_init, icp_config).iterations
 
-    print(f"latency on {torch.get_num_threads()} torch threads; medians of {repeats} runs (after one warm-up)")
+    print(f"latency on {torch.get_num_threads()} torch threads, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at start; "
+          f"medians of {repeats} runs (after one warm-up)")
     print(f"  SpectralGV, top {top_k}: {sgv_ms:.1f} ms  (query {keypoints} keypoints -> N={min(keypoints, sgv_config.num_points)} "
           f"correspondences, candidates {keypoints} -> {min(keypoints, sgv_config.candidate_points)} searched; "
           f"block memory {(sgv_config.batch_size + 1) * sgv_config.num_points ** 2 * 4 / 2**20:.0f} MiB)")
@@ -119,15 +132,77 @@ def latency(repeats: int, top_k: int, keypoints: int, scan_points: int) -> None:
     print(f"  ICP query preparation (KD-tree + normals, once per query): {query_prepare_ms:.1f} ms")
 
 
+def _render(world, sensor, noise, T_world_sensor: np.ndarray, seed: int) -> np.ndarray:
+    """(N, 3) float64 points of one static sweep from ``T_world_sensor``, sensor frame."""
+    trajectory = Trajectory(np.array([0.0, 1.0]), np.stack([T_world_sensor, T_world_sensor]))
+    return render_scan(world.scene, sensor, trajectory, 0.0, noise, np.random.default_rng(seed), 0.0, "lidar").points
+
+
+def _fpfh_keyframe(index: int, points: np.ndarray, T_world_sensor: np.ndarray, ground_z_m: float, radius_m: float) -> Keyframe:
+    voxels = voxel_downsample(points, 0.5)
+    keypoints = voxels[voxels[:, 2] > ground_z_m]
+    descriptor = _descriptor(keypoints, fpfh_features(keypoints, radius_m=radius_m))
+    return Keyframe(index, float(index), T_world_sensor, voxels.astype(np.float32), descriptor)
+
+
+def _refine(query: Keyframe, match: Keyframe, T_match_query: np.ndarray, config: IcpConfig) -> np.ndarray:
+    """ICP refinement of a RANSAC ``T_match_query`` on the keyframes' points (as the verifier does)."""
+    refined = icp_align(prepare_source(match.points, config), prepare_target(query.points, config), invert_transform(T_match_query), config)
+    return invert_transform(refined.T_target_source)
+
+
+def localisation(pairs: int, ground_z_m: float, radius_m: float) -> None:
+    config = simulation_preset("demo")
+    world = build_city(config.city, config.world_seed)
+    trajectory = plan_city_route(world.roads, world.scene.ground, config.route, config.route_seed, 0.0, 0.1,
+                                 config.revisit_radius_m, config.revisit_min_gap_s)
+    stamps = np.arange(trajectory.start_s, trajectory.end_s, 0.1)
+    poses = trajectory.pose_at(stamps)
+    revisits = true_revisits(poses, stamps, config.revisit_radius_m, config.revisit_min_gap_s)
+    first = np.concatenate([[True], revisits.query[1:] != revisits.query[:-1]])  # closest match per query
+    queries, matches = revisits.query[first], revisits.match[first]
+    chosen = np.linspace(0, len(queries) - 1, min(pairs, len(queries))).round().astype(int)
+    sensor = make_sensor(config.sensor)
+    verifier = SalsaVerifier()
+    truths, ransac_poses, refined_poses, accepted, times = [], [], [], 0, []
+    for k in chosen:
+        q, m = int(queries[k]), int(matches[k])
+        query = _fpfh_keyframe(q, _render(world, sensor, config.noise, poses[q], q), poses[q], ground_z_m, radius_m)
+        match = _fpfh_keyframe(m, _render(world, sensor, config.noise, poses[m], m), poses[m], ground_z_m, radius_m)
+        truths.append(invert_transform(poses[m]) @ poses[q])
+        ransac = match_keypoints(query.descriptor, match.descriptor, verifier.ransac)
+        ransac_poses.append(ransac.T_target_source)
+        refined_poses.append(None if ransac.T_target_source is None else _refine(query, match, ransac.T_target_source, verifier.icp))
+        start = time.perf_counter()
+        (decision,) = verifier.verify(query, [(match, LoopCandidate(q, m, 0, DescriptorMatch(0.0)))])
+        times.append((time.perf_counter() - start) * 1e3)
+        accepted += decision.accepted
+    heading = revisits.heading_diff_deg[first][chosen]
+    print(f"metric localisation: {len(chosen)} revisit pairs of the 'demo' route ({len(queries)} revisiting scans; "
+          f"{int((heading > 135).sum())} opposite-direction), FPFH features (radius {radius_m} m), keypoints above z = {ground_z_m} m")
+    for name, estimates in (("RANSAC (paper protocol)", ransac_poses), ("RANSAC + ICP", refined_poses)):
+        result = evaluate_localization(estimates, truths)
+        print(f"  {name}: success {100 * result.success_rate:.1f}% (2 m, 5 deg), mean RTE {result.mean_rte_m:.3f} m, "
+              f"mean RRE {result.mean_rre_deg:.3f} deg")
+    print(f"  accepted by the default SALSA gates: {accepted}/{len(chosen)}; verify() median {statistics.median(times):.0f} ms per pair "
+          "(SpectralGV + RANSAC + ICP, one candidate); paper (SALSA features, KITTI easy): 99.1%, 0.13 m, 0.25 deg")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=15, help="timed runs per latency figure")
     parser.add_argument("--top-k", type=int, default=20, help="candidates scored by SpectralGV")
     parser.add_argument("--keypoints", type=int, default=5000, help="SALSA-like keypoints per cloud")
     parser.add_argument("--scan-points", type=int, default=20000, help="keyframe points (0.5 m voxels) per cloud")
+    parser.add_argument("--pairs", type=int, default=60, help="revisit pairs for metric localisation")
+    parser.add_argument("--ground-z", type=float, default=-1.5, help="keypoints below this sensor-frame height are dropped (m)")
+    parser.add_argument("--fpfh-radius", type=float, default=2.5, help="FPFH support radius (m)")
+    parser.add_argument("--skip-localisation", action="store_true", help="latency only")
     args = parser.parse_args(argv)
     print(f"rerun: {COMMAND} {' '.join(sys.argv[1:])}".rstrip())
     latency(args.repeats, args.top_k, args.keypoints, args.scan_points)
+    if not args.skip_localisation:
+        localisation(args.pairs, args.ground_z, args.fpfh_radius)
     return 0
 
 
