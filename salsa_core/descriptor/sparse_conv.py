@@ -24,6 +24,7 @@ def _gather_matmul_scatter(
     target: torch.Tensor,
     bounds: tuple[int, ...],
     num_target: int,
+    identity_offset: int | None,
 ) -> torch.Tensor:
     """``out[target[p]] += features[source[p]] @ weight[k(p)]`` for every pair p.
 
@@ -34,6 +35,7 @@ def _gather_matmul_scatter(
         target: (P,) int64 rows of the output.
         bounds: (K + 1,) start of each kernel offset's pairs.
         num_target: number of output rows.
+        identity_offset: offset whose (unlisted) pairs map every row to itself, or None.
 
     Returns:
         (num_target, C_out) float.
@@ -44,7 +46,11 @@ def _gather_matmul_scatter(
         start, end = bounds[k], bounds[k + 1]
         if end > start:
             torch.mm(gathered[start:end], weight[k], out=products[start:end])
-    return features.new_zeros((num_target, weight.shape[2])).index_add_(0, target, products)
+    if identity_offset is None:
+        out = features.new_zeros((num_target, weight.shape[2]))
+    else:
+        out = features @ weight[identity_offset]
+    return out.index_add_(0, target, products)
 
 
 class _KernelMapConvolution(torch.autograd.Function):
@@ -55,7 +61,13 @@ class _KernelMapConvolution(torch.autograd.Function):
         ctx.save_for_backward(features, weight)
         ctx.kernel_map = kernel_map
         return _gather_matmul_scatter(
-            features, weight, kernel_map.in_index, kernel_map.out_index, kernel_map.bounds, kernel_map.num_out
+            features,
+            weight,
+            kernel_map.in_index,
+            kernel_map.out_index,
+            kernel_map.bounds,
+            kernel_map.num_out,
+            kernel_map.identity_offset,
         )
 
     @staticmethod
@@ -73,9 +85,12 @@ class _KernelMapConvolution(torch.autograd.Function):
                 kernel_map.in_index,
                 kernel_map.bounds,
                 kernel_map.num_in,
+                kernel_map.identity_offset,
             )
         if ctx.needs_input_grad[1]:
             grad_weight = torch.zeros_like(weight)
+            if kernel_map.identity_offset is not None:
+                torch.mm(features.t(), grad_output, out=grad_weight[kernel_map.identity_offset])
             for k in range(weight.shape[0]):
                 start, end = kernel_map.bounds[k], kernel_map.bounds[k + 1]
                 if end > start:

@@ -15,6 +15,8 @@ import torch
 
 _AXIS_BITS = 18  # bits per grid axis in a voxel key (coordinates + 1 must stay below 2**18)
 _BATCH_BITS = 63 - 3 * _AXIS_BITS  # bits left for the cloud index
+DENSE_LOOKUP_MAX_CELLS = 1 << 24  # neighbours are looked up in a dense index grid up to this size, else by binary search
+_NEIGHBOUR_OFFSETS = tuple(delta for delta in itertools.product((-1, 0, 1), repeat=3) if delta != (0, 0, 0))
 
 
 @dataclass(frozen=True)
@@ -32,6 +34,8 @@ class KernelMap:
         bounds: (K + 1,) python ints, start of each offset's pairs, then P.
         num_in: number of input voxels.
         num_out: number of output voxels.
+        identity_offset: an offset whose pairs are every voxel to itself (the centre of a
+            submanifold kernel); they are not listed in the pair arrays. None when absent.
     """
 
     in_index: torch.Tensor
@@ -39,6 +43,7 @@ class KernelMap:
     bounds: tuple[int, ...]
     num_in: int
     num_out: int
+    identity_offset: int | None = None
 
     @property
     def kernel_volume(self) -> int:
@@ -46,7 +51,7 @@ class KernelMap:
 
     def transposed(self) -> KernelMap:
         """The same pairs with inputs and outputs swapped (for the inverse convolution)."""
-        return KernelMap(self.out_index, self.in_index, self.bounds, self.num_out, self.num_in)
+        return KernelMap(self.out_index, self.in_index, self.bounds, self.num_out, self.num_in, self.identity_offset)
 
 
 def _group_by_offset(offset: torch.Tensor, in_index: torch.Tensor, out_index: torch.Tensor, volume: int, num_in: int, num_out: int) -> KernelMap:
@@ -101,33 +106,48 @@ class SparseLevel:
         """(N,) int64 key of each voxel (unique, ordered like the voxels)."""
         return self._key(self.coords, self.batch)
 
-    @cached_property
-    def _sorted_keys(self) -> tuple[torch.Tensor, torch.Tensor]:
-        return torch.sort(self.keys)
+    def _neighbours(self) -> torch.Tensor:
+        """(26, N) int64 index of the voxel at each non-centre 3x3x3 offset of each voxel, -1 if none.
+
+        A dense index grid over the batch's bounding box (cheap to fill and read) when it has at
+        most ``DENSE_LOOKUP_MAX_CELLS`` cells; otherwise a binary search on the sorted keys.
+        """
+        n = len(self)
+        device = self.coords.device
+        if n == 0:
+            return torch.empty((26, 0), dtype=torch.int64, device=device)
+        deltas = torch.tensor(_NEIGHBOUR_OFFSETS, dtype=torch.int64, device=device)  # (26, 3)
+        dims = (self.coords.max(dim=0).values + 3).tolist()  # one free cell on each side
+        if self.num_clouds * dims[0] * dims[1] * dims[2] <= DENSE_LOOKUP_MAX_CELLS:
+            strides = torch.tensor([dims[1] * dims[2], dims[2], 1], dtype=torch.int64, device=device)
+            cell = self.batch * (dims[0] * strides[0]) + (self.coords + 1) @ strides
+            grid = torch.full((self.num_clouds * dims[0] * strides[0].item(),), -1, dtype=torch.int32, device=device)
+            grid[cell] = torch.arange(n, dtype=torch.int32, device=device)
+            return grid[cell.unsqueeze(0) + (deltas @ strides).unsqueeze(1)].long()
+        sorted_keys, order = torch.sort(self.keys)
+        shift = torch.tensor([2 * _AXIS_BITS, _AXIS_BITS, 0], device=device)
+        query = self.keys.unsqueeze(0) + (deltas << shift).sum(dim=1).unsqueeze(1)  # (26, N)
+        position = torch.searchsorted(sorted_keys, query).clamp_(max=n - 1)
+        return torch.where(sorted_keys[position] == query, order[position], -1)
 
     @cached_property
     def submanifold_map(self) -> KernelMap:
-        """Pairs of the 3x3x3 submanifold convolution: output voxel p reads input p + d - 1."""
-        sorted_keys, order = self._sorted_keys
+        """Pairs of the 3x3x3 submanifold convolution: output voxel p reads input p + d - 1.
+
+        The centre offset (13) is the identity and is not listed (see ``identity_offset``).
+        """
         n = len(self)
-        device = self.coords.device
-        deltas = torch.tensor(
-            [(dx << (2 * _AXIS_BITS)) + (dy << _AXIS_BITS) + dz for dx, dy, dz in itertools.product((-1, 0, 1), repeat=3)],
-            dtype=torch.int64,
-            device=device,
-        )
-        query = self.keys.unsqueeze(0) + deltas.unsqueeze(1)  # (27, N)
-        position = torch.searchsorted(sorted_keys, query).clamp_(max=max(n - 1, 0))
-        found = sorted_keys[position] == query
-        offset, out_index = found.nonzero(as_tuple=True)  # row-major: grouped by offset already
-        in_index = order[position[offset, out_index]]
-        counts = torch.bincount(offset, minlength=27)
-        bounds = [0] + torch.cumsum(counts, 0).tolist()
-        return KernelMap(in_index, out_index, tuple(bounds), n, n)
+        neighbours = self._neighbours()
+        row, out_index = (neighbours >= 0).nonzero(as_tuple=True)  # row-major: grouped by offset already
+        in_index = neighbours[row, out_index]
+        counts = torch.bincount(row, minlength=26).tolist()
+        counts.insert(13, 0)
+        bounds = [0] + list(itertools.accumulate(counts))
+        return KernelMap(in_index, out_index, tuple(bounds), n, n, identity_offset=13)
 
     @cached_property
     def _downsampled(self) -> tuple[SparseLevel, KernelMap]:
-        coarse = torch.div(self.coords, 2, rounding_mode="floor")
+        coarse = self.coords >> 1
         coarse_key = self._key(coarse, self.batch)
         unique_key, parent = torch.unique(coarse_key, sorted=True, return_inverse=True)
         m = unique_key.numel()

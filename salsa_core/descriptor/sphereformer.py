@@ -83,6 +83,8 @@ class SphericalWindowAttention(nn.Module):
         if dim % head_dim:
             raise ValueError(f"channels {dim} must be a multiple of head_dim {head_dim}")
         self.num_heads = dim // head_dim
+        if self.num_heads < 2:
+            raise ValueError(f"{dim} channels of head_dim {head_dim} give {self.num_heads} head; at least 2 heads are needed (half cubic, half radial)")
         self.head_dim = head_dim
         self.cubic_heads = self.num_heads // 2
         self.qkv = nn.Linear(dim, 3 * dim)

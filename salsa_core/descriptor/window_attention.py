@@ -30,7 +30,8 @@ from dataclasses import dataclass
 import torch
 
 _WINDOW_BITS = 16  # bits per axis of a window key
-_MIN_BUCKET = 4  # smallest padded chunk size
+_BUCKET_SIZES = (2, 4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512, 768, 1024)
+_BUCKET_OVERHEAD = 16384  # cost of one more bucket, in padded query-key pairs (measured on the CPU)
 
 
 @dataclass(frozen=True)
@@ -39,13 +40,15 @@ class WindowBucket:
 
     Attributes:
         index: (B, K) int64 point of each slot (padding slots repeat a valid point).
-        padding: (B, K) bool, True on padding slots.
+        key_bias: (B, 1, K) float32 added to the attention logits: 0, or -inf on padding slots.
+        valid: (V,) int64 flat position (in B * K) of the valid slots.
         range_rows: (B, K, K) int64 RPE table row of the range axis for query slot i and key
             slot j (radial windows only; None for cubic windows).
     """
 
     index: torch.Tensor
-    padding: torch.Tensor
+    key_bias: torch.Tensor
+    valid: torch.Tensor
     range_rows: torch.Tensor | None
 
 
@@ -123,10 +126,33 @@ def _cloud_minimum(positions: torch.Tensor, batch: torch.Tensor, num_clouds: int
     return minimum.scatter_reduce_(0, batch.unsqueeze(1).expand(-1, 3), positions, reduce="amin")
 
 
-def _bucket_size(chunk_size: torch.Tensor) -> torch.Tensor:
-    """Padded size of each chunk: the next power of two, at least ``_MIN_BUCKET``."""
-    exponent = torch.ceil(torch.log2(chunk_size.clamp(min=_MIN_BUCKET).double())).long()
-    return torch.pow(2, exponent)
+def _bucket_size(chunk_size: torch.Tensor, max_points: int) -> torch.Tensor:
+    """Padded size of each chunk, choosing the bucket sizes that minimise the attention cost.
+
+    Candidate sizes grow by about sqrt 2 up to ``max_points``. Each chunk goes to the smallest
+    chosen size that holds it; the cost of a bucket is ``_BUCKET_OVERHEAD`` plus its padded
+    query-key pairs (chunks x size^2). A dynamic programme over the sorted candidates picks the
+    cheapest set, so sparse size classes merge into their neighbours.
+    """
+    sizes = [size for size in _BUCKET_SIZES if size < max_points] + [max_points]
+    candidates = torch.tensor(sizes, device=chunk_size.device)
+    size_class = torch.bucketize(chunk_size, candidates)
+    counts = torch.bincount(size_class, minlength=len(sizes)).tolist()
+    best = [0.0] + [float("inf")] * len(sizes)  # best[j]: classes < j covered, j - 1 chosen (0: none)
+    previous = [0] * (len(sizes) + 1)
+    for top in range(1, len(sizes) + 1):
+        for below in range(top):
+            chunks = sum(counts[below:top])
+            cost = best[below] + (_BUCKET_OVERHEAD + chunks * sizes[top - 1] ** 2 if chunks else 0)
+            if cost < best[top]:
+                best[top], previous[top] = cost, below
+    chosen = [0] * len(sizes)
+    top = len(sizes)
+    while top > 0:
+        below = previous[top]
+        chosen[below:top] = [sizes[top - 1]] * (top - below)
+        top = below
+    return torch.tensor(chosen, device=chunk_size.device)[size_class]
 
 
 def partition_windows(
@@ -159,25 +185,25 @@ def partition_windows(
     n = positions.shape[0]
     device = positions.device
     size = torch.tensor(list(window_size), dtype=positions.dtype, device=device)
-    local = positions - _cloud_minimum(positions, batch, num_clouds)[batch]
-    cell = torch.div(local, size, rounding_mode="floor").long()
+    scaled = (positions - _cloud_minimum(positions, batch, num_clouds)[batch]) / size  # in windows
+    cell = torch.floor(scaled)
+    quantised = torch.floor((scaled - cell) * grid_length).long().clamp_(0, grid_length - 1)
+    cell = cell.long()
     if n and int(cell.max()) >= 1 << _WINDOW_BITS:
         raise ValueError(f"points span more than {1 << _WINDOW_BITS} windows of {list(window_size)} along an axis")
-    quantised = torch.div(torch.remainder(local, size), size / grid_length, rounding_mode="floor").long()
-    quantised.clamp_(0, grid_length - 1)
 
     window_key = (batch << (3 * _WINDOW_BITS)) | (cell[:, 0] << (2 * _WINDOW_BITS)) | (cell[:, 1] << _WINDOW_BITS) | cell[:, 2]
     order = torch.argsort(sort_key)
     order = order[torch.argsort(window_key[order], stable=True)]
     _, window_count = torch.unique_consecutive(window_key[order], return_counts=True)
 
-    pieces = torch.div(window_count + max_points - 1, max_points, rounding_mode="floor")
+    pieces = (window_count + max_points - 1) // max_points
     piece_window = torch.repeat_interleave(torch.arange(window_count.numel(), device=device), pieces)
     piece_rank = torch.arange(piece_window.numel(), device=device) - torch.repeat_interleave(torch.cumsum(pieces, 0) - pieces, pieces)
     base, extra = window_count[piece_window] // pieces[piece_window], window_count[piece_window] % pieces[piece_window]
     chunk_size = base + (piece_rank < extra).long()
     chunk_start = torch.cumsum(chunk_size, 0) - chunk_size
-    capacity = _bucket_size(chunk_size)
+    capacity = _bucket_size(chunk_size, max_points)
 
     table_length = 2 * grid_length - 1 if range_split_unit is None else 2 * grid_length
     buckets = []
@@ -193,17 +219,19 @@ def partition_windows(
             ranges = positions[index, 2]
             split = exponential_split(ranges.unsqueeze(2) - ranges.unsqueeze(1), range_split_unit)
             range_rows = (split + grid_length).clamp_(0, table_length - 1)  # (B, K, K)
-        buckets.append(WindowBucket(index=index, padding=padding, range_rows=range_rows))
-        valid_points.append(index[~padding])
+        key_bias = torch.zeros(padding.shape, dtype=torch.float32, device=device).masked_fill_(padding, float("-inf"))
+        valid = (~padding).flatten().nonzero().squeeze(1)
+        buckets.append(WindowBucket(index=index, key_bias=key_bias.unsqueeze(1), valid=valid, range_rows=range_rows))
+        valid_points.append(index.flatten()[valid])
     restore = torch.empty(n, dtype=torch.int64, device=device)
     restore[torch.cat(valid_points)] = torch.arange(n, device=device)
 
     cells = quantised if range_split_unit is None else quantised[:, :2]
-    other = torch.arange(grid_length, device=device)
-    query_rows = cells.unsqueeze(-1) - other + grid_length - 1
+    query_rows = (cells + grid_length - 1).unsqueeze(-1) - torch.arange(grid_length, device=device)
+    one_hot = torch.zeros(cells.shape + (grid_length,), device=device).scatter_(-1, cells.unsqueeze(-1), 1.0)
     return WindowPartition(
         buckets=tuple(buckets),
-        one_hot=torch.nn.functional.one_hot(cells, grid_length).flatten(1).float(),
+        one_hot=one_hot.flatten(1),
         query_rows=query_rows,
         key_rows=2 * (grid_length - 1) - query_rows,
         restore=restore,
@@ -216,37 +244,48 @@ def _bucket_attention(
     query: torch.Tensor,
     key: torch.Tensor,
     value: torch.Tensor,
-    query_on_range: torch.Tensor | None,
-    key_on_range: torch.Tensor | None,
+    one_hot: torch.Tensor,
     range_value: torch.Tensor | None,
     bucket: WindowBucket,
 ) -> torch.Tensor:
     """Attention inside the padded chunks of one bucket.
 
     Args:
-        query, key: (H, N, E) widened vectors.
-        value: (H, N, F) widened values.
-        query_on_range, key_on_range: (H, N, L) projections on the range tables, or None.
+        query: (H, N, D + AG [+ L]) per point: scaled query, its projections on the cell-axis
+            tables per key cell, then (radial windows) its projections on the range table.
+        key: (H, N, D + AG [+ L]) the same for the key.
+        value: (H, N, D) values.
+        one_hot: (N, AG) one-hot cell of each point per cell axis.
         range_value: (H, L, D) range value table, or None.
         bucket: the chunks.
 
     Returns:
-        (H, V, F [+ D]) output of the V valid slots of the bucket (plus the range value term).
+        (H, V, D + AG [+ D]) per valid slot: attention output, attention mass per key cell, then
+        (radial windows) the range value term.
     """
-    b, k = bucket.index.shape
     h = query.shape[0]
-    q, kk, v = query[:, bucket.index], key[:, bucket.index], value[:, bucket.index]  # (H, B, K, .)
-    logits = q @ kk.transpose(-1, -2)  # (H, B, K, K)
+    b, k = bucket.index.shape
+    d = value.shape[2]
+    cells = one_hot.shape[1]
+    flat = bucket.index.flatten()
+    q = query.index_select(1, flat).view(h, b, k, -1)
+    kk = key.index_select(1, flat).view(h, b, k, -1)
+    v = value.index_select(1, flat).view(h, b, k, d)
+    c = one_hot.index_select(0, flat).view(1, b, k, cells)
+    logits = q[..., :d] @ kk[..., :d].transpose(-1, -2)  # (H, B, K, K)
+    logits = logits + q[..., d : d + cells] @ c.transpose(-1, -2)
+    logits = logits + c @ kk[..., d : d + cells].transpose(-1, -2)
+    logits = logits + bucket.key_bias.to(logits.dtype)
     if bucket.range_rows is not None:
         rows = bucket.range_rows.expand(h, b, k, k)
-        logits = logits + torch.gather(query_on_range[:, bucket.index], -1, rows)
-        logits = logits + torch.gather(key_on_range[:, bucket.index], -1, rows.transpose(-1, -2)).transpose(-1, -2)
-    weights = torch.softmax(logits.masked_fill(bucket.padding.view(1, b, 1, k), float("-inf")), dim=-1)
-    out = weights @ v
+        logits = logits + torch.gather(q[..., d + cells :], -1, rows)
+        logits = logits + torch.gather(kk[..., d + cells :], -1, rows.transpose(-1, -2)).transpose(-1, -2)
+    weights = torch.softmax(logits, dim=-1)
+    out = [weights @ v, weights @ c]
     if bucket.range_rows is not None:
         mass = weights.new_zeros((h, b, k, range_value.shape[1])).scatter_add_(-1, rows, weights)
-        out = torch.cat([out, mass @ range_value.unsqueeze(1)], dim=-1)
-    return out[:, ~bucket.padding]
+        out.append(mass @ range_value.unsqueeze(1))
+    return torch.cat(out, dim=-1).flatten(1, 2).index_select(1, bucket.valid)
 
 
 def window_attention(
@@ -287,20 +326,16 @@ def window_attention(
     key_rows = partition.key_rows.expand(h, n, axes, g)
     query_by_cell = torch.gather(query_on_table[:, :, :axes], -1, query_rows).flatten(2)  # (H, N, A G)
     key_by_cell = torch.gather(key_on_table[:, :, :axes], -1, key_rows).flatten(2)
-    one_hot = partition.one_hot.to(query.dtype).expand(h, n, axes * g)
-    wide_query = torch.cat([query, query_by_cell, one_hot], dim=-1)
-    wide_key = torch.cat([key, one_hot, key_by_cell], dim=-1)
-    wide_value = torch.cat([value, one_hot], dim=-1)
-
-    query_on_range = key_on_range = range_value = None
+    one_hot = partition.one_hot.to(query.dtype)
+    query_side, key_side = [query, query_by_cell], [key, key_by_cell]
+    range_value = None
     if partition.has_range_axis:
-        query_on_range, key_on_range = query_on_table[:, :, 2], key_on_table[:, :, 2]
+        query_side.append(query_on_table[:, :, 2])
+        key_side.append(key_on_table[:, :, 2])
         range_value = table_value[:, 2].transpose(0, 1)  # (H, L, D)
-    outputs = [
-        _bucket_attention(wide_query, wide_key, wide_value, query_on_range, key_on_range, range_value, bucket)
-        for bucket in partition.buckets
-    ]
-    out = torch.cat(outputs, dim=1)[:, partition.restore]  # (H, N, D + A G [+ D])
+    query_side, key_side = torch.cat(query_side, dim=-1), torch.cat(key_side, dim=-1)
+    outputs = [_bucket_attention(query_side, key_side, value, one_hot, range_value, bucket) for bucket in partition.buckets]
+    out = torch.cat(outputs, dim=1).index_select(1, partition.restore)  # (H, N, D + A G [+ D])
 
     # value term of the cell axes: the attention mass on key cell m goes to table row c_i - m + G - 1
     mass_by_cell = out[..., d : d + axes * g].reshape(h, n, axes, g)

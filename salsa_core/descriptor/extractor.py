@@ -1,0 +1,123 @@
+"""Points -> SALSA descriptors (global + local) with the SALSA network, for use in the pipeline."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from salsa_core.config.salsa import SalsaConfig
+from salsa_core.descriptor.checkpoint import CheckpointMetadata, load_checkpoint
+from salsa_core.descriptor.model import SalsaModel, SalsaModelConfig, SalsaOutput, VoxelBatch, build_model
+from salsa_core.descriptor.preprocess import EmptyCloudError, VoxelizedCloud, voxelize
+from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
+
+logger = logging.getLogger(__name__)
+
+SHIPPED_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "salsa.pt"
+"""Trained weights shipped with the package (absent until a trained model is released)."""
+
+
+class DescriptorExtractor:
+    """Computes :class:`SalsaDescriptor` s of LiDAR scans.
+
+    Args:
+        config: the SALSA settings, or the path of a checkpoint (other settings default).
+            Weights come from ``config.checkpoint``; when it is None, from the shipped weights
+            (``salsa_core/weights/salsa.pt``); when those are absent, the network gets random
+            weights drawn from ``config.seed`` and a warning is logged.
+        device: torch device; None uses ``config.device``.
+
+    Raises:
+        FileNotFoundError / CheckpointError: the configured checkpoint is absent or unusable.
+        ValueError: the checkpoint's voxel size differs from ``config.voxel_size_m``.
+    """
+
+    def __init__(self, config: SalsaConfig | str | Path | None = None, device: str | torch.device | None = None) -> None:
+        if config is None:
+            config = SalsaConfig()
+        elif isinstance(config, (str, Path)):
+            config = SalsaConfig(checkpoint=str(config))
+        self.config = config
+        self.device = torch.device(device if device is not None else config.device)
+        if config.num_threads is not None:
+            torch.set_num_threads(config.num_threads)
+        self.model, self.metadata = self._load(config)
+        model_voxel = self.model.config.voxel_size_m
+        if abs(model_voxel - config.voxel_size_m) > 1e-9:
+            raise ValueError(
+                f"salsa.voxel_size_m is {config.voxel_size_m} m but the model was built for {model_voxel} m voxels; "
+                f"set salsa.voxel_size_m: {model_voxel}"
+            )
+
+    def _load(self, config: SalsaConfig) -> tuple[SalsaModel, CheckpointMetadata]:
+        path = Path(config.checkpoint) if config.checkpoint is not None else SHIPPED_WEIGHTS
+        if config.checkpoint is not None or SHIPPED_WEIGHTS.is_file():
+            loaded = load_checkpoint(path, map_location=self.device)
+            logger.info("SALSA weights from %s (trained on %s)", loaded.path, loaded.metadata.trained_on)
+            return loaded.model, loaded.metadata
+        logger.warning(
+            "no SALSA weights: salsa.checkpoint is unset and %s does not exist; using RANDOM weights (seed %d), "
+            "descriptors will not recognise places",
+            SHIPPED_WEIGHTS,
+            config.seed,
+        )
+        model = build_model(SalsaModelConfig(voxel_size_m=config.voxel_size_m), seed=config.seed)
+        return model.to(self.device).eval(), CheckpointMetadata()
+
+    def preprocess(self, points: np.ndarray) -> VoxelizedCloud:
+        """(N, 3+) float points (m, sensor frame) -> one point per voxel, as configured."""
+        return voxelize(
+            points,
+            voxel_size_m=self.config.voxel_size_m,
+            ground_height_m=self.config.ground_height_m,
+            max_voxels=self.config.max_voxels,
+            seed=self.config.seed,
+        )
+
+    def describe(self, clouds: Sequence[VoxelizedCloud]) -> SalsaOutput:
+        """Run the network on voxelized clouds (each with at least one voxel), without gradients."""
+        with torch.inference_mode():
+            return self.model(VoxelBatch.from_clouds(clouds, self.device))
+
+    def compute(self, points: np.ndarray) -> SalsaDescriptor:
+        """Descriptors of one scan.
+
+        Args:
+            points: (N, 3) or (N, >3) float x, y, z (extra columns ignored), metres, sensor frame.
+
+        Returns:
+            global (pca_dim,) float32 unit vector, keypoints (M, 3) float32 (the kept point of each
+            voxel, m, sensor frame) and local features (M, local_dim) float32.
+
+        Raises:
+            EmptyCloudError: no point is left after zero, non-finite and ground removal.
+        """
+        return self.compute_batch([points])[0]
+
+    def compute_batch(self, scans: Sequence[np.ndarray]) -> list[SalsaDescriptor]:
+        """Descriptors of several scans in one forward pass (see :meth:`compute`).
+
+        Raises:
+            EmptyCloudError: a scan has no point left after preprocessing (its index is named).
+        """
+        clouds = [self.preprocess(points) for points in scans]
+        empty = [index for index, cloud in enumerate(clouds) if len(cloud) == 0]
+        if empty:
+            raise EmptyCloudError(
+                f"scans {empty} have no point left for SALSA after removing zero, non-finite and ground points "
+                f"(z < {self.config.ground_height_m} m); check the sensor frame and salsa.ground_height_m"
+            )
+        output = self.describe(clouds)
+        global_descriptors = output.global_descriptor.float().cpu().numpy()
+        return [
+            SalsaDescriptor(
+                global_descriptor=global_descriptors[index],
+                keypoints=cloud.points.numpy().astype(np.float32, copy=False),
+                local_features=local.float().cpu().numpy(),
+            )
+            for index, (cloud, local) in enumerate(zip(clouds, output.local_features_per_cloud()))
+        ]
