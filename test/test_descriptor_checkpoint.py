@@ -1,0 +1,101 @@
+"""SALSA checkpoints: round trip, metadata, refusal of mismatched or foreign files."""
+
+import numpy as np
+import pytest
+import torch
+
+from salsa_core.config.salsa import SalsaConfig
+from salsa_core.descriptor.checkpoint import (
+    CheckpointError,
+    CheckpointMetadata,
+    load_checkpoint,
+    save_checkpoint,
+)
+from salsa_core.descriptor.extractor import DescriptorExtractor
+from salsa_core.descriptor.model import SalsaModelConfig, VoxelBatch, build_model
+from salsa_core.descriptor.preprocess import voxelize
+
+SMALL = SalsaModelConfig(channels=(16, 32), head_dim=8, block_reps=1, num_tokens=32, mixer_tokens=8, pca_dim=16)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _scan(seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return rng.uniform([-15.0, -15.0, -1.4], [15.0, 15.0, 3.0], size=(1500, 3)).astype(np.float32)
+
+
+def test_round_trip_reproduces_weights_outputs_and_metadata(tmp_path):
+    model = build_model(SMALL, seed=5).eval()
+    metadata = CheckpointMetadata(trained_on="toy", command="salsa train --toy", evaluation={"recall@1": 0.5}, pca_fitted=True, extra={"epochs": 3})
+    path = save_checkpoint(tmp_path / "model.pt", model, metadata)
+    loaded = load_checkpoint(path)
+    assert loaded.model.config == SMALL
+    assert loaded.metadata.trained_on == "toy" and loaded.metadata.evaluation == {"recall@1": 0.5}
+    assert loaded.metadata.pca_fitted and loaded.metadata.extra == {"epochs": 3} and loaded.metadata.created
+    assert not loaded.model.training
+    batch = VoxelBatch.from_clouds([voxelize(_scan())])
+    with torch.inference_mode():
+        torch.testing.assert_close(loaded.model(batch).global_descriptor, model(batch).global_descriptor, rtol=0, atol=0)
+    payload = torch.load(path, weights_only=True)  # plain types and tensors only
+    assert payload["format"] == "salsa-model" and "pca.weight" in payload["state_dict"]
+
+
+def test_mismatched_weights_name_the_keys(tmp_path):
+    model = build_model(SMALL)
+    path = save_checkpoint(tmp_path / "model.pt", model, CheckpointMetadata())
+    payload = torch.load(path, weights_only=True)
+    state = payload["state_dict"]
+    del state["backbone.head.bias"]
+    state["backbone.extra_layer.weight"] = torch.zeros(3)
+    state["aggregator.pooling.queries"] = torch.zeros(7, 16)
+    torch.save(payload, path)
+    with pytest.raises(CheckpointError) as error:
+        load_checkpoint(path)
+    message = str(error.value)
+    assert "missing keys (1): backbone.head.bias" in message
+    assert "unexpected keys (1): backbone.extra_layer.weight" in message
+    assert "aggregator.pooling.queries: file (7, 16) vs model (32, 16)" in message
+
+
+def test_foreign_files_and_missing_files_are_refused(tmp_path):
+    foreign = tmp_path / "state_dict.pth"
+    torch.save(build_model(SMALL).state_dict(), foreign)  # a bare state dict, like upstream's release
+    with pytest.raises(CheckpointError, match="convert_upstream"):
+        load_checkpoint(foreign)
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a torch file")
+    with pytest.raises(CheckpointError, match="cannot be read"):
+        load_checkpoint(garbage)
+    with pytest.raises(FileNotFoundError, match="salsa.checkpoint"):
+        DescriptorExtractor(SalsaConfig(checkpoint=str(tmp_path / "absent.pt")))
+
+
+def test_training_states_are_read_too(tmp_path):
+    model = build_model(SMALL, seed=1).eval()
+    path = tmp_path / "final.pt"
+    torch.save(
+        {"format": "salsa-train-state", "version": 1, "model_state": model.state_dict(), "model_config": SMALL.to_dict(), "metadata": {"trained_on": "toy run", "subsets": 4}},
+        path,
+    )
+    loaded = load_checkpoint(path)
+    assert loaded.metadata.trained_on == "toy run" and loaded.metadata.extra == {"subsets": 4}
+    torch.testing.assert_close(loaded.model.pca.weight, model.pca.weight)
+
+
+def test_extractor_uses_the_configured_checkpoint(tmp_path):
+    model = build_model(SMALL, seed=2).eval()
+    path = save_checkpoint(tmp_path / "model.pt", model, CheckpointMetadata(trained_on="toy"))
+    extractor = DescriptorExtractor(path)
+    assert extractor.metadata.trained_on == "toy"
+    descriptor = extractor.compute(_scan(1))
+    assert descriptor.global_descriptor.shape == (16,) and descriptor.local_features.shape[1] == 16
+    with torch.inference_mode():
+        expected = model(VoxelBatch.from_clouds([voxelize(_scan(1))])).global_descriptor[0].numpy()
+    np.testing.assert_allclose(descriptor.global_descriptor, expected, rtol=1e-6, atol=1e-7)
