@@ -108,13 +108,13 @@ class LoopClosurePipeline:
         Args:
             points: (N, 3) float64 sensor-frame points (m), raw (not deskewed).
             times: (N,) float64 per-point times (s, relative to the earliest point) or None.
-            stamp: sweep stamp (s): the time of the earliest point (``times == 0``).
+            stamp: sweep stamp (s): the time of the latest point, or of the earliest one when
+                ``config.stamp_reference`` is ``"sweep_start"``.
 
         Returns:
             ScanResult with the odometry and corrected poses; ``loops`` holds every decision
-            completed since the previous call. Its stamp is the time the poses hold at: the
-            sweep stamp plus the sweep duration when deskewed (KISS-ICP expresses the pose and the
-            deskewed points at the latest point).
+            completed since the previous call. Its stamp is the time the poses hold at (KISS-ICP
+            expresses the pose and the deskewed points at the latest point of the sweep).
 
         Raises:
             salsa_core.odometry.OdometryError: the scan cannot be registered (skip it).
@@ -124,7 +124,8 @@ class LoopClosurePipeline:
         self._record("odometry", t0)
         self._scans += 1
         T_odom_sensor = odometry.T_odom_sensor
-        stamp = stamp + odometry.time_offset_s  # the pose (and deskewed points) hold at this time
+        if self.config.stamp_reference == "sweep_start":
+            stamp = stamp + odometry.time_offset_s  # the pose (and deskewed points) hold at the latest point
         keyframe_id = None
         if self._selector.should_add(stamp, T_odom_sensor).add:
             keyframe_id = self._next_id
