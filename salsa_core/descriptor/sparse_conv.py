@@ -17,58 +17,38 @@ from torch.autograd.function import once_differentiable
 from salsa_core.descriptor.sparse_tensor import KernelMap, SparseLevel
 
 
-def _gather_matmul_scatter(
-    features: torch.Tensor,
-    weight: torch.Tensor,
-    source: torch.Tensor,
-    target: torch.Tensor,
-    bounds: tuple[int, ...],
-    num_target: int,
-    identity_offset: int | None,
-) -> torch.Tensor:
-    """``out[target[p]] += features[source[p]] @ weight[k(p)]`` for every pair p.
+def _gather_matmul_scatter(features: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
+    """``out[o] = sum over pairs (i, o, k) of features[i] @ weight[k]``.
 
     Args:
-        features: (N_source, C_in) float.
+        features: (num_in, C_in) float.
         weight: (K, C_in, C_out) float.
-        source: (P,) int64 rows of ``features``.
-        target: (P,) int64 rows of the output.
-        bounds: (K + 1,) start of each kernel offset's pairs.
-        num_target: number of output rows.
-        identity_offset: offset whose (unlisted) pairs map every row to itself, or None.
+        kernel_map: the pairs; an identity offset is applied densely.
 
     Returns:
-        (num_target, C_out) float.
+        (num_out, C_out) float.
     """
-    gathered = features.index_select(0, source)
+    gathered = features.index_select(0, kernel_map.in_index)
     products = gathered.new_empty((gathered.shape[0], weight.shape[2]))
     for k in range(weight.shape[0]):
-        start, end = bounds[k], bounds[k + 1]
+        start, end = kernel_map.bounds[k], kernel_map.bounds[k + 1]
         if end > start:
             torch.mm(gathered[start:end], weight[k], out=products[start:end])
-    if identity_offset is None:
-        out = features.new_zeros((num_target, weight.shape[2]))
+    if kernel_map.identity_offset is None:
+        out = features.new_zeros((kernel_map.num_out, weight.shape[2]))
     else:
-        out = features @ weight[identity_offset]
-    return out.index_add_(0, target, products)
+        out = features @ weight[kernel_map.identity_offset]
+    return out.index_add_(0, kernel_map.out_index, products)
 
 
 class _KernelMapConvolution(torch.autograd.Function):
-    """Sparse convolution over precomputed pairs; backward reuses the same pairs."""
+    """Sparse convolution over precomputed pairs; backward reuses the same pairs, transposed."""
 
     @staticmethod
     def forward(ctx, features: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
         ctx.save_for_backward(features, weight)
         ctx.kernel_map = kernel_map
-        return _gather_matmul_scatter(
-            features,
-            weight,
-            kernel_map.in_index,
-            kernel_map.out_index,
-            kernel_map.bounds,
-            kernel_map.num_out,
-            kernel_map.identity_offset,
-        )
+        return _gather_matmul_scatter(features, weight, kernel_map)
 
     @staticmethod
     @once_differentiable
@@ -78,15 +58,7 @@ class _KernelMapConvolution(torch.autograd.Function):
         grad_output = grad_output.contiguous()
         grad_features = grad_weight = None
         if ctx.needs_input_grad[0]:
-            grad_features = _gather_matmul_scatter(
-                grad_output,
-                weight.transpose(1, 2),
-                kernel_map.out_index,
-                kernel_map.in_index,
-                kernel_map.bounds,
-                kernel_map.num_in,
-                kernel_map.identity_offset,
-            )
+            grad_features = _gather_matmul_scatter(grad_output, weight.transpose(1, 2), kernel_map.transposed)
         if ctx.needs_input_grad[1]:
             grad_weight = torch.zeros_like(weight)
             if kernel_map.identity_offset is not None:
@@ -162,4 +134,4 @@ class SparseInverseConv3d(_SparseConvBase):
 
     def forward(self, features: torch.Tensor, level: SparseLevel) -> torch.Tensor:
         """(N_coarse, C_in) on ``level.downsampled`` -> (N, C_out) on ``level``."""
-        return sparse_convolution(features, self.weight, level.downsample_map.transposed())
+        return sparse_convolution(features, self.weight, level.downsample_map.transposed)

@@ -49,8 +49,9 @@ class KernelMap:
     def kernel_volume(self) -> int:
         return len(self.bounds) - 1
 
+    @cached_property
     def transposed(self) -> KernelMap:
-        """The same pairs with inputs and outputs swapped (for the inverse convolution)."""
+        """The same pairs with inputs and outputs swapped (inverse convolution, backward pass)."""
         return KernelMap(self.out_index, self.in_index, self.bounds, self.num_out, self.num_in, self.identity_offset)
 
 

@@ -32,6 +32,7 @@ import torch
 _WINDOW_BITS = 16  # bits per axis of a window key
 _BUCKET_SIZES = (2, 4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512, 768, 1024)
 _BUCKET_OVERHEAD = 16384  # cost of one more bucket, in padded query-key pairs (measured on the CPU)
+BUCKET_MAX_PAIRS = 1 << 21  # padded query-key pairs per bucket at most; larger ones are split (bounds memory)
 
 
 @dataclass(frozen=True)
@@ -42,7 +43,7 @@ class WindowBucket:
         index: (B, K) int64 point of each slot (padding slots repeat a valid point).
         key_bias: (B, 1, K) float32 added to the attention logits: 0, or -inf on padding slots.
         valid: (V,) int64 flat position (in B * K) of the valid slots.
-        range_rows: (B, K, K) int64 RPE table row of the range axis for query slot i and key
+        range_rows: (B, K, K) uint8 RPE table row of the range axis for query slot i and key
             slot j (radial windows only; None for cubic windows).
     """
 
@@ -61,18 +62,14 @@ class WindowPartition:
 
     Attributes:
         buckets: the padded chunks, one entry per distinct chunk size.
-        one_hot: (N, A * G) float32 one-hot cell of each point inside its window, per cell axis.
-        query_rows: (N, A, G) int64 table row ``c_i - m + G - 1`` of a key in cell m, per cell axis.
-        key_rows: (N, A, G) int64 table row ``m - c_j + G - 1`` of a query in cell m.
+        cells: (N, A) int64 cell ``c`` of each point inside its window per cell axis, in [0, G).
         restore: (N,) int64; ``concat(valid slots of every bucket)[restore]`` is in point order.
         grid_length: G, cells per window axis.
         table_length: L, rows of the RPE tables (2G - 1 cubic, 2G radial).
     """
 
     buckets: tuple[WindowBucket, ...]
-    one_hot: torch.Tensor
-    query_rows: torch.Tensor
-    key_rows: torch.Tensor
+    cells: torch.Tensor
     restore: torch.Tensor
     grid_length: int
     table_length: int
@@ -83,7 +80,7 @@ class WindowPartition:
 
     @property
     def cell_axes(self) -> int:
-        return int(self.query_rows.shape[1])
+        return int(self.cells.shape[1])
 
     @property
     def has_range_axis(self) -> bool:
@@ -209,31 +206,28 @@ def partition_windows(
     buckets = []
     valid_points = []
     for k in torch.unique(capacity).tolist():
-        chosen = capacity == k
-        slots = torch.arange(k, device=device)
-        padding = slots.unsqueeze(0) >= chunk_size[chosen].unsqueeze(1)  # (B, K)
-        start = chunk_start[chosen].unsqueeze(1)
-        index = order[torch.where(padding, start, start + slots.unsqueeze(0))]
-        range_rows = None
-        if range_split_unit is not None:
-            ranges = positions[index, 2]
-            split = exponential_split(ranges.unsqueeze(2) - ranges.unsqueeze(1), range_split_unit)
-            range_rows = (split + grid_length).clamp_(0, table_length - 1)  # (B, K, K)
-        key_bias = torch.zeros(padding.shape, dtype=torch.float32, device=device).masked_fill_(padding, float("-inf"))
-        valid = (~padding).flatten().nonzero().squeeze(1)
-        buckets.append(WindowBucket(index=index, key_bias=key_bias.unsqueeze(1), valid=valid, range_rows=range_rows))
-        valid_points.append(index.flatten()[valid])
+        chosen = (capacity == k).nonzero().squeeze(1)
+        for part in torch.split(chosen, max(1, BUCKET_MAX_PAIRS // (k * k))):
+            slots = torch.arange(k, device=device)
+            padding = slots.unsqueeze(0) >= chunk_size[part].unsqueeze(1)  # (B, K)
+            start = chunk_start[part].unsqueeze(1)
+            index = order[torch.where(padding, start, start + slots.unsqueeze(0))]
+            range_rows = None
+            if range_split_unit is not None:
+                ranges = positions[index, 2]
+                split = exponential_split(ranges.unsqueeze(2) - ranges.unsqueeze(1), range_split_unit)
+                range_rows = (split + grid_length).clamp_(0, table_length - 1).to(torch.uint8)  # (B, K, K)
+            key_bias = torch.zeros(padding.shape, dtype=torch.float32, device=device).masked_fill_(padding, float("-inf"))
+            valid = (~padding).flatten().nonzero().squeeze(1)
+            buckets.append(WindowBucket(index=index, key_bias=key_bias.unsqueeze(1), valid=valid, range_rows=range_rows))
+            valid_points.append(index.flatten()[valid])
     restore = torch.empty(n, dtype=torch.int64, device=device)
     restore[torch.cat(valid_points)] = torch.arange(n, device=device)
 
     cells = quantised if range_split_unit is None else quantised[:, :2]
-    query_rows = (cells + grid_length - 1).unsqueeze(-1) - torch.arange(grid_length, device=device)
-    one_hot = torch.zeros(cells.shape + (grid_length,), device=device).scatter_(-1, cells.unsqueeze(-1), 1.0)
     return WindowPartition(
         buckets=tuple(buckets),
-        one_hot=one_hot.flatten(1),
-        query_rows=query_rows,
-        key_rows=2 * (grid_length - 1) - query_rows,
+        cells=cells.contiguous(),
         restore=restore,
         grid_length=grid_length,
         table_length=table_length,
@@ -277,7 +271,7 @@ def _bucket_attention(
     logits = logits + c @ kk[..., d : d + cells].transpose(-1, -2)
     logits = logits + bucket.key_bias.to(logits.dtype)
     if bucket.range_rows is not None:
-        rows = bucket.range_rows.expand(h, b, k, k)
+        rows = bucket.range_rows.long().expand(h, b, k, k)
         logits = logits + torch.gather(q[..., d + cells :], -1, rows)
         logits = logits + torch.gather(kk[..., d + cells :], -1, rows.transpose(-1, -2)).transpose(-1, -2)
     weights = torch.softmax(logits, dim=-1)
@@ -322,11 +316,12 @@ def window_attention(
     query, key, value = query.transpose(0, 1), key.transpose(0, 1), value.transpose(0, 1)  # (H, N, D)
     query_on_table = torch.einsum("hnd,lahd->hnal", query, table_query)  # (H, N, 3, L)
     key_on_table = torch.einsum("hnd,lahd->hnal", key, table_key)
-    query_rows = partition.query_rows.expand(h, n, axes, g)
-    key_rows = partition.key_rows.expand(h, n, axes, g)
+    query_rows = (partition.cells + g - 1).unsqueeze(-1) - torch.arange(g, device=query.device)  # (N, A, G): c_i - m + G - 1
+    key_rows = (2 * g - 2 - query_rows).expand(h, n, axes, g)  # m - c_j + G - 1
+    query_rows = query_rows.expand(h, n, axes, g)
     query_by_cell = torch.gather(query_on_table[:, :, :axes], -1, query_rows).flatten(2)  # (H, N, A G)
     key_by_cell = torch.gather(key_on_table[:, :, :axes], -1, key_rows).flatten(2)
-    one_hot = partition.one_hot.to(query.dtype)
+    one_hot = query.new_zeros((n, axes, g)).scatter_(-1, partition.cells.unsqueeze(-1), 1.0).flatten(1)  # (N, A G)
     query_side, key_side = [query, query_by_cell], [key, key_by_cell]
     range_value = None
     if partition.has_range_axis:

@@ -1,0 +1,146 @@
+"""SALSA descriptor latency and memory on the CPU: real KITTI scans and simulated 64-beam scans.
+
+Prints, per torch thread count, the median milliseconds per scan of preprocessing (zero/ground
+removal + voxelization), backbone (sparse U-Net + SphereFormer), aggregator (pooling, mixer, PCA)
+and their sum; the process's peak resident memory; and training forward+backward per cloud.
+Weights are random (the cost does not depend on their values).
+
+Run:  .venv/bin/python bench/bench_descriptor.py [--threads 2 1] [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from salsa_core.config.salsa import SalsaConfig
+from salsa_core.descriptor.model import VoxelBatch, build_model
+from salsa_core.descriptor.preprocess import voxelize
+from salsa_core.descriptor.sparse_tensor import SparseLevel
+from salsa_core.sim.config import NoiseConfig, simulation_preset, sensor_preset
+from salsa_core.sim.scanner import render_scan
+from salsa_core.sim.sensors import make_sensor
+from salsa_core.sim.trajectory import Trajectory
+from salsa_core.sim.world import build_city
+
+KITTI = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti00" / "velodyne"
+
+
+def kitti_scans() -> list[np.ndarray]:
+    """The four KITTI 00 excerpts (x, y, z; ~122k points each), or none when absent."""
+    if not KITTI.is_dir():
+        print(f"(KITTI excerpts not found at {KITTI}; skipped)")
+        return []
+    return [np.fromfile(path, dtype=np.float32).reshape(-1, 4)[:, :3] for path in sorted(KITTI.glob("*.bin"))]
+
+
+def simulated_scans(count: int = 3) -> list[np.ndarray]:
+    """64-beam (HDL-64E pattern, 2048 columns) scans from street positions of a simulated city."""
+    world = build_city(simulation_preset("demo").city, seed=0)
+    sensor = make_sensor(sensor_preset("hdl64_2048"))
+    scans = []
+    for index in range(count):
+        x = float(world.roads.road_x[1] + 15.0 * index)
+        y = float(world.roads.road_y[1] + 2.0)
+        pose = np.eye(4)
+        pose[:3, 3] = [x, y, 1.73 + float(world.scene.ground.height(np.array([x]), np.array([y]))[0])]
+        trajectory = Trajectory(times=np.array([0.0, 1.0]), poses=np.stack([pose, pose]))
+        cloud = render_scan(world.scene, sensor, trajectory, 0.0, NoiseConfig(), np.random.default_rng(index), 0.0, "velodyne")
+        scans.append(cloud.points.astype(np.float32))
+    return scans
+
+
+def _ms(start: float) -> float:
+    return (time.perf_counter() - start) * 1e3
+
+
+def time_inference(model, scans: list[np.ndarray], config: SalsaConfig, repeats: int) -> dict[str, float]:
+    """Median ms per scan of each stage (first pass per scan discarded as warm-up)."""
+    stages: dict[str, list[float]] = {"preprocess": [], "backbone": [], "aggregator": [], "total": []}
+    voxels = []
+    with torch.inference_mode():
+        for points in scans:
+            for repeat in range(repeats + 1):
+                start = time.perf_counter()
+                cloud = voxelize(points, config.voxel_size_m, config.ground_height_m, config.max_voxels)
+                t_pre = _ms(start)
+                start = time.perf_counter()
+                batch = VoxelBatch.from_clouds([cloud])
+                local = model.backbone(batch.points, SparseLevel(batch.coords, batch.batch, batch.points, 1))
+                t_backbone = _ms(start)
+                start = time.perf_counter()
+                model.pca(model.aggregator(local, list(batch.cloud_sizes)))
+                t_aggregator = _ms(start)
+                if repeat:
+                    for name, value in zip(stages, (t_pre, t_backbone, t_aggregator, t_pre + t_backbone + t_aggregator)):
+                        stages[name].append(value)
+            voxels.append(len(cloud))
+    result = {name: statistics.median(values) for name, values in stages.items()}
+    result["voxels"] = statistics.median(voxels)
+    return result
+
+
+def time_training(scans: list[np.ndarray], config: SalsaConfig, repeats: int, clouds_per_batch: int = 3) -> float:
+    """Median ms of forward + backward per cloud, batches of ``clouds_per_batch`` clouds, train mode."""
+    model = build_model(seed=0).train()
+    clouds = [voxelize(points, config.voxel_size_m, config.ground_height_m) for points in scans[:clouds_per_batch]]
+    batch = VoxelBatch.from_clouds(clouds)
+    times = []
+    for repeat in range(repeats + 1):
+        model.zero_grad(set_to_none=True)
+        start = time.perf_counter()
+        output = model(batch)
+        loss = output.raw_global.sum() + output.local_features.square().mean()
+        loss.backward()
+        if repeat:
+            times.append(_ms(start) / len(clouds))
+    return statistics.median(times)
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, nargs="+", default=[2, 1], help="torch intra-op thread counts to time")
+    parser.add_argument("--repeats", type=int, default=5, help="timed passes per scan (after one warm-up)")
+    args = parser.parse_args(argv)
+    config = SalsaConfig()
+    datasets = {"kitti00 (real, HDL-64E)": kitti_scans(), "simulated HDL-64E city": simulated_scans()}
+    model = build_model(seed=0).eval()
+    baseline = peak_rss_mb()
+    print(f"cpu: {os.cpu_count()} logical cores, load average {os.getloadavg()[0]:.2f} (other processes share the cores)")
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        for name, scans in datasets.items():
+            if not scans:
+                continue
+            result = time_inference(model, scans, config, args.repeats)
+            points = statistics.median(len(s) for s in scans)
+            print(
+                f"[{threads} thread{'s' if threads > 1 else ''}] {name}: {len(scans)} scans, {points:.0f} points, {result['voxels']:.0f} voxels | "
+                f"median ms/scan: preprocess {result['preprocess']:.1f}, backbone {result['backbone']:.1f}, "
+                f"aggregator {result['aggregator']:.1f}, total {result['total']:.1f}"
+            )
+    print(f"peak resident memory: {peak_rss_mb():.0f} MB (after loading the model: {baseline:.0f} MB)")
+    training_scans = datasets["kitti00 (real, HDL-64E)"] or datasets["simulated HDL-64E city"]
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        ms = time_training(training_scans, config, max(2, args.repeats // 2))
+        print(f"[{threads} thread{'s' if threads > 1 else ''}] training forward+backward: {ms:.0f} ms per cloud (batch of 3 clouds)")
+    print(f"peak resident memory with training: {peak_rss_mb():.0f} MB")
+    print(f"load average at the end: {os.getloadavg()[0]:.2f}")
+    print("rerun: .venv/bin/python bench/bench_descriptor.py " + " ".join(sys.argv[1:]))
+
+
+if __name__ == "__main__":
+    main()
