@@ -1,8 +1,9 @@
 """Active voxels of a batch of clouds at one U-Net level, and their cached neighbour maps.
 
-Voxels are addressed by (cloud index, x, y, z) packed into one int64 key; neighbours are found
-by ``searchsorted`` on the sorted keys. Each map is computed once per level and reused by every
-convolution of that level (and, transposed, by the inverse convolution).
+Voxels are addressed by (cloud index, x, y, z) packed into one int64 key; neighbours are read
+from a dense index grid over the batch's bounding box (or found by ``searchsorted`` on the sorted
+keys when that grid would be too large). Each map is computed once per level and reused by every
+convolution of that level (and, transposed, by the inverse convolution and the backward pass).
 """
 
 from __future__ import annotations
@@ -121,10 +122,11 @@ class SparseLevel:
         dims = (self.coords.max(dim=0).values + 3).tolist()  # one free cell on each side
         if self.num_clouds * dims[0] * dims[1] * dims[2] <= DENSE_LOOKUP_MAX_CELLS:
             strides = torch.tensor([dims[1] * dims[2], dims[2], 1], dtype=torch.int64, device=device)
-            cell = self.batch * (dims[0] * strides[0]) + (self.coords + 1) @ strides
-            grid = torch.full((self.num_clouds * dims[0] * strides[0].item(),), -1, dtype=torch.int32, device=device)
+            cloud_cells = dims[0] * dims[1] * dims[2]
+            cell = self.batch * cloud_cells + ((self.coords + 1) * strides).sum(dim=1)  # integer matmul is CPU-only
+            grid = torch.full((self.num_clouds * cloud_cells,), -1, dtype=torch.int32, device=device)
             grid[cell] = torch.arange(n, dtype=torch.int32, device=device)
-            return grid[cell.unsqueeze(0) + (deltas @ strides).unsqueeze(1)].long()
+            return grid[cell.unsqueeze(0) + (deltas * strides).sum(dim=1).unsqueeze(1)].long()
         sorted_keys, order = torch.sort(self.keys)
         shift = torch.tensor([2 * _AXIS_BITS, _AXIS_BITS, 0], device=device)
         query = self.keys.unsqueeze(0) + (deltas << shift).sum(dim=1).unsqueeze(1)  # (26, N)
