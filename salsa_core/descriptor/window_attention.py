@@ -2,8 +2,10 @@
 
 Points are grouped into windows: the window index of a point is ``floor((p - origin) / size)``
 per axis, with ``origin`` the per-cloud minimum of the coordinates, so windows never cross
-clouds. Inside a window every point attends to every other one. The coordinates are either
-Cartesian (cubic windows) or spherical (radial windows: azimuth deg, polar angle deg, range m).
+clouds and a cloud's windows do not depend on the other clouds of its batch (upstream uses the
+batch-wide minimum, the same for a batch of one). Inside a window every point attends to every
+other one. The coordinates are either Cartesian (cubic windows) or spherical (radial windows:
+azimuth deg, polar angle deg, range m).
 
 Relative position encoding (the "contextual" encoding of SphereFormer): the position of a point
 inside its window is quantised into ``grid_length`` cells per axis; for a query i and key j the
@@ -17,8 +19,10 @@ with ``r_ija = cell_ia - cell_ja + grid_length - 1``. On radial windows the rang
 exponential split of the range difference instead (fine bins near 0, doubling every two bins).
 
 Windows are sorted, split into chunks of at most ``max_points`` points (windows larger than that
-attend within their chunks only), and chunks are padded into a few buckets of fixed size so
-that attention runs as batched matrix products without Python loops over windows.
+attend within their chunks only; none is that large on KITTI scans with the default 256), and
+chunks are padded into a few buckets of fixed size so that attention runs as batched matrix
+products without Python loops over windows. Buckets hold at most ``BUCKET_MAX_PAIRS`` padded
+query-key pairs, which bounds the memory of very large clouds.
 """
 
 from __future__ import annotations
