@@ -20,6 +20,7 @@
     descriptor: scan_context
     threaded: true
     queue_size: 4
+    stamp_reference: sweep_end
     odometry:
       voxel_size_m: 1.0
       min_range_m: 1.0
@@ -54,6 +55,7 @@
       voxel_size_m: 0.5
       max_voxels: 0
       num_threads: 0
+      seed: 0
     database:
       top_k: 5
       preselect: 20
@@ -79,8 +81,9 @@
       max_rmse_m: 0.3
       min_correspondences: 500
       inlier_distance_m: 0.5
-      max_correction_m: 0.0
-      max_correction_deg: 0.0
+      max_correction_m: 5.0
+      max_correction_deg: 15.0
+      max_ambiguity_m: 2.0
     spectral_gv:
       distance_m: 0.4
       num_points: 1000

@@ -44,6 +44,8 @@ class PlaySettings:
         reliability: ``reliable`` (like ros2 bag play) or ``best_effort``.
         wait_for_subscribers: wait until this many subscribers match before the first message.
         wait_timeout_s: give up waiting for subscribers after this long (s).
+        delay_s: sleep this long before the first message, once subscribers match (s), so a
+            reliable subscriber that just matched is ready for it.
     """
 
     bag: Path
@@ -53,6 +55,7 @@ class PlaySettings:
     reliability: str = "reliable"
     wait_for_subscribers: int = 0
     wait_timeout_s: float = 30.0
+    delay_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -107,6 +110,8 @@ class BagPlayer:
     def __init__(self, node: Node, settings: PlaySettings):
         if not settings.rate > 0.0:
             raise ValueError(f"rate must be > 0 (1.0 = real time), got {settings.rate}")
+        if settings.delay_s < 0.0:
+            raise ValueError(f"delay_s must be >= 0 s, got {settings.delay_s}")
         if settings.reliability not in ("reliable", "best_effort"):
             raise ValueError(f"reliability must be 'reliable' or 'best_effort', got {settings.reliability!r}")
         self.settings = settings
@@ -137,6 +142,8 @@ class BagPlayer:
                 f"{self._publisher.get_subscription_count()} of {self.settings.wait_for_subscribers} subscribers matched "
                 f"{self._publisher.topic_name} within {self.settings.wait_timeout_s} s; is the node running in this ROS domain?"
             )
+        if stop.wait(self.settings.delay_s):
+            return PlayReport(topic=self._publisher.topic_name, messages=0, wall_s=0.0, max_lag_ms=0.0)
         count, max_lag, start_wall, first_stamp = 0, 0.0, None, None
         for stamp_ns, raw in raw_messages(self.settings.bag, self.topic):
             if start_wall is None:
@@ -160,6 +167,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--reliability", choices=("reliable", "best_effort"), default="reliable", help="publisher QoS (default reliable)")
     parser.add_argument("--wait-for-subscribers", type=int, default=0, metavar="N", help="start once N subscribers match (default 0)")
     parser.add_argument("--wait-timeout", type=float, default=30.0, metavar="S", help="seconds to wait for them (default 30)")
+    parser.add_argument("--delay", type=float, default=0.0, metavar="S", help="seconds to sleep before the first message (default 0)")
     return parser
 
 
@@ -174,6 +182,7 @@ def settings_from_args(argv: Sequence[str] | None) -> PlaySettings:
         reliability=args.reliability,
         wait_for_subscribers=args.wait_for_subscribers,
         wait_timeout_s=args.wait_timeout,
+        delay_s=args.delay,
     )
 
 

@@ -39,7 +39,7 @@ from salsa_core.pipeline import LoopClosurePipeline, PipelineStats
 from salsa_core.types import ScanResult
 from salsa_ros.diagnostics import DiagnosticsReporter, LatencyWindow
 from salsa_ros.input_gate import Admitted, InputGate, Skipped, SkipReason
-from salsa_ros.messages import LoopEdge, loop_line_markers, marker_array_msg, odometry_msg, path_msg, transform_stamped
+from salsa_ros.messages import LoopEdge, loop_line_markers, marker_array_msg, odometry_msg, path_msg, time_msg, transform_stamped
 from salsa_ros.node_config import NodeConfig
 from salsa_ros.node_parameters import NodeParameters
 from salsa_ros.ros_logging import RosLogHandler, forward_python_logging, uninstall
@@ -163,7 +163,7 @@ class LoopNode(Node):
                 return
         settings = self._config.node
         child = settings.sensor_frame or cloud.frame_id
-        stamp = msg.header.stamp
+        stamp = msg.header.stamp if result.stamp == cloud.stamp else time_msg(result.stamp)  # the time the poses hold at
         self._odometry_pub.publish(odometry_msg(result.T_odom_sensor, stamp, settings.odom_frame, child))
         self._corrected_pub.publish(odometry_msg(result.T_map_sensor, stamp, settings.map_frame, child))
         self._tf.send([

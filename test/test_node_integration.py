@@ -15,14 +15,11 @@ import numpy as np
 import pytest
 
 from salsa_core.geometry import invert_transform
-from salsa_core.io.rosbag import BagWriter
 from salsa_core.io.stamps import RosTime
 
 rclpy = pytest.importorskip("rclpy")
-sim = pytest.importorskip("salsa_core.sim")
-if not hasattr(sim, "simulate_sequence"):
-    pytest.skip("salsa_core.sim.simulate_sequence is not available yet", allow_module_level=True)
 
+from salsa_core import sim  # noqa: E402
 from salsa_core.eval.trajectory import absolute_trajectory_error  # noqa: E402
 from salsa_core.io.bag_messages import matrix_from_pose  # noqa: E402
 from salsa_core.sim.config import simulation_preset  # noqa: E402
@@ -38,40 +35,40 @@ MAP_ODOM_STEP_M = 0.01
 
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory):
-    """The demo drive as a bag, with its ground truth T_world_sensor per scan stamp."""
+    """The demo drive written as a bag (clouds stamped at their first firing), and the sequence."""
     sequence = sim.simulate_sequence(simulation_preset("demo"))
-    bag = tmp_path_factory.mktemp("demo") / "demo_bag"
-    stamps, truth = [], []
-    with BagWriter(bag) as writer:
-        for cloud, T_world_sensor in zip(sequence.clouds(), sequence.poses):
-            writer.write_pointcloud("/points", cloud)
-            stamps.append(round(cloud.stamp, 6))
-            truth.append(T_world_sensor)
-    return bag, np.asarray(stamps), np.asarray(truth)
+    files = sim.write_sequence(sequence, tmp_path_factory.mktemp("demo"))
+    return files.bag, sequence
 
 
-def _poses_by_stamp(received) -> dict[float, np.ndarray]:
-    return {round(RosTime.from_msg(r.msg.header.stamp).seconds, 6): matrix_from_pose(r.msg.pose.pose) for r in received}
+def _stamps(received) -> np.ndarray:
+    return np.array([RosTime.from_msg(r.msg.header.stamp).seconds for r in received])
+
+
+def _poses(received) -> np.ndarray:
+    return np.array([matrix_from_pose(r.msg.pose.pose) for r in received])
 
 
 def test_simulated_drive_closes_loops_and_corrects_the_trajectory(drive, tmp_path: Path):
-    bag, stamps, truth = drive
+    bag, sequence = drive
+    scans = len(sequence)
     node_log = (tmp_path / "node.log").open("w")
-    node = spawn_loop_node({"qos_reliability": "reliable", "qos_depth": 500, "diagnostics_period_s": 0.5}, DOMAIN_ID, node_log)
+    parameters = {"qos_reliability": "reliable", "qos_depth": 500, "diagnostics_period_s": 0.5, "stamp_reference": "sweep_start"}
+    node = spawn_loop_node(parameters, DOMAIN_ID, node_log)
     probe = NodeProbe(DOMAIN_ID)
     try:
         assert probe.wait_for_node(STARTUP_S), (tmp_path / "node.log").read_text()
         player = subprocess.run(
-            [sys.executable, "-m", "salsa_ros.bag_player", str(bag), "--rate", "1.0", "--wait-for-subscribers", "1"],
+            [sys.executable, "-m", "salsa_ros.bag_player", str(bag), "--rate", "1.0", "--wait-for-subscribers", "1", "--delay", "1.0"],
             env=ros_environment(DOMAIN_ID), capture_output=True, text=True, timeout=600,
         )
         assert player.returncode == 0, player.stdout + player.stderr
-        assert probe.wait_for(lambda: len(probe.corrected) >= len(stamps), 120.0), (
-            f"{len(probe.corrected)} of {len(stamps)} corrected odometry messages", (tmp_path / "node.log").read_text()[-3000:]
+        assert probe.wait_for(lambda: len(probe.corrected) >= scans, 120.0), (
+            f"{len(probe.corrected)} of {scans} corrected odometry messages", probe.latest_diagnostics(), player.stdout + player.stderr
         )
         assert probe.wait_for(lambda: int(probe.latest_diagnostics().get("queue_depth", "1")) == 0, 60.0)
-        odometry = _poses_by_stamp(probe.odometry)
-        corrected = _poses_by_stamp(probe.corrected)
+        assert probe.wait_for(lambda: probe.paths and len(probe.paths[-1].msg.poses) == int(probe.latest_diagnostics()["keyframes"]), 10.0)
+        odometry, corrected = list(probe.odometry), list(probe.corrected)
         diagnostics = probe.latest_diagnostics()
     finally:
         probe.close()
@@ -81,29 +78,27 @@ def test_simulated_drive_closes_loops_and_corrects_the_trajectory(drive, tmp_pat
     log = (tmp_path / "node.log").read_text()
     assert returncode == 0, log[-3000:]
 
-    assert sorted(corrected) == list(stamps), "corrected odometry must arrive for every scan"
-    assert sorted(odometry) == list(stamps)
+    # one corrected (and one raw) odometry per scan, stamped where the pose holds: within the sweep
+    for received in (corrected, odometry):
+        offsets = _stamps(received) - sequence.stamps
+        assert len(received) == scans and np.all((offsets >= 0.0) & (offsets < sequence.sensor.period_s))
     assert int(diagnostics["loops_accepted"]) >= 1, diagnostics
-    accepted_lines = probe.markers[-1].msg.markers[0].points
-    assert len(accepted_lines) >= 2, "the accepted loop must be drawn on ~/loop_closures"
+    assert len(probe.markers[-1].msg.markers[0].points) >= 2, "the accepted loops must be drawn on ~/loop_closures"
 
-    map_odom = np.array([corrected[s] @ invert_transform(odometry[s]) for s in stamps])
+    map_odom = np.einsum("nij,njk->nik", _poses(corrected), np.array([invert_transform(T) for T in _poses(odometry)]))
     np.testing.assert_allclose(map_odom[0], np.eye(4), atol=1e-6)
     steps = np.linalg.norm(np.diff(map_odom[:, :3, 3], axis=0), axis=1)
-    first_jump = int(np.argmax(steps > MAP_ODOM_STEP_M))
-    assert steps[first_jump] > MAP_ODOM_STEP_M, "map->odom never changed"
+    assert steps.max() > MAP_ODOM_STEP_M, "map->odom never changed"
+    first_jump = int(np.argmax(steps > MAP_ODOM_STEP_M)) + 1
     loop_seen = min(r.at for r in probe.markers if r.msg.markers[0].points)
-    corrected_at = {round(RosTime.from_msg(r.msg.header.stamp).seconds, 6): r.at for r in probe.corrected}
-    assert corrected_at[stamps[first_jump + 1]] >= loop_seen - 1.0, "map->odom must not jump before a loop closes"
+    assert corrected[first_jump].at >= loop_seen - 1.0, "map->odom must not jump before a loop closes"
 
     path = probe.paths[-1].msg
     keyframe_stamps = np.array([RosTime.from_msg(p.header.stamp).seconds for p in path.poses])
-    nearest = np.abs(keyframe_stamps[:, None] - stamps[None, :]).argmin(axis=1)  # the scan of each keyframe
-    assert np.abs(stamps[nearest] - keyframe_stamps).max() < 0.05
-    final = np.array([matrix_from_pose(p.pose) for p in path.poses])
-    ref = truth[nearest]
-    odo = np.array([odometry[s] for s in stamps[nearest]])
-    rmse_corrected = absolute_trajectory_error(ref, final).translation_m.rmse
-    rmse_odometry = absolute_trajectory_error(ref, odo).translation_m.rmse
+    scan_of_keyframe = np.abs(keyframe_stamps[:, None] - _stamps(odometry)[None, :]).argmin(axis=1)
+    assert np.allclose(_stamps(odometry)[scan_of_keyframe], keyframe_stamps, atol=1e-6), "keyframe stamps are odometry stamps"
+    truth = sequence.trajectory.pose_at(keyframe_stamps)
+    rmse_corrected = absolute_trajectory_error(truth, np.array([matrix_from_pose(p.pose) for p in path.poses])).translation_m.rmse
+    rmse_odometry = absolute_trajectory_error(truth, _poses(odometry)[scan_of_keyframe]).translation_m.rmse
     print(f"keyframe ATE (SE(3)-aligned) vs ground truth: corrected {rmse_corrected:.3f} m, odometry {rmse_odometry:.3f} m")
-    assert rmse_corrected < rmse_odometry, f"corrected RMSE {rmse_corrected:.3f} m vs odometry {rmse_odometry:.3f} m"
+    assert rmse_corrected < rmse_odometry, f"corrected ATE {rmse_corrected:.3f} m vs odometry {rmse_odometry:.3f} m"
