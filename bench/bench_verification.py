@@ -13,12 +13,19 @@ evaluation, for the RANSAC pose (the paper's protocol) and after ICP; plus how m
 SALSA verifier's default gates accept.
 
 Run:  .venv/bin/python bench/bench_verification.py [--repeats 15] [--pairs 60] [--skip-localisation]
+
+OMP_WAIT_POLICY defaults to PASSIVE here (set before torch is imported): with torch's default
+spinning OpenMP workers, torch on 2 threads and numpy's BLAS both slow down by up to 10x when the
+two cores are shared (measured). Rerun with OMP_WAIT_POLICY=ACTIVE to see the difference.
 """
 
 from __future__ import annotations
 
-import argparse
 import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads its OpenMP runtime
+
+import argparse
 import statistics
 import sys
 import time
@@ -31,10 +38,9 @@ from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
 from salsa_core.eval.localization import evaluate_localization
 from salsa_core.geometry import invert_transform, make_transform, transform_points, voxel_downsample, yaw_matrix
 from salsa_core.sim.config import simulation_preset
+from salsa_core.sim.export import simulate_sequence
 from salsa_core.sim.scanner import render_scan
-from salsa_core.sim.sensors import make_sensor
-from salsa_core.sim.trajectory import Trajectory, plan_city_route, true_revisits
-from salsa_core.sim.world import build_city
+from salsa_core.sim.trajectory import Trajectory
 from salsa_core.types import DescriptorMatch, Keyframe, LoopCandidate
 from salsa_core.verification.fpfh import fpfh_features
 from salsa_core.verification.icp import alignment_quality, icp_align, prepare_source, prepare_target
@@ -119,8 +125,8 @@ def latency(repeats: int, top_k: int, keypoints: int, scan_points: int) -> None:
     moving = prepare_source(match_scan, icp_config)
     iterations = icp_align(moving, fixed, T_init, icp_config).iterations
 
-    print(f"latency on {torch.get_num_threads()} torch threads, {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at start; "
-          f"medians of {repeats} runs (after one warm-up)")
+    print(f"latency on {torch.get_num_threads()} torch threads, {os.cpu_count()} CPUs, OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']}, "
+          f"load average {os.getloadavg()[0]:.1f} at start; medians of {repeats} runs (after one warm-up)")
     print(f"  SpectralGV, top {top_k}: {sgv_ms:.1f} ms  (query {keypoints} keypoints -> N={min(keypoints, sgv_config.num_points)} "
           f"correspondences, candidates {keypoints} -> {min(keypoints, sgv_config.candidate_points)} searched; "
           f"block memory {(sgv_config.batch_size + 1) * sgv_config.num_points ** 2 * 4 / 2**20:.0f} MiB)")
@@ -152,23 +158,17 @@ def _refine(query: Keyframe, match: Keyframe, T_match_query: np.ndarray, config:
 
 
 def localisation(pairs: int, ground_z_m: float, radius_m: float) -> None:
-    config = simulation_preset("demo")
-    world = build_city(config.city, config.world_seed)
-    trajectory = plan_city_route(world.roads, world.scene.ground, config.route, config.route_seed, 0.0, 0.1,
-                                 config.revisit_radius_m, config.revisit_min_gap_s)
-    stamps = np.arange(trajectory.start_s, trajectory.end_s, 0.1)
-    poses = trajectory.pose_at(stamps)
-    revisits = true_revisits(poses, stamps, config.revisit_radius_m, config.revisit_min_gap_s)
+    sequence = simulate_sequence(simulation_preset("demo"))
+    world, sensor, noise, poses, revisits = sequence.world, sequence.sensor, sequence.config.noise, sequence.poses, sequence.revisits
     first = np.concatenate([[True], revisits.query[1:] != revisits.query[:-1]])  # closest match per query
     queries, matches = revisits.query[first], revisits.match[first]
     chosen = np.linspace(0, len(queries) - 1, min(pairs, len(queries))).round().astype(int)
-    sensor = make_sensor(config.sensor)
     verifier = SalsaVerifier()
     truths, ransac_poses, refined_poses, accepted, times = [], [], [], 0, []
     for k in chosen:
         q, m = int(queries[k]), int(matches[k])
-        query = _fpfh_keyframe(q, _render(world, sensor, config.noise, poses[q], q), poses[q], ground_z_m, radius_m)
-        match = _fpfh_keyframe(m, _render(world, sensor, config.noise, poses[m], m), poses[m], ground_z_m, radius_m)
+        query = _fpfh_keyframe(q, _render(world, sensor, noise, poses[q], q), poses[q], ground_z_m, radius_m)
+        match = _fpfh_keyframe(m, _render(world, sensor, noise, poses[m], m), poses[m], ground_z_m, radius_m)
         truths.append(invert_transform(poses[m]) @ poses[q])
         ransac = match_keypoints(query.descriptor, match.descriptor, verifier.ransac)
         ransac_poses.append(ransac.T_target_source)

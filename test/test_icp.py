@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from test_verification_scenes import box_scene, candidate, keyframe, observe, planar_pose
 
+from salsa_core.config import PipelineConfig
 from salsa_core.config.verification import IcpConfig, IcpGatesConfig
 from salsa_core.geometry import invert_transform, make_transform, rotation_angle, yaw_matrix
 from salsa_core.verification.base import Verifier
@@ -127,3 +128,9 @@ def test_odometry_correction_is_expressed_in_the_query_frame():
     correction = odometry_correction(T_verified, T_odom)
     assert correction.translation_m == pytest.approx(2.0)
     assert correction.rotation_deg == pytest.approx(3.0)
+
+
+def test_from_config_uses_the_pipeline_sections():
+    config = PipelineConfig(icp=IcpConfig(method="point_to_point"), icp_gates=IcpGatesConfig(min_overlap=0.7))
+    verifier = IcpVerifier.from_config(config)
+    assert verifier.icp.method == "point_to_point" and verifier.gates.min_overlap == 0.7

@@ -142,6 +142,20 @@ def test_mutual_nearest_neighbours_blocks_agree_with_the_full_matrix():
     np.testing.assert_array_equal(pairs.target, forward[expected])
 
 
+def test_mutual_matching_of_a_source_subset_checks_back_against_all_sources():
+    rng = np.random.default_rng(8)
+    features_a = normalize_features(rng.normal(size=(3000, 8)))
+    features_b = normalize_features(rng.normal(size=(2000, 8)))
+    full = mutual_nearest_neighbours(features_a, features_b)
+    subset = uniform_subsample(3000, 700, rng)
+    part = mutual_nearest_neighbours(features_a, features_b, subset)
+    # exactly the full-resolution mutual pairs whose source was kept
+    kept = np.isin(full.source, subset)
+    np.testing.assert_array_equal(part.source, full.source[kept])
+    np.testing.assert_array_equal(part.target, full.target[kept])
+    assert len(mutual_nearest_neighbours(features_a, features_b, np.zeros(0, np.int64))) == 0
+
+
 def test_uniform_subsample_is_not_biased_by_order():
     rng = np.random.default_rng(7)
     keep = uniform_subsample(10000, 1000, rng)

@@ -52,7 +52,7 @@ class SpectralGVConfig(Section):
 
 
 class RansacConfig(Section):
-    num_points: int = Field(4000, ge=10, le=100_000, description="keypoints subsampled uniformly per cloud before mutual nearest-neighbour matching")
+    num_points: int = Field(2000, ge=10, le=100_000, description="query keypoints subsampled uniformly and matched (mutual nearest neighbours) against all of the candidate's keypoints")
     edge_ratio: float = Field(0.8, gt=0.0, lt=1.0, description="sampled triples with an edge length ratio below this are pruned")
     inlier_distance_m: float = Field(0.5, gt=0.0, le=10.0, description="inlier distance after alignment, also the distance check on a sampled triple (m)")
     confidence: float = Field(0.999, gt=0.0, lt=1.0, description="early-stop confidence")

@@ -56,22 +56,29 @@ def nearest_neighbours(query_features: np.ndarray, reference_features: np.ndarra
     return torch.cat(nearest).numpy().astype(np.int64) if nearest else np.zeros(0, dtype=np.int64)
 
 
-def mutual_nearest_neighbours(source_features: np.ndarray, target_features: np.ndarray) -> Correspondences:
+def mutual_nearest_neighbours(
+    source_features: np.ndarray, target_features: np.ndarray, source_subset: np.ndarray | None = None
+) -> Correspondences:
     """Pairs (i, j) where j is i's nearest target feature and i is j's nearest source feature.
 
     Args:
         source_features: (Ns, D) L2-normalised float32.
         target_features: (Nt, D) L2-normalised float32.
+        source_subset: optional (S,) int64 indices of the source rows to match (e.g. a uniform
+            subsample); the check back from the target still runs over all Ns source rows, so a
+            pair is mutual at full resolution and every kept source row can find its true partner.
 
     Returns:
-        Correspondences with K <= min(Ns, Nt) pairs, sorted by source index. Two row-blocked
-        similarity passes (source -> target, target -> source): memory 1024 * max(Ns, Nt) * 4 bytes.
+        Correspondences (indices into the full arrays), sorted by source index. Cost
+        S * Nt + U * Ns similarities (U <= S distinct targets), in row blocks of 1024.
     """
-    if source_features.shape[0] == 0 or target_features.shape[0] == 0:
+    subset = np.arange(source_features.shape[0], dtype=np.int64) if source_subset is None else np.asarray(source_subset, dtype=np.int64)
+    if subset.size == 0 or target_features.shape[0] == 0:
         empty = np.zeros(0, dtype=np.int64)
         return Correspondences(empty, empty)
-    source_to_target = nearest_neighbours(source_features, target_features)
-    target_to_source = nearest_neighbours(target_features, source_features)
-    index = np.arange(source_features.shape[0], dtype=np.int64)
-    mutual = target_to_source[source_to_target] == index
-    return Correspondences(index[mutual], source_to_target[mutual])
+    source_to_target = nearest_neighbours(source_features[subset], target_features)
+    targets, inverse = np.unique(source_to_target, return_inverse=True)
+    target_to_source = nearest_neighbours(target_features[targets], source_features)
+    mutual = target_to_source[inverse] == subset
+    order = np.argsort(subset[mutual], kind="stable")
+    return Correspondences(subset[mutual][order], source_to_target[mutual][order])

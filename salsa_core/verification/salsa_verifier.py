@@ -48,16 +48,15 @@ def _salsa_descriptor(keyframe: Keyframe) -> SalsaDescriptor:
 def match_keypoints(query: SalsaDescriptor, match: SalsaDescriptor, config: RansacConfig) -> RansacResult:
     """RANSAC ``T_match_query`` from mutual nearest neighbours in local-feature space.
 
-    Both keypoint sets are first subsampled uniformly (seeded) to ``config.num_points``.
+    ``config.num_points`` query keypoints, subsampled uniformly (seeded), are matched against all
+    of the match's keypoints and checked back against all of the query's, so each kept query
+    keypoint can still find its true partner (subsampling both sides would keep a true pair only
+    when both of its points survive).
     """
-    rng = np.random.default_rng(config.seed)
-    query_keep = uniform_subsample(len(query.keypoints), config.num_points, rng)
-    match_keep = uniform_subsample(len(match.keypoints), config.num_points, rng)
-    pairs = mutual_nearest_neighbours(
-        normalize_features(query.local_features[query_keep]), normalize_features(match.local_features[match_keep])
-    )
-    source = np.asarray(query.keypoints, dtype=np.float64)[query_keep][pairs.source]
-    target = np.asarray(match.keypoints, dtype=np.float64)[match_keep][pairs.target]
+    keep = uniform_subsample(len(query.keypoints), config.num_points, np.random.default_rng(config.seed))
+    pairs = mutual_nearest_neighbours(normalize_features(query.local_features), normalize_features(match.local_features), keep)
+    source = np.asarray(query.keypoints, dtype=np.float64)[pairs.source]
+    target = np.asarray(match.keypoints, dtype=np.float64)[pairs.target]
     return ransac_pose(source, target, config)
 
 
