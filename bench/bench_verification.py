@@ -29,6 +29,7 @@ import argparse
 import statistics
 import sys
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -43,21 +44,34 @@ from salsa_core.sim.scanner import render_scan
 from salsa_core.sim.trajectory import Trajectory
 from salsa_core.types import DescriptorMatch, Keyframe, LoopCandidate
 from salsa_core.verification.fpfh import fpfh_features
-from salsa_core.verification.icp import alignment_quality, icp_align, prepare_source, prepare_target
+from salsa_core.verification.icp import prepare_source, prepare_target, refine_match_pose
 from salsa_core.verification.salsa_verifier import SalsaVerifier, match_keypoints
 from salsa_core.verification.spectral_gv import SpectralGV
 
 COMMAND = ".venv/bin/python bench/bench_verification.py"
 
 
-def _median_ms(function, repeats: int) -> float:
+@dataclass(frozen=True)
+class Timing:
+    """Median wall-clock and process CPU time of one call (ms); CPU time counts all threads and
+    is the better guide when other processes share the cores."""
+
+    wall_ms: float
+    cpu_ms: float
+
+    def __str__(self) -> str:
+        return f"{self.wall_ms:.1f} ms (CPU {self.cpu_ms:.1f} ms)"
+
+
+def _median_ms(function, repeats: int) -> Timing:
     function()  # warm-up
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         function()
-        times.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(times)
+        wall.append((time.perf_counter() - start) * 1e3)
+        cpu.append((time.process_time() - start_cpu) * 1e3)
+    return Timing(statistics.median(wall), statistics.median(cpu))
 
 
 def _box_world(rng: np.random.Generator) -> np.ndarray:
@@ -95,11 +109,16 @@ def latency(repeats: int, top_k: int, keypoints: int, scan_points: int) -> None:
     match_keypoints_ = match_scan[rng.choice(len(match_scan), size=keypoints, replace=False)]
     match_features = rng.normal(size=(keypoints, 16)).astype(np.float32)
     query_keypoints = transform_points(invert_transform(T_world_query), match_keypoints_) + rng.normal(0, 0.03, size=(keypoints, 3))
-    query_features = match_features + 0.05 * rng.normal(size=match_features.shape).astype(np.float32)
-    outliers = rng.random(keypoints) < 0.5
-    query_features[outliers] = rng.normal(size=(int(outliers.sum()), 16))
-    query = _descriptor(query_keypoints, query_features)
     match = _descriptor(match_keypoints_, match_features)
+
+    def query_with_outliers(fraction: float) -> SalsaDescriptor:
+        features = match_features + 0.05 * rng.normal(size=match_features.shape).astype(np.float32)
+        outliers = rng.random(keypoints) < fraction
+        features[outliers] = rng.normal(size=(int(outliers.sum()), 16))
+        return _descriptor(query_keypoints, features)
+
+    query = query_with_outliers(0.5)
+    hard_query = query_with_outliers(0.95)
 
     sgv_config = SpectralGVConfig()
     sgv = SpectralGV(sgv_config)
@@ -110,32 +129,34 @@ def latency(repeats: int, top_k: int, keypoints: int, scan_points: int) -> None:
     ransac_config = RansacConfig()
     result = match_keypoints(query, match, ransac_config)
     ransac_ms = _median_ms(lambda: match_keypoints(query, match, ransac_config), repeats)
+    hard = match_keypoints(hard_query, match, ransac_config)
+    hard_ransac_ms = _median_ms(lambda: match_keypoints(hard_query, match, ransac_config), repeats)
 
     icp_config, gates = IcpConfig(), IcpGatesConfig()
     fixed = prepare_target(query_scan, icp_config)
-    T_init = invert_transform(result.T_target_source)
 
     def icp_per_candidate():
         moving = prepare_source(match_scan, icp_config)
-        refined = icp_align(moving, fixed, T_init, icp_config)
-        alignment_quality(moving, fixed, refined.T_target_source, gates.inlier_distance_m)
+        return refine_match_pose(fixed, moving, result.T_target_source, icp_config, gates.inlier_distance_m, icp_config.refine_correspondence_m)
 
     query_prepare_ms = _median_ms(lambda: prepare_target(query_scan, icp_config), repeats)
     icp_ms = _median_ms(icp_per_candidate, repeats)
     moving = prepare_source(match_scan, icp_config)
-    iterations = icp_align(moving, fixed, T_init, icp_config).iterations
+    iterations = icp_per_candidate().icp.iterations
 
     print(f"latency on {torch.get_num_threads()} torch threads, {os.cpu_count()} CPUs, OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']}, "
           f"load average {os.getloadavg()[0]:.1f} at start; medians of {repeats} runs (after one warm-up)")
-    print(f"  SpectralGV, top {top_k}: {sgv_ms:.1f} ms  (query {keypoints} keypoints -> N={min(keypoints, sgv_config.num_points)} "
+    print(f"  SpectralGV, top {top_k}: {sgv_ms}  (query {keypoints} keypoints -> N={min(keypoints, sgv_config.num_points)} "
           f"correspondences, candidates {keypoints} -> {min(keypoints, sgv_config.candidate_points)} searched; "
           f"block memory {(sgv_config.batch_size + 1) * sgv_config.num_points ** 2 * 4 / 2**20:.0f} MiB)")
-    print(f"  RANSAC per candidate (mutual NN on {min(keypoints, ransac_config.num_points)} x {min(keypoints, ransac_config.num_points)} "
-          f"keypoints + hypotheses): {ransac_ms:.1f} ms  ({result.num_correspondences} correspondences, "
+    print(f"  RANSAC per candidate (mutual NN of {min(keypoints, ransac_config.num_points)} query keypoints against {keypoints} and back "
+          f"against {keypoints}, then hypotheses): {ransac_ms}  ({result.num_correspondences} correspondences, "
           f"{result.num_inliers} inliers, {result.iterations} hypotheses)")
-    print(f"  ICP per candidate: {icp_ms:.1f} ms  ({len(match_scan)} -> {len(moving)} moving points, "
+    print(f"  RANSAC, 95% outlier features: {hard_ransac_ms}  ({hard.num_correspondences} correspondences, "
+          f"{hard.num_inliers} inliers, {hard.iterations} hypotheses)")
+    print(f"  ICP per candidate: {icp_ms}  ({len(match_scan)} -> {len(moving)} moving points, "
           f"{len(fixed.points)} fixed points, {iterations} iterations, {icp_config.method})")
-    print(f"  ICP query preparation (KD-tree + normals, once per query): {query_prepare_ms:.1f} ms")
+    print(f"  ICP query preparation (KD-tree + normals, once per query): {query_prepare_ms}")
 
 
 def _render(world, sensor, noise, T_world_sensor: np.ndarray, seed: int) -> np.ndarray:
@@ -149,12 +170,6 @@ def _fpfh_keyframe(index: int, points: np.ndarray, T_world_sensor: np.ndarray, g
     keypoints = voxels[voxels[:, 2] > ground_z_m]
     descriptor = _descriptor(keypoints, fpfh_features(keypoints, radius_m=radius_m))
     return Keyframe(index, float(index), T_world_sensor, voxels.astype(np.float32), descriptor)
-
-
-def _refine(query: Keyframe, match: Keyframe, T_match_query: np.ndarray, config: IcpConfig) -> np.ndarray:
-    """ICP refinement of a RANSAC ``T_match_query`` on the keyframes' points (as the verifier does)."""
-    refined = icp_align(prepare_source(match.points, config), prepare_target(query.points, config), invert_transform(T_match_query), config)
-    return invert_transform(refined.T_target_source)
 
 
 def localisation(pairs: int, ground_z_m: float, radius_m: float) -> None:
@@ -172,7 +187,13 @@ def localisation(pairs: int, ground_z_m: float, radius_m: float) -> None:
         truths.append(invert_transform(poses[m]) @ poses[q])
         ransac = match_keypoints(query.descriptor, match.descriptor, verifier.ransac)
         ransac_poses.append(ransac.T_target_source)
-        refined_poses.append(None if ransac.T_target_source is None else _refine(query, match, ransac.T_target_source, verifier.icp))
+        if ransac.T_target_source is None:
+            refined_poses.append(None)
+        else:
+            fixed, moving = prepare_target(query.points, verifier.icp), prepare_source(match.points, verifier.icp)
+            refined = refine_match_pose(fixed, moving, ransac.T_target_source, verifier.icp, verifier.icp_gates.inlier_distance_m,
+                                        verifier.icp.refine_correspondence_m)
+            refined_poses.append(refined.T_match_query)
         start = time.perf_counter()
         (decision,) = verifier.verify(query, [(match, LoopCandidate(q, m, 0, DescriptorMatch(0.0)))])
         times.append((time.perf_counter() - start) * 1e3)

@@ -20,7 +20,8 @@ from salsa_core.config.base import Section
 class IcpConfig(Section):
     method: Literal["point_to_plane", "point_to_point"] = Field("point_to_plane", description="ICP error metric (point-to-plane uses target normals)")
     max_iterations: int = Field(50, ge=1, le=1000, description="ICP iterations")
-    initial_correspondence_m: float = Field(5.0, gt=0.0, le=50.0, description="correspondence distance of the first iteration; it shrinks to max_correspondence_m (m)")
+    initial_correspondence_m: float = Field(5.0, gt=0.0, le=50.0, description="correspondence distance of the first iteration from a yaw-only guess (Scan Context baseline); it shrinks to max_correspondence_m (m)")
+    refine_correspondence_m: float = Field(1.5, gt=0.0, le=50.0, description="first correspondence distance when ICP refines a RANSAC pose (SALSA verifier), which is already close (m)")
     correspondence_decay: float = Field(0.85, gt=0.0, le=1.0, description="factor applied to the correspondence distance after each iteration until it reaches max_correspondence_m")
     max_correspondence_m: float = Field(1.0, gt=0.0, le=20.0, description="correspondences farther than this are ignored once the schedule has shrunk (m)")
     convergence_m: float = Field(1e-3, gt=0.0, description="converged when the update translation is below this (m) and its rotation below convergence_deg")

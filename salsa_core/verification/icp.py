@@ -16,7 +16,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from salsa_core.config.verification import IcpConfig
-from salsa_core.geometry import as_transform, rotation_angle, transform_points, voxel_downsample
+from salsa_core.geometry import as_transform, invert_transform, rotation_angle, transform_points, voxel_downsample
 from salsa_core.verification.kabsch import kabsch_transform
 from salsa_core.verification.sampling import uniform_subsample
 
@@ -121,18 +121,22 @@ def _point_to_plane_step(source: np.ndarray, target: np.ndarray, normals: np.nda
     return delta
 
 
-def icp_align(source: np.ndarray, target: IcpTarget, T_init: np.ndarray, config: IcpConfig) -> IcpResult:
+def icp_align(
+    source: np.ndarray, target: IcpTarget, T_init: np.ndarray, config: IcpConfig, initial_correspondence_m: float | None = None
+) -> IcpResult:
     """Refine ``T_target_source`` from ``T_init`` by ICP.
 
-    The correspondence distance starts at ``initial_correspondence_m`` and shrinks by
-    ``correspondence_decay`` per iteration down to ``max_correspondence_m``; convergence is only
-    declared at the final distance.
+    The correspondence distance starts at ``initial_correspondence_m`` (default
+    ``config.initial_correspondence_m``) and shrinks by ``correspondence_decay`` per iteration
+    down to ``max_correspondence_m``; convergence is only declared at the final distance.
 
     Args:
         source: (S, 3) float64 source points (see prepare_source), source frame, metres.
         target: the prepared target.
         T_init: (4, 4) initial ``T_target_source``.
         config: ICP settings.
+        initial_correspondence_m: first correspondence distance (m), e.g. smaller when
+            ``T_init`` is already accurate.
 
     Returns:
         IcpResult (``converged`` False when the iteration cap was hit or too few
@@ -140,7 +144,8 @@ def icp_align(source: np.ndarray, target: IcpTarget, T_init: np.ndarray, config:
     """
     T = as_transform(T_init, "T_init")
     minimum = 6 if config.method == "point_to_plane" else 3
-    distance = max(config.initial_correspondence_m, config.max_correspondence_m)
+    start = config.initial_correspondence_m if initial_correspondence_m is None else initial_correspondence_m
+    distance = max(start, config.max_correspondence_m)
     used = 0
     for iteration in range(1, config.max_iterations + 1):
         moved = transform_points(T, source)
@@ -183,3 +188,41 @@ def alignment_quality(source: np.ndarray, target: IcpTarget, T_target_source: np
         residual = np.einsum("ij,ij->i", moved[inlier] - target.points[index[inlier]], target.normals[index[inlier]])
     rmse = float(np.sqrt(np.mean(residual**2))) if count else float("inf")
     return AlignmentQuality(overlap=count / total if total else 0.0, rmse_m=rmse, inliers=count, num_source=total)
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """A relative pose refined by ICP, with the numbers the gates look at.
+
+    Attributes:
+        T_match_query: (4, 4) float64 refined pose, query sensor -> match sensor.
+        icp: the ICP run (it estimated ``T_query_match``, the inverse).
+        quality: overlap / RMSE of the match's points on the query's after ICP.
+    """
+
+    T_match_query: np.ndarray
+    icp: IcpResult
+    quality: AlignmentQuality
+
+
+def refine_match_pose(
+    query: IcpTarget,
+    match_points: np.ndarray,
+    T_match_query_init: np.ndarray,
+    config: IcpConfig,
+    inlier_distance_m: float,
+    initial_correspondence_m: float | None = None,
+) -> Refinement:
+    """Refine ``T_match_query`` by moving the match's points onto the prepared query cloud.
+
+    Args:
+        query: the query keyframe's points prepared once (prepare_target), query sensor frame.
+        match_points: (S, 3) the match's points after prepare_source, match sensor frame.
+        T_match_query_init: (4, 4) initial guess.
+        config: ICP settings.
+        inlier_distance_m: neighbour distance counted as overlap (m).
+        initial_correspondence_m: see icp_align.
+    """
+    result = icp_align(match_points, query, invert_transform(T_match_query_init), config, initial_correspondence_m)
+    quality = alignment_quality(match_points, query, result.T_target_source, inlier_distance_m)
+    return Refinement(invert_transform(result.T_target_source), result, quality)

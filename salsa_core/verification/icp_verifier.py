@@ -4,8 +4,8 @@ Pose convention: the descriptor's ``yaw_rad`` is the yaw of ``T_match_query`` (r
 the sensor z axis taking query-sensor points into the match sensor frame). ICP starts from
 ``T_match_query = [Rz(yaw_rad) | 0]``; without a hint it starts from ``icp.yaw_seeds`` yaws evenly
 spaced over 360 deg and keeps the one with the largest overlap. The query is ICP's fixed cloud
-(KD-tree and normals built once per query); each candidate's points move onto it, and the
-result ``T_query_match`` is inverted into ``T_match_query``.
+(KD-tree and normals built once per query); each candidate's points move onto it
+(salsa_core.verification.icp.refine_match_pose).
 """
 
 from __future__ import annotations
@@ -17,10 +17,10 @@ import numpy as np
 
 from salsa_core.config import PipelineConfig
 from salsa_core.config.verification import IcpConfig, IcpGatesConfig
-from salsa_core.geometry import invert_transform, make_transform, yaw_matrix
+from salsa_core.geometry import make_transform, yaw_matrix
 from salsa_core.types import GateFailure, Keyframe, LoopCandidate, LoopDecision
 from salsa_core.verification.gates import alignment_failure, ambiguity_check, odometry_failure, per_candidate_odometry
-from salsa_core.verification.icp import IcpTarget, alignment_quality, icp_align, prepare_source, prepare_target
+from salsa_core.verification.icp import IcpTarget, prepare_source, prepare_target, refine_match_pose
 
 logger = logging.getLogger(__name__)
 
@@ -66,16 +66,13 @@ class IcpVerifier:
         if fixed is None or len(moving) == 0:
             failure = GateFailure("min_correspondences", 0.0, float(self.gates.min_correspondences))
             return LoopDecision(candidate, False, None, {"icp_correspondences": 0.0}, failure)
-        best_yaw, result, quality = 0.0, None, None
+        best_yaw, best = 0.0, None
         for yaw in self.yaw_seeds(candidate):
-            T_query_match = make_transform(yaw_matrix(-yaw))
-            trial = icp_align(moving, fixed, T_query_match, self.icp)
-            trial_quality = alignment_quality(moving, fixed, trial.T_target_source, self.gates.inlier_distance_m)
-            if quality is None or (trial_quality.overlap, -trial_quality.rmse_m) > (quality.overlap, -quality.rmse_m):
-                best_yaw, result, quality = yaw, trial, trial_quality
-        T_match_query = invert_transform(result.T_target_source)
-        scores = {"yaw_seed_rad": best_yaw, "icp_iterations": float(result.iterations), "icp_converged": float(result.converged)}
-        failure = alignment_failure(quality, self.gates, scores) or odometry_failure(T_match_query, prior, self.gates, scores)
-        decision = LoopDecision(candidate, failure is None, T_match_query, scores, failure)
+            trial = refine_match_pose(fixed, moving, make_transform(yaw_matrix(yaw)), self.icp, self.gates.inlier_distance_m)
+            if best is None or (trial.quality.overlap, -trial.quality.rmse_m) > (best.quality.overlap, -best.quality.rmse_m):
+                best_yaw, best = yaw, trial
+        scores = {"yaw_seed_rad": best_yaw, "icp_iterations": float(best.icp.iterations), "icp_converged": float(best.icp.converged)}
+        failure = alignment_failure(best.quality, self.gates, scores) or odometry_failure(best.T_match_query, prior, self.gates, scores)
+        decision = LoopDecision(candidate, failure is None, best.T_match_query, scores, failure)
         logger.debug("ICP verification %d -> %d: %s", candidate.query_id, candidate.match_id, decision.reason)
         return decision

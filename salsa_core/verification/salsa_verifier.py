@@ -26,8 +26,7 @@ from salsa_core.config.verification import IcpConfig, IcpGatesConfig, RansacConf
 from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
 from salsa_core.types import GateFailure, Keyframe, LoopCandidate, LoopDecision
 from salsa_core.verification.gates import alignment_failure, ambiguity_check, odometry_failure, per_candidate_odometry
-from salsa_core.geometry import invert_transform
-from salsa_core.verification.icp import IcpTarget, alignment_quality, icp_align, prepare_source, prepare_target
+from salsa_core.verification.icp import IcpTarget, prepare_source, prepare_target, refine_match_pose
 from salsa_core.verification.matching import mutual_nearest_neighbours, normalize_features
 from salsa_core.verification.sampling import uniform_subsample
 from salsa_core.verification.ransac import RansacResult, ransac_pose
@@ -169,9 +168,9 @@ class SalsaVerifier:
         if fixed is None or len(moving) == 0:
             failure = GateFailure("min_correspondences", 0.0, float(self.icp_gates.min_correspondences))
             return LoopDecision(candidate, False, T_ransac, scores, failure)
-        refined = icp_align(moving, fixed, invert_transform(T_ransac), self.icp)
-        scores.update(icp_iterations=float(refined.iterations), icp_converged=float(refined.converged))
-        quality = alignment_quality(moving, fixed, refined.T_target_source, self.icp_gates.inlier_distance_m)
-        T_match_query = invert_transform(refined.T_target_source)
-        failure = alignment_failure(quality, self.icp_gates, scores) or odometry_failure(T_match_query, prior, self.icp_gates, scores)
-        return LoopDecision(candidate, failure is None, T_match_query, scores, failure)
+        refined = refine_match_pose(fixed, moving, T_ransac, self.icp, self.icp_gates.inlier_distance_m, self.icp.refine_correspondence_m)
+        scores.update(icp_iterations=float(refined.icp.iterations), icp_converged=float(refined.icp.converged))
+        failure = alignment_failure(refined.quality, self.icp_gates, scores) or odometry_failure(
+            refined.T_match_query, prior, self.icp_gates, scores
+        )
+        return LoopDecision(candidate, failure is None, refined.T_match_query, scores, failure)
