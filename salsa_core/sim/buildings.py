@@ -17,7 +17,7 @@ from salsa_core.sim.scene import SceneBuilder
 
 FACADE_STYLES = ("grid", "balconies", "arcade", "podium", "plain")
 _STYLE_WEIGHTS = np.array([0.3, 0.25, 0.1, 0.15, 0.2])
-_MAX_DETAILS_PER_FACADE = 40  # caps the primitive count of very wide, tall buildings
+_MAX_DETAILS_PER_FACADE = 60  # caps the primitive count of very wide, tall buildings
 
 
 @dataclass(frozen=True)
@@ -98,6 +98,8 @@ def add_building(builder: SceneBuilder, rng: np.random.Generator, lot: Lot, heig
         facade.box(0.0, -0.15, w, 0.3, podium - 0.5, 0.6)  # podium cornice
     else:
         facade.box(0.0, 0.5 * d, w, d, 0.0, height_m)
+    if style != "arcade":
+        _ground_floor(facade, rng, w, fh)
     if style == "grid":
         spacing = float(rng.uniform(3.0, 6.0))
         for a in np.arange(-0.5 * w + 0.2, 0.5 * w, spacing):
@@ -124,6 +126,26 @@ def add_building(builder: SceneBuilder, rng: np.random.Generator, lot: Lot, heig
             a = float(rng.uniform(-0.4, 0.4)) * max(w - size[0], 0.0)
             b = float(rng.uniform(0.3, 0.7)) * d
             facade.box(a, b, float(size[0]), float(size[1]), top, float(rng.uniform(1.2, 3.0)), reflectivity=0.5)
+
+
+def _ground_floor(facade: _Facade, rng: np.random.Generator, width: float, floor_height: float) -> None:
+    """Street-level relief, the part of a facade a car-mounted LiDAR sees best: shopfront piers
+    at irregular spacing under a fascia, or a plinth; entrance steps with a canopy."""
+    if rng.random() < 0.65:
+        a = -0.5 * width + float(rng.uniform(0.3, 1.5))
+        while a < 0.5 * width - 0.3:
+            depth = float(rng.uniform(0.2, 0.5))
+            facade.box(a, -0.5 * depth, float(rng.uniform(0.4, 1.0)), depth, 0.0, floor_height)
+            a += float(rng.uniform(2.5, 6.0))
+        facade.box(0.0, -0.25, width, 0.5, floor_height - 0.7, 0.7)
+    else:
+        facade.box(0.0, -0.1, width, 0.2, 0.0, float(rng.uniform(0.5, 1.2)))
+    for _ in range(int(rng.integers(0, 3))):
+        a = float(rng.uniform(-0.4, 0.4)) * width
+        step_w, step_d = float(rng.uniform(1.5, 3.0)), float(rng.uniform(0.8, 1.5))
+        facade.box(a, -0.5 * step_d, step_w, step_d, 0.0, float(rng.uniform(0.15, 0.45)))
+        if rng.random() < 0.5:
+            facade.box(a, -0.6, step_w + 0.6, 1.2, float(rng.uniform(2.5, 3.0)), 0.15)
 
 
 def overlaps(a: np.ndarray, b: np.ndarray) -> bool:

@@ -42,12 +42,12 @@ class CityConfig(Section):
     park_block_probability: float = Field(0.1, ge=0.0, le=1.0, description="chance a whole block is a park (trees, benches, low walls)")
     courtyard_building_probability: float = Field(0.5, ge=0.0, le=1.0, description="chance of a yawed free-standing building inside a block")
     tree_spacing_m: float = Field(10.0, ge=2.0, le=100.0, description="spacing of street-tree slots along a sidewalk (m)")
-    tree_probability: float = Field(0.6, ge=0.0, le=1.0, description="chance a street-tree slot holds a tree (on tree-lined streets)")
-    tree_lined_probability: float = Field(0.6, ge=0.0, le=1.0, description="chance a block side is tree-lined")
+    tree_probability: float = Field(0.75, ge=0.0, le=1.0, description="chance a street-tree slot holds a tree (on tree-lined streets)")
+    tree_lined_probability: float = Field(0.7, ge=0.0, le=1.0, description="chance a block side is tree-lined")
     light_spacing_m: float = Field(30.0, ge=5.0, le=200.0, description="street-light spacing (m)")
     parking_slot_m: float = Field(6.5, ge=4.5, le=20.0, description="length of a kerbside parking slot (m)")
-    parked_car_probability: float = Field(0.45, ge=0.0, le=1.0, description="chance a parking slot holds a car")
-    clutter_per_100m: float = Field(3.0, ge=0.0, le=50.0, description="bins, benches, bollards, hydrants per 100 m of sidewalk")
+    parked_car_probability: float = Field(0.65, ge=0.0, le=1.0, description="chance a parking slot holds a car")
+    clutter_per_100m: float = Field(8.0, ge=0.0, le=50.0, description="bins, benches, bollards, hydrants per 100 m of sidewalk")
     ground_relief_m: float = Field(1.5, ge=0.0, le=50.0, description="amplitude of the gentle terrain undulation (m)")
     ground_wavelength_m: float = Field(350.0, ge=50.0, le=10000.0, description="shortest terrain undulation wavelength (m)")
     ground_tilt: float = Field(0.01, ge=0.0, le=0.1, description="largest overall ground slope (rise per run, m/m)")
@@ -115,6 +115,7 @@ class RouteConfig(Section):
     sensor_height_m: float = Field(1.73, ge=0.1, le=10.0, description="sensor origin above the ground (m)")
     min_same_direction_revisits: int = Field(1, ge=0, le=100, description="routes with fewer same-direction revisit events are re-drawn")
     min_opposite_direction_revisits: int = Field(1, ge=0, le=100, description="routes with fewer opposite-direction revisit events are re-drawn")
+    min_revisit_event_s: float = Field(3.0, ge=0.0, le=600.0, description="revisit events shorter than this do not count towards the minimums (s)")
     max_attempts: int = Field(300, ge=1, le=100000, description="route draws before giving up")
     sample_rate_hz: float = Field(200.0, ge=20.0, le=2000.0, description="dense pose sampling used to interpolate within a sweep (Hz)")
 
@@ -143,8 +144,15 @@ class SpinningLidarConfig(Section):
 
     @model_validator(mode="after")
     def _beams(self) -> SpinningLidarConfig:
-        if self.elevations_deg is not None and len(self.elevations_deg) != self.beams:
-            raise ValueError(f"elevations_deg has {len(self.elevations_deg)} values but beams = {self.beams}; give one elevation per beam")
+        if self.elevations_deg is not None:
+            if len(self.elevations_deg) != self.beams:
+                raise ValueError(f"elevations_deg has {len(self.elevations_deg)} values but beams = {self.beams}; give one elevation per beam")
+            top, bottom = max(self.elevations_deg), min(self.elevations_deg)
+            if abs(top - self.fov_up_deg) > 0.01 or abs(bottom - self.fov_down_deg) > 0.01:
+                raise ValueError(
+                    f"fov_up_deg/fov_down_deg ({self.fov_up_deg}, {self.fov_down_deg}) disagree with elevations_deg ({top}, {bottom}); "
+                    "set elevations_deg to null to spread the beams uniformly over the FOV, or make the FOV match"
+                )
         if self.elevations_deg is None and self.fov_down_deg > self.fov_up_deg:
             raise ValueError(f"fov_down_deg {self.fov_down_deg} is above fov_up_deg {self.fov_up_deg}; swap them")
         _check_range(self.min_range_m, self.max_range_m, "min_range_m/max_range_m")
@@ -198,10 +206,6 @@ class SimulationConfig(Section):
     noise: NoiseConfig = NoiseConfig()
     start_time_s: float = Field(1_700_000_000.0, ge=0.0, description="time of the first sweep start (s, ROS epoch time)")
     max_scans: int | None = Field(None, ge=1, description="keep at most this many scans; None = the whole route")
-    stamp_reference: Literal["sweep_end", "sweep_start"] = Field(
-        "sweep_end",
-        description="the instant a scan's stamp and ground-truth pose refer to: the last firing (KISS-ICP deskews to it) or the first",
-    )
     revisit_radius_m: float = Field(5.0, gt=0.0, le=100.0, description="scans closer than this are a true revisit (m)")
     revisit_min_gap_s: float = Field(30.0, ge=0.0, le=36000.0, description="and at least this far apart in time (s)")
     frame_id: str = Field("lidar", min_length=1, description="sensor frame of the clouds and child frame of the ground truth")
@@ -223,8 +227,8 @@ def _hdl64_elevations() -> tuple[float, ...]:
 
 
 SENSOR_PRESETS: dict[str, dict] = {
-    "hdl64": {"model": "spinning", "beams": 64, "columns": 1024, "elevations_deg": _hdl64_elevations(), "max_range_m": 120.0},
-    "hdl64_2048": {"model": "spinning", "beams": 64, "columns": 2048, "elevations_deg": _hdl64_elevations(), "max_range_m": 120.0},
+    "hdl64": {"model": "spinning", "beams": 64, "columns": 1024, "fov_up_deg": 2.0, "fov_down_deg": -24.8, "elevations_deg": _hdl64_elevations(), "max_range_m": 120.0},
+    "hdl64_2048": {"model": "spinning", "beams": 64, "columns": 2048, "fov_up_deg": 2.0, "fov_down_deg": -24.8, "elevations_deg": _hdl64_elevations(), "max_range_m": 120.0},
     "vlp16": {"model": "spinning", "beams": 16, "columns": 1800, "fov_up_deg": 15.0, "fov_down_deg": -15.0, "max_range_m": 100.0},
     "hdl32": {"model": "spinning", "beams": 32, "columns": 1024, "fov_up_deg": 10.67, "fov_down_deg": -30.67, "max_range_m": 100.0},
     "os1_64": {"model": "spinning", "beams": 64, "columns": 1024, "fov_up_deg": 22.5, "fov_down_deg": -22.5, "max_range_m": 120.0},
@@ -249,8 +253,8 @@ def sensor_preset(name: str, **overrides: object) -> SpinningLidarConfig | Roset
 def _demo() -> dict:
     return {
         "world": "city",
-        "city": {"blocks_x": 3, "blocks_y": 3, "block_min_m": 55.0, "block_max_m": 70.0},
-        "route": {"duration_s": 90.0, "speed_min_mps": 6.0, "speed_max_mps": 9.0},
+        "city": {"blocks_x": 3, "blocks_y": 3, "block_min_m": 45.0, "block_max_m": 60.0},
+        "route": {"duration_s": 90.0, "speed_min_mps": 7.0, "speed_max_mps": 10.0},
         "sensor": {**SENSOR_PRESETS["hdl64"], "columns": 512},
     }
 

@@ -9,7 +9,7 @@ from salsa_core.sim.scene import SceneBuilder
 
 VEGETATION_REFLECTIVITY = 0.35
 METAL_REFLECTIVITY = 0.55
-CLUTTER_KINDS = ("bin", "bench", "bollards", "hydrant", "sign", "cabinet", "shelter")
+CLUTTER_KINDS = ("bin", "bench", "bollards", "hydrant", "sign", "cabinet", "shelter", "bike_rack", "planter")
 
 
 def _forward(yaw: float) -> np.ndarray:
@@ -24,6 +24,35 @@ def add_tree(builder: SceneBuilder, rng: np.random.Generator, xy: np.ndarray) ->
     radius_z = float(rng.uniform(1.5, 3.0))
     center = np.array([xy[0], xy[1], gz + trunk_height + 0.6 * radius_z])
     builder.add_ellipsoid(center, np.array([radius, radius * float(rng.uniform(0.85, 1.15)), radius_z]), VEGETATION_REFLECTIVITY)
+
+
+def add_bush(builder: SceneBuilder, rng: np.random.Generator, xy: np.ndarray) -> None:
+    """A low shrub: an ellipsoid resting half-sunk on the ground."""
+    gz = float(builder.ground.height(xy[:1], xy[1:])[0])
+    radius = float(rng.uniform(0.5, 1.1))
+    builder.add_ellipsoid(np.array([xy[0], xy[1], gz + 0.3 * radius]), np.array([radius, radius * float(rng.uniform(0.8, 1.2)), radius * float(rng.uniform(0.7, 1.1))]), VEGETATION_REFLECTIVITY)
+
+
+def add_hedge_or_fence(builder: SceneBuilder, rng: np.random.Generator, start: np.ndarray, end: np.ndarray) -> None:
+    """A hedge (thick, green) or a fence (thin, with posts) from ``start`` to ``end`` (2,) (m),
+    broken by a gate gap."""
+    length = float(np.linalg.norm(end - start))
+    if length < 2.0:
+        return
+    along = (end - start) / length
+    yaw = float(np.arctan2(along[1], along[0]))
+    hedge = rng.random() < 0.5
+    height = float(rng.uniform(0.8, 1.6)) if hedge else float(rng.uniform(1.0, 2.0))
+    gate = float(rng.uniform(0.2, 0.8)) * length
+    for s0, s1 in ((0.0, gate - 0.8), (gate + 0.8, length)):
+        if s1 - s0 < 0.5:
+            continue
+        mid = start + 0.5 * (s0 + s1) * along
+        size = np.array([s1 - s0, float(rng.uniform(0.6, 1.0)) if hedge else 0.05, height])
+        builder.add_box_on_ground(mid, size, yaw, VEGETATION_REFLECTIVITY if hedge else METAL_REFLECTIVITY)
+        if not hedge:
+            for s in np.arange(s0, s1, 2.5):
+                builder.add_cylinder_on_ground(start + s * along, 0.05, height + 0.1, METAL_REFLECTIVITY)
 
 
 def add_street_light(builder: SceneBuilder, xy: np.ndarray, toward_road: np.ndarray) -> None:
@@ -77,5 +106,11 @@ def add_clutter(builder: SceneBuilder, rng: np.random.Generator, xy: np.ndarray,
         gz = builder.add_box_on_ground(xy, np.array([4.0, 0.1, 2.5]), yaw, 0.3)
         roof = xy + 0.7 * np.array([-along[1], along[0]])
         builder.add_box(np.array([roof[0], roof[1], gz + 2.55]), np.array([4.2, 1.6, 0.1]), yaw, 0.3)
+    elif kind == "bike_rack":
+        for k in range(int(rng.integers(3, 8))):
+            builder.add_box_on_ground(xy + 0.8 * k * along, np.array([0.05, 0.8, 0.8]), yaw, METAL_REFLECTIVITY)
+    elif kind == "planter":
+        builder.add_box_on_ground(xy, np.array([rng.uniform(0.8, 2.0), rng.uniform(0.5, 1.0), rng.uniform(0.4, 0.8)]), yaw, 0.35)
+        add_bush(builder, rng, xy)
     else:
         raise ValueError(f"unknown clutter kind {kind!r}; choose one of {CLUTTER_KINDS}")

@@ -25,7 +25,7 @@ KIND_NONE, KIND_GROUND, KIND_BOX, KIND_CYLINDER, KIND_ELLIPSOID = 0, 1, 2, 3, 4
 
 _T_EPS_M = 1e-6  # hits nearer than this to the ray origin are ignored (self-intersection)
 _DIR_EPS = 1e-12  # direction components smaller than this are nudged to avoid 0 * inf
-_GROUND_SAFE_STEPS = 3  # conservative marching steps that never pass the first ground crossing
+_GROUND_SAFE_STEPS = 2  # conservative marching steps that never pass the first ground crossing
 _GROUND_NEWTON_STEPS = 30  # safeguarded Newton refinements after marching (most rays need 2-3)
 _GROUND_TOLERANCE_M = 1e-4  # |ray z - ground z| accepted as a ground hit (m)
 _ANGLE_PAD_RAD = 1e-9  # window padding against round-off
@@ -208,18 +208,25 @@ def _intersect_boxes(scene: Scene, origins: np.ndarray, directions: np.ndarray, 
     c, s = np.cos(boxes.yaw[box]), np.sin(boxes.yaw[box])
     o = origins[ray] - boxes.center[box]
     d = directions[ray]
-    local_o = np.stack([c * o[:, 0] + s * o[:, 1], -s * o[:, 0] + c * o[:, 1], o[:, 2]], axis=1)
-    local_d = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], axis=1)
-    inv = 1.0 / _nudge(local_d)
     half = boxes.half_size[box]
-    t1 = (-half - local_o) * inv
-    t2 = (half - local_o) * inv
-    t_enter = np.minimum(t1, t2)
-    t_near = t_enter.max(axis=1)
-    t_far = np.maximum(t1, t2).min(axis=1)
+    local = (  # (origin, direction) along the box's own x, y and z axes
+        (c * o[:, 0] + s * o[:, 1], c * d[:, 0] + s * d[:, 1]),
+        (c * o[:, 1] - s * o[:, 0], c * d[:, 1] - s * d[:, 0]),
+        (o[:, 2], d[:, 2]),
+    )
+    t_near = np.full(ray.size, -np.inf)
+    t_far = np.full(ray.size, np.inf)
+    cos = np.zeros(ray.size)
+    for axis, (lo, ld) in enumerate(local):
+        inv = 1.0 / _nudge(ld)
+        t1 = (-half[:, axis] - lo) * inv
+        t2 = (half[:, axis] - lo) * inv
+        enter = np.minimum(t1, t2)
+        later = enter > t_near
+        t_near = np.where(later, enter, t_near)
+        cos = np.where(later, np.abs(ld), cos)
+        t_far = np.minimum(t_far, np.maximum(t1, t2))
     hit = (t_near <= t_far) & (t_near > _T_EPS_M)
-    axis = t_enter.argmax(axis=1)
-    cos = np.abs(np.take_along_axis(local_d, axis[:, None], axis=1)[:, 0])
     return np.where(hit, t_near, np.inf), cos
 
 

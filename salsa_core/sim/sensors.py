@@ -66,11 +66,6 @@ class SpinningLidar:
     def max_range_m(self) -> float:
         return self.config.max_range_m
 
-    @property
-    def last_firing_s(self) -> float:
-        """Time of the last column from the sweep start (s)."""
-        return self.period_s * (self.config.columns - 1) / self.config.columns
-
     def pattern(self, sweep_start_s: float) -> FiringPattern:
         """The rays of the sweep starting at ``sweep_start_s`` (s; unused: the pattern repeats)."""
         return self._pattern
@@ -96,10 +91,6 @@ class RosetteLidar:
     @property
     def max_range_m(self) -> float:
         return self.config.max_range_m
-
-    @property
-    def last_firing_s(self) -> float:
-        return float(self._times[-1])
 
     def pattern(self, sweep_start_s: float) -> FiringPattern:
         """The rays of the sweep starting at ``sweep_start_s`` (s, since the sequence start)."""

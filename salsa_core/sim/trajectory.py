@@ -33,7 +33,7 @@ KITTI_T_CAM_VELO = np.array(
 )
 """KITTI odometry ``Tr`` of sequences 00-02 (and 13-21): maps velodyne points into the left camera."""
 
-_PATH_SPACING_M = 0.05  # arc-length step of the dense path samples
+_PATH_SPACING_M = 0.2  # arc-length step of the dense path samples
 _SAME_DIRECTION_DEG = 45.0  # revisit heading difference below this: same direction
 _OPPOSITE_DIRECTION_DEG = 135.0  # above this: opposite direction (between: crossing)
 _START_SPEED_MPS = 0.3  # drives start (almost) from rest
@@ -252,20 +252,20 @@ class Revisits:
         return np.unique(self.query)
 
     def events(self) -> list[RevisitEvent]:
-        """Runs of consecutive revisiting scans, each classified by its closest matches' headings."""
+        """Runs of consecutive revisiting scans whose closest matches have the same direction class."""
         if len(self) == 0:
             return []
         first_of_query = np.concatenate([[True], self.query[1:] != self.query[:-1]])
         queries = self.query[first_of_query]  # closest match first (sorted by distance)
         matches = self.match[first_of_query]
         diffs = self.heading_diff_deg[first_of_query]
-        breaks = np.flatnonzero(np.diff(queries) > 1) + 1
-        events = []
-        for run in np.split(np.arange(queries.size), breaks):
-            median = float(np.median(diffs[run]))
-            direction = "same" if median < _SAME_DIRECTION_DEG else "opposite" if median > _OPPOSITE_DIRECTION_DEG else "crossing"
-            events.append(RevisitEvent(int(queries[run[0]]), int(queries[run[-1]]), int(matches[run[0]]), direction))
-        return events
+        direction = np.where(diffs < _SAME_DIRECTION_DEG, 0, np.where(diffs > _OPPOSITE_DIRECTION_DEG, 1, 2))
+        breaks = np.flatnonzero((np.diff(queries) > 1) | (np.diff(direction) != 0)) + 1
+        names = ("same", "opposite", "crossing")
+        return [
+            RevisitEvent(int(queries[run[0]]), int(queries[run[-1]]), int(matches[run[0]]), names[direction[run[0]]])
+            for run in np.split(np.arange(queries.size), breaks)
+        ]
 
 
 def _revisit_pairs(positions: np.ndarray, yaws: np.ndarray, stamps: np.ndarray, radius_m: float, min_gap_s: float) -> Revisits:
@@ -374,14 +374,19 @@ class _GridWalk:
             frontier = next_frontier
         return None
 
-    def revisit(self, direction: str, min_gap_m: float) -> bool:
-        """Drive back onto an earlier edge in the ``direction`` ("same" / "opposite") it was driven,
-        by the shortest detour that leaves at least ``min_gap_m`` of route in between; False
-        (and no step taken) when no earlier edge qualifies."""
+    def revisit_option(self, direction: str, min_gap_m: float, follow_track: bool) -> tuple[float, float, list[int]] | None:
+        """The shortest way back onto an earlier edge in the ``direction`` ("same" / "opposite")
+        it was driven, leaving at least ``min_gap_m`` of route in between, then (``follow_track``)
+        one more earlier edge along the old track when the grid allows: (detour m, tie-break,
+        headings), or None."""
         options = []
         for k, h in enumerate(self.headings):
-            a, b = self.nodes[k], self.nodes[k + 1]
-            start, heading = (a, h) if direction == "same" else (b, (h + 2) % 4)
+            if direction == "same":
+                start, heading = self.nodes[k], h
+                follow = self.headings[k + 1] if k + 1 < len(self.headings) else None
+            else:
+                start, heading = self.nodes[k + 1], (h + 2) % 4
+                follow = (self.headings[k - 1] + 2) % 4 if k > 0 else None
             path = self.route_to(start, heading)
             if path is None:
                 continue
@@ -389,27 +394,33 @@ class _GridWalk:
             for move in path:
                 detour += self._edge_m(node, move)
                 node = self._neighbour(node, move)
-            if self.length_m + detour - self.lengths[k + 1] >= min_gap_m:
-                options.append((detour, float(self.rng.random()), path + [heading]))
-        if not options:
-            return False
-        for move in min(options)[2]:
-            self.step(move)
-        return True
+            if self.length_m + detour - self.lengths[k + 1] < min_gap_m:
+                continue
+            moves = path + [heading]
+            if follow_track and follow is not None and follow in self.moves(self._neighbour(node, heading), heading):
+                moves.append(follow)
+            options.append((detour, float(self.rng.random()), moves))
+        return min(options) if options else None
 
 
-def _plan_walk(roads: RoadNetwork, config: RouteConfig, rng: np.random.Generator, length_m: float, min_gap_m: float) -> list[tuple[int, int]]:
-    """Intersections visited by a drive of about ``length_m`` that first explores, then steers back
-    onto earlier edges for the required opposite- and same-direction revisits, then wanders."""
+def _plan_walk(roads: RoadNetwork, config: RouteConfig, rng: np.random.Generator, length_m: float, revisit_by_m: float, min_gap_m: float) -> list[tuple[int, int]]:
+    """Intersections visited by a walk of at least ``length_m`` that explores, steers back onto
+    earlier edges for the required opposite- and same-direction revisits (while shorter than
+    ``revisit_by_m``, each at least ``min_gap_m`` after the first visit), then wanders."""
     walk = _GridWalk(roads, rng)
     wanted = ["opposite"] * config.min_opposite_direction_revisits + ["same"] * config.min_same_direction_revisits
     for _ in range(2):
         walk.random_step(config)
-    while wanted and walk.length_m < length_m:
-        if walk.revisit(wanted[0], min_gap_m):
-            wanted.pop(0)
-        else:
+    while wanted and walk.length_m < revisit_by_m:
+        options = {direction: walk.revisit_option(direction, min_gap_m, follow_track=len(wanted) == 1) for direction in set(wanted)}
+        options = {direction: option for direction, option in options.items() if option is not None}
+        if not options:
             walk.random_step(config)
+            continue
+        direction = min(options, key=lambda d: options[d][:2])
+        for move in options[direction][2]:
+            walk.step(move)
+        wanted.remove(direction)
     while walk.length_m < length_m:
         walk.random_step(config)
     return walk.nodes
@@ -442,23 +453,26 @@ def plan_city_route(
 ) -> Trajectory:
     """A drive of ``config.duration_s`` on the road grid with enough revisits.
 
-    Random walks are drawn (from ``seed``) until the drive, sampled every ``scan_period_s``, has
-    at least ``config.min_same_direction_revisits`` same-direction and
-    ``config.min_opposite_direction_revisits`` opposite-direction revisit events.
+    Routes are drawn (from ``seed``) until the drive, sampled every ``scan_period_s``, has at
+    least ``config.min_same_direction_revisits`` same-direction and
+    ``config.min_opposite_direction_revisits`` opposite-direction revisit events lasting
+    ``config.min_revisit_event_s`` or more.
 
     Raises:
-        RuntimeError: no walk in ``config.max_attempts`` met the revisit minimums.
+        RuntimeError: no route in ``config.max_attempts`` draws met the revisit minimums.
     """
     rng = np.random.default_rng(seed)
-    length = config.duration_s * config.speed_max_mps * 1.2 + 2.0 * config.turn_radius_m
+    length = config.duration_s * config.speed_max_mps * 1.2 + 2.0 * config.turn_radius_m  # never run out of road
+    reachable = config.duration_s * config.speed_min_mps  # slow turns keep the mean speed near the minimum
     for attempt in range(config.max_attempts):
-        nodes = _plan_walk(roads, config, rng, length, revisit_min_gap_s * 0.5 * (config.speed_min_mps + config.speed_max_mps))
+        nodes = _plan_walk(roads, config, rng, length, reachable, revisit_min_gap_s * config.speed_min_mps)
         path = round_corners(_lane_corners(roads, nodes, config, rng), config.turn_radius_m)
         speed = speed_profile(path, config, rng)
         trajectory = drive(path, speed, ground, config.sensor_height_m, start_s, config.duration_s, config.sample_rate_hz)
         stamps = np.arange(trajectory.start_s, trajectory.end_s, scan_period_s)
         poses = trajectory.pose_at(stamps)
-        events = true_revisits(poses, stamps, revisit_radius_m, revisit_min_gap_s).events()
+        min_scans = config.min_revisit_event_s / scan_period_s
+        events = [e for e in true_revisits(poses, stamps, revisit_radius_m, revisit_min_gap_s).events() if e.last_query - e.first_query + 1 >= min_scans]
         same = sum(e.direction == "same" for e in events)
         opposite = sum(e.direction == "opposite" for e in events)
         if same >= config.min_same_direction_revisits and opposite >= config.min_opposite_direction_revisits:

@@ -14,7 +14,7 @@ from scipy.spatial import cKDTree
 
 from salsa_core.sim.buildings import Lot, add_building, overlaps
 from salsa_core.sim.config import CityConfig, PoseFileConfig
-from salsa_core.sim.furniture import add_clutter, add_parked_car, add_street_light, add_traffic_light, add_tree
+from salsa_core.sim.furniture import add_bush, add_clutter, add_hedge_or_fence, add_parked_car, add_street_light, add_traffic_light, add_tree
 from salsa_core.sim.scene import Heightfield, Scene, SceneBuilder
 
 logger = logging.getLogger(__name__)
@@ -104,8 +104,20 @@ def _lots_along(rng: np.random.Generator, config: CityConfig, span: tuple[float,
     return lots
 
 
+def _add_front_garden(builder: SceneBuilder, rng: np.random.Generator, lot: Lot, setback_m: float) -> None:
+    """Hedges, fences or shrubs in the strip between the building line and a set-back building."""
+    if setback_m < 1.2 or rng.random() < 0.3:
+        return
+    b = -0.5 * setback_m
+    if rng.random() < 0.5:
+        add_hedge_or_fence(builder, rng, lot.point(-0.5 * lot.width_m + 0.3, b), lot.point(0.5 * lot.width_m - 0.3, b))
+        return
+    for a in np.arange(-0.5 * lot.width_m + 1.0, 0.5 * lot.width_m - 0.5, float(rng.uniform(2.0, 4.0))):
+        add_bush(builder, rng, lot.point(float(a), b))
+
+
 def _add_empty_lot(builder: SceneBuilder, rng: np.random.Generator, lot: Lot) -> None:
-    """A walled garden with trees, or a small car park."""
+    """A walled garden with trees, or a fenced car park."""
     if rng.random() < 0.5:
         gate = float(rng.uniform(-0.3, 0.3)) * lot.width_m
         for a0, a1 in ((-0.5 * lot.width_m, gate - 1.5), (gate + 1.5, 0.5 * lot.width_m)):
@@ -114,6 +126,7 @@ def _add_empty_lot(builder: SceneBuilder, rng: np.random.Generator, lot: Lot) ->
         for _ in range(int(rng.integers(1, 4))):
             add_tree(builder, rng, lot.point(float(rng.uniform(-0.35, 0.35)) * lot.width_m, float(rng.uniform(0.3, 0.7)) * lot.depth_m))
         return
+    add_hedge_or_fence(builder, rng, lot.point(-0.5 * lot.width_m, 0.3), lot.point(0.5 * lot.width_m, 0.3))
     cars = int(lot.width_m // 2.8)
     for k in range(cars):
         if rng.random() < 0.7:
@@ -134,6 +147,7 @@ def _add_row(builder: SceneBuilder, rng: np.random.Generator, config: CityConfig
             continue
         height = float(np.clip(rng.normal(*heights), config.building_height_min_m, config.building_height_max_m))
         add_building(builder, rng, lot, height, config)
+        _add_front_garden(builder, rng, lot, setback)
 
 
 def _add_courtyard_building(builder: SceneBuilder, rng: np.random.Generator, config: CityConfig, lo: np.ndarray, hi: np.ndarray, heights: tuple[float, float]) -> None:
