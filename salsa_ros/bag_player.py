@@ -18,6 +18,7 @@ from pathlib import Path
 
 import rclpy
 import rclpy.utilities
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
@@ -30,6 +31,8 @@ from salsa_core.io.rosbag import BagError, bag_topics
 PLAYER_NODE_NAME = "salsa_player"
 PUBLISH_QOS_DEPTH = 10
 SUBSCRIBER_POLL_S = 0.05
+ACK_TIMEOUT_S = 10.0
+"""After the last message, wait this long (s) for reliable subscribers to acknowledge everything."""
 
 
 @dataclass(frozen=True)
@@ -155,6 +158,8 @@ class BagPlayer:
             max_lag = max(max_lag, time.monotonic() - due)
             count += 1
         wall = time.monotonic() - start_wall if start_wall is not None else 0.0
+        if not self._publisher.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S)):
+            self._node.get_logger().warning(f"subscribers did not acknowledge every message within {ACK_TIMEOUT_S} s; the last ones may be lost")
         return PlayReport(topic=self._publisher.topic_name, messages=count, wall_s=wall, max_lag_ms=max_lag * 1e3)
 
 

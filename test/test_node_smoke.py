@@ -120,3 +120,34 @@ def test_node_publishes_odometry_diagnostics_and_answers_services(node_process):
         assert bad not in output, output
     assert "shut down cleanly" in output
     assert session.is_file(), "save_on_shutdown did not write the session file"
+
+
+def test_map_file_loads_a_saved_session(node_process, tmp_path: Path):
+    process, log_path, session = node_process
+    probe = NodeProbe(DOMAIN_ID)
+    try:
+        assert probe.wait_for_node(STARTUP_S), log_path.read_text()
+        world = room_points()
+        for k in range(SCANS):
+            probe.publish(cloud_msg(scan_at(world, k)[0]))
+        assert probe.wait_for(lambda: len(probe.odometry) == SCANS, 30.0)
+        assert probe.call("save_session").success
+        reports = len(probe.diagnostics)
+        assert probe.wait_for(lambda: len(probe.diagnostics) > reports + 1, 10.0)  # a report after the save
+        saved_keyframes = int(probe.latest_diagnostics()["keyframes"])
+        assert saved_keyframes >= 1
+    finally:
+        probe.close()
+        process.send_signal(signal.SIGINT)
+        process.wait(timeout=60)
+    relocalising = spawn_loop_node({"map_file": str(session), "diagnostics_period_s": 0.2}, DOMAIN_ID, subprocess.DEVNULL)
+    probe = NodeProbe(DOMAIN_ID)
+    try:
+        assert probe.wait_for(lambda: probe.latest_diagnostics().get("keyframes") == str(saved_keyframes), STARTUP_S), (
+            "the loaded session's keyframes must be in the new node's graph", probe.latest_diagnostics()
+        )
+        assert probe.latest_diagnostics()["scans_received"] == "0"
+    finally:
+        probe.close()
+        relocalising.send_signal(signal.SIGINT)
+        assert relocalising.wait(timeout=60) == 0
