@@ -146,7 +146,10 @@ class SpinningLidarConfig(Section):
     def _beams(self) -> SpinningLidarConfig:
         if self.elevations_deg is not None:
             if len(self.elevations_deg) != self.beams:
-                raise ValueError(f"elevations_deg has {len(self.elevations_deg)} values but beams = {self.beams}; give one elevation per beam")
+                raise ValueError(
+                    f"elevations_deg has {len(self.elevations_deg)} values but beams = {self.beams}; give one elevation per beam, "
+                    "or set elevations_deg to null to spread the beams uniformly over the FOV"
+                )
             top, bottom = max(self.elevations_deg), min(self.elevations_deg)
             if abs(top - self.fov_up_deg) > 0.01 or abs(bottom - self.fov_down_deg) > 0.01:
                 raise ValueError(

@@ -184,3 +184,8 @@ def write_sequence(sequence: SimulatedSequence, out_dir: str | Path, storage: Ba
     )
     logger.info("wrote %d scans to %s", len(sequence), files.bag)
     return files
+
+
+def simulate_to_bag(config: SimulationConfig, out_dir: str | Path, storage: BagStorage = "mcap", overwrite: bool = False) -> SequenceFiles:
+    """The whole job of ``salsa simulate``: simulate ``config`` and write it to ``out_dir``."""
+    return write_sequence(simulate_sequence(config), out_dir, storage=storage, overwrite=overwrite)

@@ -24,6 +24,7 @@ _CORNER_CLEAR_M = 7.0  # no trees, cars or lights this close to a block corner
 _KERB_SEGMENT_M = 6.0  # sidewalk slabs are split so they follow the terrain
 _WALL_REFLECTIVITY = 0.4
 _SIDEWALK_REFLECTIVITY = 0.3
+_ITEM_FOOTPRINT = 0.5 * np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]])  # (4, 2) square tested for overlap with lots (m)
 
 
 @dataclass(frozen=True)
@@ -352,7 +353,7 @@ def build_route_world(route_xyz: np.ndarray, city: CityConfig, config: PoseFileC
             for item, offset in (("tree", half - 2.0), ("light", half - 1.0), ("car", half - 3.5)):
                 along = float(rng.uniform(-0.5, 0.5)) * config.lot_spacing_m
                 spot = xy[k] + along * tangent + side * offset
-                if tree.query(spot)[0] < config.clearance_m or any(overlaps(np.array([spot + 0.5 * d for d in ((1, 1), (1, -1), (-1, -1), (-1, 1))]), other) for other in placed):
+                if tree.query(spot)[0] < config.clearance_m or any(overlaps(spot + _ITEM_FOOTPRINT, other) for other in placed):
                     continue
                 if item == "tree" and rng.random() < city.tree_probability:
                     add_tree(builder, rng, spot)
