@@ -1,9 +1,11 @@
 """SALSA descriptor latency and memory on the CPU: real KITTI scans and simulated 64-beam scans.
 
-Prints, per torch thread count, the median milliseconds per scan of preprocessing (zero/ground
-removal + voxelization), backbone (sparse U-Net + SphereFormer), aggregator (pooling, mixer, PCA)
-and their sum; the process's peak resident memory; and training forward+backward per cloud.
-Weights are random (the cost does not depend on their values).
+Prints, per torch thread count, the median wall milliseconds per scan of preprocessing
+(zero/ground removal + voxelization), backbone (sparse U-Net + SphereFormer), aggregator
+(pooling, mixer, PCA) and their sum, plus the CPU time the process spent (less sensitive to other
+processes on shared cores); the process's peak resident memory; and training forward+backward
+per cloud. Weights are random (the cost does not depend on their values). On shared cores, two
+torch threads can be many times slower than one: compare with the load average printed.
 
 Run:  .venv/bin/python bench/bench_descriptor.py [--threads 2 1] [--repeats 5]
 """
@@ -64,11 +66,12 @@ def _ms(start: float) -> float:
 
 def time_inference(model, scans: list[np.ndarray], config: SalsaConfig, repeats: int) -> dict[str, float]:
     """Median ms per scan of each stage (first pass per scan discarded as warm-up)."""
-    stages: dict[str, list[float]] = {"preprocess": [], "backbone": [], "aggregator": [], "total": []}
+    stages: dict[str, list[float]] = {"preprocess": [], "backbone": [], "aggregator": [], "total": [], "cpu": []}
     voxels = []
     with torch.inference_mode():
         for points in scans:
             for repeat in range(repeats + 1):
+                cpu_start = time.process_time()
                 start = time.perf_counter()
                 cloud = voxelize(points, config.voxel_size_m, config.ground_height_m, config.max_voxels)
                 t_pre = _ms(start)
@@ -79,8 +82,9 @@ def time_inference(model, scans: list[np.ndarray], config: SalsaConfig, repeats:
                 start = time.perf_counter()
                 model.pca(model.aggregator(local, list(batch.cloud_sizes)))
                 t_aggregator = _ms(start)
+                t_cpu = (time.process_time() - cpu_start) * 1e3
                 if repeat:
-                    for name, value in zip(stages, (t_pre, t_backbone, t_aggregator, t_pre + t_backbone + t_aggregator)):
+                    for name, value in zip(stages, (t_pre, t_backbone, t_aggregator, t_pre + t_backbone + t_aggregator, t_cpu)):
                         stages[name].append(value)
             voxels.append(len(cloud))
     result = {name: statistics.median(values) for name, values in stages.items()}
@@ -129,7 +133,7 @@ def main(argv: list[str] | None = None) -> None:
             print(
                 f"[{threads} thread{'s' if threads > 1 else ''}] {name}: {len(scans)} scans, {points:.0f} points, {result['voxels']:.0f} voxels | "
                 f"median ms/scan: preprocess {result['preprocess']:.1f}, backbone {result['backbone']:.1f}, "
-                f"aggregator {result['aggregator']:.1f}, total {result['total']:.1f}"
+                f"aggregator {result['aggregator']:.1f}, total {result['total']:.1f} (CPU time of all threads {result['cpu']:.1f})"
             )
     print(f"peak resident memory: {peak_rss_mb():.0f} MB (after loading the model: {baseline:.0f} MB)")
     training_scans = datasets["kitti00 (real, HDL-64E)"] or datasets["simulated HDL-64E city"]

@@ -20,6 +20,7 @@
     descriptor: scan_context
     threaded: true
     queue_size: 4
+    queue_full: drop
     stamp_reference: sweep_end
     odometry:
       voxel_size_m: 1.0
@@ -67,6 +68,7 @@
       method: point_to_plane
       max_iterations: 50
       initial_correspondence_m: 5.0
+      refine_correspondence_m: 1.5
       correspondence_decay: 0.85
       max_correspondence_m: 1.0
       convergence_m: 0.001
@@ -92,7 +94,7 @@
       batch_size: 1
       seed: 0
     ransac:
-      num_points: 4000
+      num_points: 2000
       edge_ratio: 0.8
       inlier_distance_m: 0.5
       confidence: 0.999

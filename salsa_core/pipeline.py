@@ -147,6 +147,9 @@ class LoopClosurePipeline:
         if self._worker is None:
             self._process_keyframe(job)
             return
+        if self.config.queue_full == "wait":
+            self._queue.put(job)
+            return
         try:
             self._queue.put_nowait(job)
         except queue.Full:

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from salsa_core.config.salsa import SalsaConfig
+from salsa_core.descriptor.checkpoint import CheckpointMetadata, save_checkpoint
 from salsa_core.descriptor.extractor import DescriptorExtractor
 from salsa_core.descriptor.model import SalsaModelConfig, VoxelBatch, build_model, count_parameters
 from salsa_core.descriptor.preprocess import EmptyCloudError, voxelize
@@ -137,11 +138,15 @@ def test_training_forward_backward_reaches_every_parameter():
 
 
 def test_voxel_size_must_match_the_model(tmp_path):
-    from salsa_core.descriptor.checkpoint import CheckpointMetadata, save_checkpoint
-
     path = save_checkpoint(tmp_path / "m.pt", build_model(SalsaModelConfig(voxel_size_m=0.5)), CheckpointMetadata())
     with pytest.raises(ValueError, match="voxel_size_m: 0.5"):
         DescriptorExtractor(SalsaConfig(checkpoint=str(path), voxel_size_m=0.4))
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message when CUDA is absent")
+def test_cuda_without_a_device_is_a_clear_error():
+    with pytest.raises(ValueError, match="salsa.device: cpu"):
+        DescriptorExtractor(SalsaConfig(device="cuda"))
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")

@@ -89,7 +89,7 @@ def test_bad_inputs_are_skipped_and_the_node_keeps_publishing(tmp_path: Path):
         assert probe.wait_for(lambda: len(probe.odometry) == good_sent, 10.0), log_path.read_text()
         assert process.poll() is None, "the node died"
 
-        expected = {counter: sum(c == counter for *_, c in bad) for *_, counter in bad} | {"scans_clipped": 1}
+        expected = {counter: sum(c == counter for *_, c in bad) for *_, counter in bad} | {"scans_clipped": 1, "scans_published": good_sent}
         assert expected["skipped_empty"] == 2 and expected["skipped_malformed"] == 2
         assert probe.wait_for(lambda: all(probe.latest_diagnostics().get(k) == str(v) for k, v in expected.items()), 10.0), (
             probe.latest_diagnostics(), log_path.read_text()

@@ -12,8 +12,14 @@ from salsa_core.config import PipelineConfig, load_config
 logger = logging.getLogger(__name__)
 
 
-def _pipeline_config(config_path: Path | None, descriptor: str | None) -> PipelineConfig:
-    overrides = {"descriptor": descriptor} if descriptor else None
+def _pipeline_config(config_path: Path | None, descriptor: str | None, stamp_reference: str | None = None) -> PipelineConfig:
+    """The file's config (or the defaults) with the command-line overrides; offline replays run the
+    keyframe stages on the worker thread like the node does, but never drop a keyframe."""
+    overrides: dict = {"threaded": True, "queue_full": "wait"}
+    if descriptor:
+        overrides["descriptor"] = descriptor
+    if stamp_reference:
+        overrides["stamp_reference"] = stamp_reference
     return load_config(config_path, overrides)
 
 
@@ -79,3 +85,20 @@ def print_summary(summary: dict, out: Path) -> None:
     rt = summary.get("realtime_factor")
     typer.echo(f"  {summary['ms_per_scan']:.1f} ms per scan" + (f", {rt:.2f}x real time" if rt else ""))
     typer.echo(f"  results in {out}/ (summary.json, trajectory.png, loops.csv, result_bag/)")
+
+
+def run_simulate(out: Path, preset: str, seed: int | None, storage: str):
+    """Simulate the preset and write its bag, ground truth and revisits into ``out``."""
+    from salsa_core.sim import simulate_sequence, simulation_preset, write_sequence
+
+    overrides = {"world_seed": seed, "route_seed": seed} if seed is not None else None
+    sequence = simulate_sequence(simulation_preset(preset, overrides))
+    outputs = write_sequence(sequence, out, storage=storage, overwrite=True)
+    typer.echo(f"simulated {len(sequence.stamps)} scans: bag {outputs.bag}, ground truth {outputs.ground_truth_tum}")
+    return outputs
+
+
+def run_demo(out: Path, descriptor: str | None, seed: int | None) -> dict:
+    """Simulate the demo drive into out/sim, replay it with evaluation into out/replay."""
+    outputs = run_simulate(out / "sim", "demo", seed, "mcap")
+    return run_replay(outputs.bag, out / "replay", "/points", outputs.ground_truth_tum, None, descriptor)

@@ -25,7 +25,10 @@ from salsa_core.config.verification import (
 class PipelineConfig(Section):
     descriptor: Literal["scan_context", "salsa"] = Field("scan_context", description="place descriptor used for retrieval")
     threaded: bool = Field(False, description="run keyframe work (descriptor, retrieval, verification, optimisation) on a worker thread")
-    queue_size: int = Field(4, ge=1, le=1000, description="keyframes waiting for the worker at most; more are dropped with a warning")
+    queue_size: int = Field(4, ge=1, le=1000, description="keyframes waiting for the worker at most")
+    queue_full: Literal["drop", "wait"] = Field(
+        "drop", description="when the worker queue is full: drop the keyframe with a warning (live) or wait for room (offline replay)"
+    )
     stamp_reference: Literal["sweep_end", "sweep_start"] = Field(
         "sweep_end",
         description="what a cloud's header stamp marks: its latest point (poses are stamped with it, as KISS-ICP's ROS node does) "

@@ -33,7 +33,11 @@ class DescriptorExtractor:
 
     Raises:
         FileNotFoundError / CheckpointError: the configured checkpoint is absent or unusable.
-        ValueError: the checkpoint's voxel size differs from ``config.voxel_size_m``.
+        ValueError: the checkpoint's voxel size differs from ``config.voxel_size_m``, or CUDA
+            is requested but not available.
+
+    ``config.num_threads`` sets torch's intra-op threads for the whole process. On cores shared
+    with other busy processes one thread is faster than two (OpenMP threads wait for each other).
     """
 
     def __init__(self, config: SalsaConfig | str | Path | None = None, device: str | torch.device | None = None) -> None:
@@ -43,6 +47,8 @@ class DescriptorExtractor:
             config = SalsaConfig(checkpoint=str(config))
         self.config = config
         self.device = torch.device(device if device is not None else config.device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"SALSA device {self.device} requested but torch sees no CUDA device; set salsa.device: cpu")
         if config.num_threads is not None:
             torch.set_num_threads(config.num_threads)
         self.model, self.metadata = self._load(config)
