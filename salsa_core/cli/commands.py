@@ -30,6 +30,7 @@ def run_replay(
     reference: Path | None,
     config_path: Path | None,
     descriptor: str | None,
+    stamp_reference: str | None = None,
 ) -> dict:
     """Replay ``bag`` through a fresh pipeline and write every output into ``out``."""
     from salsa_core.eval.replay_metrics import evaluate_replay
@@ -39,7 +40,7 @@ def run_replay(
     from salsa_core.replay import replay
     from salsa_core.report import write_report
 
-    config = _pipeline_config(config_path, descriptor)
+    config = _pipeline_config(config_path, descriptor, stamp_reference)
     reference_poses = read_tum(reference) if reference is not None else None
     clouds = read_pointclouds(bag, topic)
     total = count_messages(bag, topic)
@@ -99,6 +100,7 @@ def run_simulate(out: Path, preset: str, seed: int | None, storage: str):
 
 
 def run_demo(out: Path, descriptor: str | None, seed: int | None) -> dict:
-    """Simulate the demo drive into out/sim, replay it with evaluation into out/replay."""
+    """Simulate the demo drive into out/sim, replay it with evaluation into out/replay (the
+    simulator stamps each cloud at its sweep's first firing)."""
     outputs = run_simulate(out / "sim", "demo", seed, "mcap")
-    return run_replay(outputs.bag, out / "replay", "/points", outputs.ground_truth_tum, None, descriptor)
+    return run_replay(outputs.bag, out / "replay", "/points", outputs.ground_truth_tum, None, descriptor, "sweep_start")

@@ -57,11 +57,14 @@ def replay(
     reference: Optional[Path] = typer.Option(None, help="reference trajectory (TUM) for ATE/RPE and loop precision/recall"),
     config: Optional[Path] = typer.Option(None, help="pipeline YAML (see config/pipeline.yaml)"),
     descriptor: Optional[str] = typer.Option(None, help="override the descriptor: scan_context or salsa"),
+    stamp_reference: Optional[str] = typer.Option(
+        None, help="what the clouds' header stamps mark: sweep_end (default) or sweep_start (salsa simulate, Ouster)"
+    ),
 ) -> None:
     """Run the loop-closure pipeline over a bag as fast as it goes and write every result."""
     from salsa_core.cli.commands import print_summary, run_replay
 
-    summary = _guard(lambda: run_replay(bag, out, topic, reference, config, descriptor))
+    summary = _guard(lambda: run_replay(bag, out, topic, reference, config, descriptor, stamp_reference))
     print_summary(summary, out)
 
 
