@@ -3,13 +3,51 @@
 from __future__ import annotations
 
 import logging
+import shlex
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import typer
 
 from salsa_core.config import PipelineConfig, load_config
 
 logger = logging.getLogger(__name__)
+
+ROS_INSTALL_HINT = "install ros-jazzy-rclpy and ros-jazzy-sensor-msgs (apt) and source /opt/ros/jazzy/setup.bash"
+DESCRIPTOR_BATCH = 8
+"""Scans per SALSA forward pass in ``salsa evaluate``."""
+
+
+class CommandError(ValueError):
+    """A command's inputs do not fit together (the message says what to change)."""
+
+
+def parse_overrides(items: Sequence[str] | None) -> dict[str, Any]:
+    """``KEY=VALUE`` strings (dotted keys, YAML values) -> a nested override dict.
+
+    Example: ``["sensor.rate_hz=1", "max_scans=20"]`` -> ``{"sensor": {"rate_hz": 1}, "max_scans": 20}``.
+    """
+    import yaml
+
+    overrides: dict[str, Any] = {}
+    for item in items or ():
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise CommandError(f"override {item!r} is not KEY=VALUE (e.g. sensor.rate_hz=1)")
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError as error:
+            raise CommandError(f"override {item!r}: the value is not valid YAML: {error}") from None
+        node = overrides
+        *parents, leaf = key.strip().split(".")
+        for part in parents:
+            child = node.setdefault(part, {})
+            if not isinstance(child, dict):
+                raise CommandError(f"override {item!r} conflicts with an earlier override of {part!r}")
+            node = child
+        node[leaf] = value
+    return overrides
 
 
 def _pipeline_config(config_path: Path | None, descriptor: str | None, stamp_reference: str | None = None) -> PipelineConfig:
@@ -82,18 +120,33 @@ def print_summary(summary: dict, out: Path) -> None:
             f"  loops true {evaluation['loops_true']}, false {evaluation['loops_false']} "
             f"(precision {evaluation['loop_precision']:.2f}), revisits closed {evaluation['revisits_closed']}/{evaluation['revisits']}"
         )
+        typer.echo(
+            f"  loop pose error median {evaluation['loop_pose_error_median_m']:.3f} m / {evaluation['loop_pose_error_median_deg']:.2f} deg, "
+            f"max {evaluation['loop_pose_error_max_m']:.3f} m / {evaluation['loop_pose_error_max_deg']:.2f} deg, wrong {evaluation['loops_wrong_pose']}"
+        )
         typer.echo(f"  ATE odometry {evaluation['ate_odometry_m']:.3f} m -> corrected {evaluation['ate_corrected_m']:.3f} m")
     rt = summary.get("realtime_factor")
     typer.echo(f"  {summary['ms_per_scan']:.1f} ms per scan" + (f", {rt:.2f}x real time" if rt else ""))
     typer.echo(f"  results in {out}/ (summary.json, trajectory.png, loops.csv, result_bag/)")
 
 
-def run_simulate(out: Path, preset: str, seed: int | None, storage: str):
-    """Simulate the preset and write its bag, ground truth and revisits into ``out``."""
-    from salsa_core.sim import simulate_sequence, simulation_preset, write_sequence
+def simulation_config(preset: str, seed: int | None, overrides: dict[str, Any] | None = None):
+    """The preset's SimulationConfig with ``seed`` (world and route) and ``overrides`` applied."""
+    from salsa_core.sim import SIMULATION_PRESETS, simulation_preset
 
-    overrides = {"world_seed": seed, "route_seed": seed} if seed is not None else None
-    sequence = simulate_sequence(simulation_preset(preset, overrides))
+    if preset not in SIMULATION_PRESETS:
+        raise CommandError(f"unknown simulation preset {preset!r}; choose one of {', '.join(sorted(SIMULATION_PRESETS))}")
+    merged = dict(overrides or {})
+    if seed is not None:
+        merged.update(world_seed=seed, route_seed=seed)
+    return simulation_preset(preset, merged or None)
+
+
+def run_simulate(out: Path, preset: str, seed: int | None, storage: str, overrides: dict[str, Any] | None = None):
+    """Simulate the preset and write its bag, ground truth and revisits into ``out``."""
+    from salsa_core.sim import simulate_sequence, write_sequence
+
+    sequence = simulate_sequence(simulation_config(preset, seed, overrides))
     outputs = write_sequence(sequence, out, storage=storage, overwrite=True)
     typer.echo(f"simulated {len(sequence.stamps)} scans: bag {outputs.bag}, ground truth {outputs.ground_truth_tum}")
     return outputs
@@ -104,3 +157,263 @@ def run_demo(out: Path, descriptor: str | None, seed: int | None) -> dict:
     simulator stamps each cloud at its sweep's first firing)."""
     outputs = run_simulate(out / "sim", "demo", seed, "mcap")
     return run_replay(outputs.bag, out / "replay", "/points", outputs.ground_truth_tum, None, descriptor, "sweep_start")
+
+
+# --- play --------------------------------------------------------------------------------------
+
+
+def run_play(argv: Sequence[str]) -> int:
+    """``salsa play``: hand the arguments to salsa_ros.bag_player (its parser owns the options).
+
+    The bag and topic are checked before ROS starts, so a wrong path fails at once.
+
+    Raises:
+        CommandError: rclpy (or another ROS package) is not importable.
+    """
+    try:
+        from salsa_ros import bag_player
+    except ImportError as error:
+        missing = getattr(error, "name", None) or str(error)
+        raise CommandError(f"salsa play needs ROS 2 for Python, but {missing} is not importable: {ROS_INSTALL_HINT}") from None
+    settings = bag_player.settings_from_args(list(argv))
+    bag_player.cloud_topic(settings.bag, settings.topic)
+    return bag_player.main(list(argv))
+
+
+# --- train / fit-pca ---------------------------------------------------------------------------
+
+
+def training_config(config_path: Path, bags: Sequence[Path] = (), references: Sequence[Path] = (), topic: str = "/points"):
+    """The TrainConfig of ``config_path`` with each ``--bag`` appended to its ``data:`` recipe.
+
+    A bag without a reference becomes a ``bag_weak`` source (its own KISS-ICP odometry labels
+    it); with ``references`` (one per bag, in order) each becomes a ``bag`` source.
+    """
+    from salsa_core.config.train import TrainConfig
+
+    config = load_config(config_path, model=TrainConfig)
+    if not bags:
+        if references:
+            raise CommandError("--reference needs a --bag to go with it")
+        return config
+    if references and len(references) != len(bags):
+        raise CommandError(f"{len(bags)} --bag but {len(references)} --reference; give one reference per bag, in order, or none (weak labels)")
+    for path in [*bags, *references]:
+        if not Path(path).exists():
+            raise FileNotFoundError(f"{path} not found")
+    sources = [dict(source) for source in config.model_dump(mode="json")["data"]]
+    stems = [Path(bag).stem for bag in bags]
+    for index, bag in enumerate(bags):
+        source: dict[str, Any] = {"kind": "bag_weak", "path": str(bag), "topic": topic}
+        if references:
+            source.update(kind="bag", reference=str(references[index]))
+        if stems.count(Path(bag).stem) > 1:  # e.g. two `salsa simulate` folders, each with bag/
+            source["name"] = f"{Path(bag).resolve().parent.name}_{Path(bag).stem}"
+        sources.append(source)
+    return config.model_validate({**config.model_dump(mode="json"), "data": sources})
+
+
+def _command_line(*parts: object) -> str:
+    return shlex.join(str(p) for p in parts if p is not None)
+
+
+def run_train(config_path: Path, out: Path, resume: bool, bags: Sequence[Path], references: Sequence[Path], topic: str):
+    """Train SALSA on the recipe of ``config_path`` (+ ``bags``) into ``out``."""
+    from salsa_core.train.checkpoint import periodic_checkpoints
+    from salsa_core.train.sources import run_training
+    from salsa_core.train.trainer import FINAL_CHECKPOINT
+
+    config = training_config(config_path, bags, references, topic)
+    checkpoints = Path(out) / "checkpoints"
+    if not resume and (periodic_checkpoints(checkpoints) or (checkpoints / FINAL_CHECKPOINT).is_file()):
+        raise CommandError(f"{out} already holds a training run; pass --resume to continue it, or choose another --out")
+    argv = ["salsa", "train", "--config", config_path, "--out", out]
+    argv += ["--resume"] if resume else []
+    for index, bag in enumerate(bags):
+        argv += ["--bag", bag] + (["--reference", references[index]] if references else [])
+    argv += ["--topic", topic] if bags else []
+    result = run_training(config, out, resume=resume, command=_command_line(*argv))
+    loss = f"{result.final_loss:.4f}" if result.final_loss is not None else "n/a (no step trained)"
+    typer.echo(f"trained {result.trained_steps}/{result.steps} steps, last-epoch mean loss {loss}")
+    typer.echo(f"  checkpoint {result.checkpoint}\n  log {result.log_csv}\n  curves {result.curves_png}")
+    typer.echo(f"  next: salsa fit-pca {result.checkpoint} --config {config_path} --out {Path(out) / 'salsa_pca.pt'}")
+    return result
+
+
+def run_fit_pca(
+    checkpoint: Path,
+    config_path: Path | None,
+    out: Path,
+    bags: Sequence[Path],
+    references: Sequence[Path],
+    topic: str,
+    max_frames: int | None,
+    batch_size: int,
+    device: str | None,
+):
+    """Fit the PCA whitening of a training checkpoint on its training data; write ``out``."""
+    from salsa_core.config.train import TrainConfig
+    from salsa_core.train.checkpoint import load_train_state
+    from salsa_core.train.pca import fit_pca
+    from salsa_core.train.sources import build_training_set
+
+    if not Path(checkpoint).is_file():
+        raise FileNotFoundError(f"checkpoint {checkpoint} not found")
+    if config_path is not None:
+        config = training_config(config_path, bags, references, topic)
+    else:
+        if bags:
+            raise CommandError("--bag needs --config (the bags are added to that config's data recipe)")
+        config = TrainConfig.model_validate(load_train_state(checkpoint).train_config)
+        logger.info("data recipe from the checkpoint's own training config")
+    fit = fit_pca(checkpoint, build_training_set(config), out, max_frames=max_frames, batch_size=batch_size, device=device or config.device)
+    typer.echo(f"PCA {fit.in_dim} -> {fit.out_dim} fitted on {fit.num_descriptors} descriptors; wrote {fit.checkpoint}")
+    return fit
+
+
+# --- evaluate ----------------------------------------------------------------------------------
+
+
+def _is_kitti_folder(path: Path) -> bool:
+    return path.is_dir() and (path / "velodyne").is_dir()
+
+
+def evaluation_sequence(
+    source: Path | None,
+    reference: Path | None,
+    topic: str,
+    sim_preset: str | None,
+    seed: int | None,
+    sim_overrides: dict[str, Any] | None,
+):
+    """The sequence with poses to evaluate on: a bag + TUM reference, a KITTI-format folder, or
+    a simulated drive (rendered into memory)."""
+    from salsa_core.train.bag_data import reference_bag_sequence
+    from salsa_core.train.datasets import ArraySequence, KittiScanSequence
+
+    if (source is None) == (sim_preset is None):
+        raise CommandError("give exactly one input: a bag (with --reference), a KITTI-format folder, or --sim-preset NAME")
+    if sim_preset is not None:
+        if reference is not None:
+            raise CommandError("--reference is for bags; a simulated drive has its own ground truth")
+        from salsa_core.sim import simulate_sequence
+
+        simulated = simulate_sequence(simulation_config(sim_preset, seed, sim_overrides))
+        logger.info("rendering %d simulated scans", len(simulated))
+        name = f"sim_{sim_preset}" + (f"_seed{seed}" if seed is not None else "")
+        return ArraySequence(name, name, [cloud.points for cloud in simulated.clouds()], simulated.poses, simulated.stamps)
+    if seed is not None or sim_overrides:
+        raise CommandError("--seed and --set apply to --sim-preset only")
+    source = Path(source)
+    if not source.exists():
+        raise FileNotFoundError(f"{source} not found; give a ROS 2 bag (folder, .mcap or .db3) or a KITTI-format folder")
+    if _is_kitti_folder(source):
+        if reference is not None:
+            raise CommandError(f"{source} is a KITTI-format folder with its own poses.txt; drop --reference")
+        return KittiScanSequence(source)
+    if reference is None:
+        raise CommandError(f"evaluating the bag {source} needs --reference ref.tum (T_world_sensor of the clouds' frame over the bag's time)")
+    return reference_bag_sequence(source, reference, topic)
+
+
+def _descriptors(sequence, extractor, salsa: bool, keep_local: bool) -> list:
+    """Per scan: a PlaceDescriptor, or for SALSA without ``keep_local`` only its global vector
+    (local features of a whole sequence take a lot of memory; only re-ranking needs them)."""
+    count = len(sequence)
+    if not salsa:
+        return [extractor.compute(sequence.load(i)) for i in range(count)]
+    described = []
+    for start in range(0, count, DESCRIPTOR_BATCH):
+        batch = extractor.compute_batch([sequence.load(i) for i in range(start, min(count, start + DESCRIPTOR_BATCH))])
+        described += batch if keep_local else [d.global_descriptor for d in batch]
+        logger.debug("SALSA descriptors: %d/%d scans", len(described), count)
+    return described
+
+
+def salsa_weights_note(extractor) -> str:
+    """Where the evaluated SALSA weights come from (random weights said loudly)."""
+    from salsa_core.descriptor.extractor import SHIPPED_WEIGHTS
+
+    if extractor.config.checkpoint is None and not SHIPPED_WEIGHTS.is_file():
+        return (
+            "salsa: RANDOM weights (salsa.checkpoint is unset and no trained weights ship with the package); "
+            "its figures only show the untrained baseline. Pass --checkpoint or salsa.checkpoint in --config."
+        )
+    path = extractor.config.checkpoint or SHIPPED_WEIGHTS
+    return f"salsa: weights {path} (trained on {extractor.metadata.trained_on}; PCA fitted: {extractor.metadata.pca_fitted})"
+
+
+def run_evaluate(
+    sequence,
+    descriptors: Sequence[str],
+    config_path: Path | None,
+    checkpoint: Path | None,
+    rerank: bool,
+    map_duration_s: float,
+    exclusion_s: float,
+    out: Path | None,
+) -> dict:
+    """Recall@1/5 at 5 and 20 m, MRR and F1max of each descriptor on ``sequence``; prints the
+    table and writes ``out/retrieval.json`` and ``out/retrieval.csv`` when ``out`` is given."""
+    import numpy as np
+
+    from salsa_core.factories import make_extractor
+    from salsa_core.train.evaluate import evaluate_descriptors, format_table, spectral_gv_reranker
+
+    overrides: dict[str, Any] = {"salsa": {"checkpoint": str(checkpoint)}} if checkpoint is not None else {}
+    base = load_config(config_path, overrides)
+    evaluations, notes = [], []
+    options = {"map_duration_s": map_duration_s, "exclusion_s": exclusion_s}
+    for name in descriptors:
+        extractor = make_extractor(base.model_copy(update={"descriptor": name}))
+        per_scan = _descriptors(sequence, extractor, salsa=name == "salsa", keep_local=rerank)
+        if name == "salsa":
+            notes.append(salsa_weights_note(extractor))
+            vectors = np.stack([d.global_descriptor if rerank else d for d in per_scan])
+            evaluations.append(evaluate_descriptors(vectors, sequence, name, **options))
+            if rerank:
+                hook = spectral_gv_reranker(per_scan, sequence.stamps, map_duration_s, base.spectral_gv)
+                evaluations.append(evaluate_descriptors(vectors, sequence, "salsa+sgv", rerank=hook, **options))
+            del per_scan
+        else:
+            if rerank:
+                notes.append(f"{name}: not re-ranked (SpectralGV needs SALSA keypoints and local features)")
+            evaluations.append(evaluate_descriptors(per_scan, sequence, name, **options))
+    if any(e.retrieval.num_queries == 0 for e in evaluations):
+        notes.append(
+            f"no query scan (after the first {map_duration_s:g} s) lies within 5 m of a map scan: Recall and MRR are 0 by default; "
+            "lower --map-duration so that revisits fall after the map part"
+        )
+    if rerank:
+        notes.append("salsa+sgv: the top 20 of each query re-ordered by SpectralGV (Recall and MRR; F1max is the plain top-1)")
+    table = format_table(evaluations)
+    typer.echo(f"{sequence.name}: {len(sequence)} scans, map = first {map_duration_s:g} s, F1max exclusion window {exclusion_s:g} s")
+    typer.echo(table)
+    typer.echo("(R@k_Xm: Recall@k, a map scan within X m among the top k; MRR at 5 m; F1max of sequential top-1 retrieval; all in %)")
+    for note in notes:
+        typer.echo(f"note: {note}")
+    results = {
+        "sequence": sequence.name,
+        "scans": len(sequence),
+        "map_duration_s": map_duration_s,
+        "exclusion_s": exclusion_s,
+        "rows": [e.row() for e in evaluations],
+        "notes": notes,
+    }
+    if out is not None:
+        _write_results(Path(out), results)
+        typer.echo(f"results in {out}/ (retrieval.json, retrieval.csv)")
+    return results
+
+
+def _write_results(out: Path, results: dict) -> None:
+    import csv
+    import json
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "retrieval.json").write_text(json.dumps(results, indent=2) + "\n")
+    rows = results["rows"]
+    with (out / "retrieval.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["sequence", "descriptor"])
+        writer.writeheader()
+        writer.writerows(rows)

@@ -1,13 +1,15 @@
-"""`salsa`: simulate, replay, evaluate, demo, play, train.
+"""`salsa`: simulate, replay, demo, evaluate, train, fit-pca, play.
 
-Each command is a thin wrapper: it parses options, configures logging and calls library code.
+Each command is a thin wrapper: it parses options, configures logging and calls library code
+(salsa_core.cli.commands holds the bodies). Unusable inputs exit with code 2 and a message.
 """
 
 from __future__ import annotations
 
+import enum
 import logging
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 
@@ -42,11 +44,14 @@ def simulate(
     preset: str = typer.Option("demo", help="scenario preset: demo, corridor, ..."),
     seed: Optional[int] = typer.Option(None, help="world and route seed (default: the preset's)"),
     storage: str = typer.Option("mcap", help="bag storage: mcap or sqlite3"),
+    overrides: Optional[List[str]] = typer.Option(
+        None, "--set", metavar="KEY=VALUE", help="override a SimulationConfig field, dotted keys, YAML values (repeatable), e.g. --set max_scans=50 --set sensor.columns=256"
+    ),
 ) -> None:
     """Simulate a LiDAR drive and write it as a ROS 2 bag with ground truth."""
-    from salsa_core.cli.commands import run_simulate
+    from salsa_core.cli.commands import parse_overrides, run_simulate
 
-    _guard(lambda: run_simulate(out, preset, seed, storage))
+    _guard(lambda: run_simulate(out, preset, seed, storage, parse_overrides(overrides)))
 
 
 @app.command()
@@ -79,6 +84,96 @@ def demo(
 
     summary = _guard(lambda: run_demo(out, descriptor, seed))
     print_summary(summary, out)
+
+
+class Descriptor(str, enum.Enum):
+    scan_context = "scan_context"
+    salsa = "salsa"
+
+
+@app.command()
+def evaluate(
+    source: Optional[Path] = typer.Argument(None, metavar="BAG|KITTI_DIR", help="ROS 2 bag (with --reference) or KITTI-format folder (velodyne/, poses.txt, calib.txt); omit with --sim-preset"),
+    reference: Optional[Path] = typer.Option(None, help="TUM trajectory of the bag's cloud frame (bags only)"),
+    topic: str = typer.Option("/points", help="PointCloud2 topic (bags)"),
+    sim_preset: Optional[str] = typer.Option(None, help="evaluate on a simulated drive instead: demo, corridor"),
+    seed: Optional[int] = typer.Option(None, help="world and route seed of --sim-preset"),
+    overrides: Optional[List[str]] = typer.Option(None, "--set", metavar="KEY=VALUE", help="SimulationConfig override for --sim-preset (repeatable)"),
+    descriptors: Optional[List[Descriptor]] = typer.Option(None, "--descriptor", help="descriptor to evaluate (repeatable; default both)"),
+    config: Optional[Path] = typer.Option(None, help="pipeline YAML: descriptor settings (salsa.checkpoint, scan_context.*, spectral_gv.*)"),
+    checkpoint: Optional[Path] = typer.Option(None, help="SALSA checkpoint (overrides salsa.checkpoint); without one SALSA has random weights unless trained ones ship"),
+    rerank: bool = typer.Option(False, "--rerank", help="also report SALSA with each query's top 20 re-ordered by SpectralGV (holds every scan's SALSA keypoints and local features in memory)"),
+    map_duration: float = typer.Option(170.0, min=0.0, help="the first seconds form the map, later scans are queries (s)"),
+    exclusion: float = typer.Option(30.0, min=0.0, help="F1max: scans newer than this before the query are not searched (s)"),
+    out: Optional[Path] = typer.Option(None, "--out", help="write retrieval.json and retrieval.csv here"),
+) -> None:
+    """Place-recognition figures on a sequence with poses: Recall@1/5 at 5 and 20 m, MRR, F1max."""
+    from salsa_core.cli.commands import evaluation_sequence, parse_overrides, run_evaluate
+
+    names = [d.value for d in descriptors] if descriptors else [d.value for d in Descriptor]
+    sequence = _guard(lambda: evaluation_sequence(source, reference, topic, sim_preset, seed, parse_overrides(overrides)))
+    _guard(lambda: run_evaluate(sequence, list(dict.fromkeys(names)), config, checkpoint, rerank, map_duration, exclusion, out))
+
+
+_BAG_HELP = "bag added to the config's data recipe (repeatable): weak labels from its own odometry, or with --reference a reference trajectory"
+
+
+@app.command()
+def train(
+    config: Path = typer.Option(..., "--config", help="training YAML (TrainConfig: data, model, triplets, loss, augment, optim)"),
+    out: Path = typer.Option(..., "--out", help="run folder: checkpoints/, train_log.csv, train_curves.png, train_config.yaml"),
+    resume: bool = typer.Option(False, "--resume", help="continue from the newest periodic checkpoint in --out"),
+    bags: Optional[List[Path]] = typer.Option(None, "--bag", help=_BAG_HELP),
+    references: Optional[List[Path]] = typer.Option(None, "--reference", help="TUM reference of each --bag, in order (kind bag instead of bag_weak)"),
+    topic: str = typer.Option("/points", help="PointCloud2 topic of the --bag sources"),
+) -> None:
+    """Train the SALSA network on the config's data recipe (progress bar, CSV log, checkpoints)."""
+    from salsa_core.cli.commands import run_train
+
+    _guard(lambda: run_train(config, out, resume, bags or [], references or [], topic))
+
+
+@app.command("fit-pca")
+def fit_pca(
+    checkpoint: Path = typer.Argument(..., help="training checkpoint (e.g. RUN/checkpoints/final.pt)"),
+    out: Path = typer.Option(..., "--out", help="new checkpoint with the fitted PCA (usable as salsa.checkpoint)"),
+    config: Optional[Path] = typer.Option(None, "--config", help="training YAML whose data: the PCA is fitted on (default: the checkpoint's own recipe)"),
+    bags: Optional[List[Path]] = typer.Option(None, "--bag", help=_BAG_HELP),
+    references: Optional[List[Path]] = typer.Option(None, "--reference", help="TUM reference of each --bag, in order"),
+    topic: str = typer.Option("/points", help="PointCloud2 topic of the --bag sources"),
+    max_frames: Optional[int] = typer.Option(None, min=1, help="fit on a random subset of this many frames (default all)"),
+    batch_size: int = typer.Option(16, min=1, help="clouds per forward pass"),
+    device: Optional[str] = typer.Option(None, help="torch device (default: the config's)"),
+) -> None:
+    """Fit the PCA whitening of a trained model on its training descriptors and store it in a checkpoint."""
+    from salsa_core.cli.commands import run_fit_pca
+
+    _guard(lambda: run_fit_pca(checkpoint, config, out, bags or [], references or [], topic, max_frames, batch_size, device))
+
+
+@app.command(
+    context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
+    options_metavar="BAG [OPTIONS] [--ros-args ...]",
+)
+def play(ctx: typer.Context) -> None:
+    """Publish a bag's PointCloud2 messages into the live ROS 2 graph at real-time rate (needs rclpy).
+
+    Every argument goes to salsa_ros.bag_player:
+
+    BAG                        bag folder, .mcap or .db3 file
+    --topic T                  cloud topic in the bag (default: its only one)
+    --out-topic T              publish on this topic instead of the bag topic
+    --rate R                   speed factor, 1.0 = real time (default 1.0)
+    --reliability Q            publisher QoS: reliable (default) or best_effort
+    --wait-for-subscribers N   start once N subscribers match (default 0)
+    --wait-timeout S           seconds to wait for them (default 30)
+    --delay S                  sleep before the first message (default 0)
+    --ros-args ...             left to rclpy (e.g. -r __ns:=/robot)
+    """
+    from salsa_core.cli.commands import run_play
+
+    code = _guard(lambda: run_play(ctx.args))
+    raise typer.Exit(code=code)
 
 
 def _guard(action):

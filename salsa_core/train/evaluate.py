@@ -15,10 +15,12 @@ import torch
 from torch import nn
 
 from salsa_core.config.train import TrainPreprocessConfig
-from salsa_core.eval.retrieval import F1Result, RetrievalResult, evaluate_retrieval, f1_max, sequential_retrieval
+from salsa_core.config.verification import SpectralGVConfig
+from salsa_core.eval.retrieval import F1Result, Reranker, RetrievalResult, evaluate_retrieval, f1_max, sequential_retrieval, split_by_time
 from salsa_core.train.batches import describe_frames
 from salsa_core.train.datasets import ScanSequence, TrainingSet
 from salsa_core.types import PlaceDescriptor
+from salsa_core.verification.spectral_gv import SpectralGV
 
 
 @dataclass(frozen=True)
@@ -86,6 +88,33 @@ def evaluate_descriptors(
     retrieval = evaluate_retrieval(descriptors, positions, sequence.stamps, map_duration_s=map_duration_s, **retrieval_options)
     sequential = sequential_retrieval(descriptors, positions, sequence.stamps, exclusion_s=exclusion_s)
     return DescriptorEvaluation(descriptor, sequence.name, retrieval, f1_max(sequential, tp_radius_m=tp_radius_m, fp_radius_m=fp_radius_m))
+
+
+def spectral_gv_reranker(
+    descriptors: Sequence, stamps: np.ndarray, map_duration_s: float = 170.0, config: SpectralGVConfig | None = None
+) -> Reranker:
+    """A ``rerank`` hook for :func:`evaluate_descriptors`: each query's retrieved map entries
+    re-ordered by SpectralGV score, as the SALSA verifier orders loop candidates.
+
+    Args:
+        descriptors: per scan of the sequence, anything with ``keypoints`` (M, 3) and
+            ``local_features`` (M, D) (e.g. SalsaDescriptor).
+        stamps: (N,) the sequence's stamps (s); with ``map_duration_s`` they give the same
+            map/query split as :func:`evaluate_descriptors`.
+        config: SpectralGV settings; None = defaults.
+    """
+    split = split_by_time(stamps, map_duration_s)
+    scorer = SpectralGV(config)
+
+    def rerank(query_index: int, candidates: list[int]) -> list[int]:
+        if not candidates:
+            return []
+        query = descriptors[int(split.query_indices[query_index])]
+        matches = [descriptors[int(split.map_indices[c])] for c in candidates]
+        result = scorer.score(query.keypoints, query.local_features, [m.keypoints for m in matches], [m.local_features for m in matches])
+        return [candidates[i] for i in result.ranking()]
+
+    return rerank
 
 
 def format_table(evaluations: Sequence[DescriptorEvaluation]) -> str:

@@ -1,0 +1,251 @@
+"""The `salsa` command line: every command is listed, runs on tiny inputs, and refuses bad inputs
+with exit code 2 and a message naming the problem."""
+
+import json
+import sys
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from salsa_core.cli.commands import parse_overrides, training_config
+from salsa_core.cli.main import app
+from salsa_core.io.rosbag import BagWriter
+from salsa_core.io.trajectory import StampedPose, read_tum, write_kitti_poses, write_tum
+from salsa_core.train.checkpoint import load_train_state
+from salsa_core.train.toy import toy_sequence
+from salsa_core.types import PointCloud
+
+TINY_SIM = ["--set", "sensor.beams=16", "--set", "sensor.columns=256", "--set", "sensor.rate_hz=1"]
+"""The corridor preset at 1 Hz with 16 x 256 beams: 136 scans over 135 s, rendered in ~2 s."""
+
+TINY_MODEL = {"channels": [16, 16], "head_dim": 8, "block_reps": 1, "num_tokens": 16, "fuser_depth": 1, "mixer_tokens": 8, "mixer_channels": 4, "local_dim": 8, "pca_dim": 6, "drop_path_rate": 0.0}
+
+
+def tiny_train_config(data):
+    return {
+        "seed": 1,
+        "progress": False,
+        "num_threads": 1,
+        "model": TINY_MODEL,
+        "data": data,
+        "preprocess": {"ground_height_m": None},
+        "triplets": {"positive_radius_m": 3.0, "negative_radius_m": 8.0, "queries_per_subset": 6, "negatives_per_subset": 8, "mining_margin": 4.0},
+        "loss": {"max_positive_pairs": 64, "hard_negative_samples": 64},
+        "augment": {"enabled": False},
+        "optim": {"epochs": 1, "batch_size": 3},
+    }
+
+
+def salsa(*args):
+    result = CliRunner().invoke(app, [str(a) for a in args], env={"COLUMNS": "240"})
+    if result.exception is not None and not isinstance(result.exception, SystemExit):
+        raise result.exception
+    return result
+
+
+def _kitti_folder(root, drive):
+    (root / "velodyne").mkdir(parents=True)
+    for i in range(len(drive)):
+        cloud = drive.load(i)
+        np.hstack([cloud, np.zeros((len(cloud), 1), np.float32)]).astype("<f4").tofile(root / "velodyne" / f"{i:06d}.bin")
+    write_kitti_poses(root / "poses.txt", drive.poses)  # identity calibration: camera = LiDAR
+    (root / "calib.txt").write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")
+    (root / "times.txt").write_text("".join(f"{t:.1f}\n" for t in drive.stamps))
+    return root
+
+
+@pytest.fixture(scope="module")
+def sim_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim")
+    result = salsa("simulate", "--out", out, "--preset", "corridor", *TINY_SIM)
+    assert result.exit_code == 0, result.output
+    return out
+
+
+@pytest.fixture(scope="module")
+def toy_kitti(tmp_path_factory):
+    """A 10-scan out-and-back toy drive (0..90 s) as a KITTI-format folder."""
+    return _kitti_folder(tmp_path_factory.mktemp("kitti") / "toy", toy_sequence(0))
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, toy_kitti):
+    """`salsa train` on the toy folder, then `salsa fit-pca` of its checkpoint."""
+    root = tmp_path_factory.mktemp("train")
+    config = root / "train.yaml"
+    config.write_text(yaml.safe_dump(tiny_train_config([{"kind": "kitti", "path": str(toy_kitti), "name": "toy"}])))
+    result = salsa("train", "--config", config, "--out", root / "run")
+    assert result.exit_code == 0, result.output
+    checkpoint = root / "run" / "checkpoints" / "final.pt"
+    pca = salsa("fit-pca", checkpoint, "--out", root / "pca.pt")
+    assert pca.exit_code == 0, pca.output
+    return {"config": config, "run": root / "run", "checkpoint": checkpoint, "pca": root / "pca.pt", "train_output": result.output, "pca_output": pca.output}
+
+
+def test_help_lists_every_command():
+    result = salsa("--help")
+    assert result.exit_code == 0
+    for command in ("simulate", "replay", "demo", "evaluate", "train", "fit-pca", "play"):
+        assert command in result.output
+    for command in ("simulate", "replay", "demo", "evaluate", "train", "fit-pca"):
+        assert salsa(command, "--help").exit_code == 0
+
+
+def test_simulate_writes_a_bag_and_ground_truth(sim_dir):
+    assert (sim_dir / "bag" / "metadata.yaml").is_file()
+    assert len(read_tum(sim_dir / "ground_truth.tum")) == 136
+    assert yaml.safe_load((sim_dir / "simulation.yaml").read_text())["sensor"]["beams"] == 16
+
+
+def test_evaluate_a_simulated_drive_with_scan_context(tmp_path):
+    result = salsa("evaluate", "--sim-preset", "corridor", *TINY_SIM, "--descriptor", "scan_context", "--map-duration", 50, "--out", tmp_path)
+    assert result.exit_code == 0, result.output
+    assert "R@1_5m" in result.output and "Recall@k" in result.output and "| scan_context |" in result.output
+    written = json.loads((tmp_path / "retrieval.json").read_text())
+    (row,) = written["rows"]
+    assert row["descriptor"] == "scan_context" and row["queries"] > 50 and row["R@5_20m"] > 0.5
+    assert (tmp_path / "retrieval.csv").read_text().startswith("sequence,descriptor,queries,R@1_5m")
+
+
+def test_evaluate_a_bag_with_its_reference_matches_the_simulation(sim_dir, tmp_path):
+    direct = salsa("evaluate", "--sim-preset", "corridor", *TINY_SIM, "--descriptor", "scan_context", "--map-duration", 50, "--out", tmp_path / "sim")
+    bagged = salsa("evaluate", sim_dir / "bag", "--reference", sim_dir / "ground_truth.tum", "--descriptor", "scan_context", "--map-duration", 50, "--out", tmp_path / "bag")
+    assert bagged.exit_code == 0, bagged.output
+    rows = [json.loads((tmp_path / name / "retrieval.json").read_text())["rows"][0] for name in ("sim", "bag")]
+    for key in ("queries", "R@1_5m", "MRR", "F1max"):
+        assert rows[0][key] == pytest.approx(rows[1][key], abs=0.02), key
+
+
+def test_train_fit_pca_and_evaluate_the_checkpoint(trained, toy_kitti, tmp_path):
+    assert "trained" in trained["train_output"] and trained["checkpoint"].is_file()
+    assert (trained["run"] / "train_log.csv").is_file()
+    state = load_train_state(trained["pca"])
+    assert state.metadata["pca"]["num_descriptors"] == 10 and state.metadata["command"].startswith("salsa train --config")
+    assert "PCA" in trained["pca_output"]
+    result = salsa("evaluate", toy_kitti, "--descriptor", "salsa", "--checkpoint", trained["pca"], "--map-duration", 50, "--rerank", "--out", tmp_path)
+    assert result.exit_code == 0, result.output
+    assert "| salsa |" in result.output and "| salsa+sgv |" in result.output and str(trained["pca"]) in result.output
+    assert [r["descriptor"] for r in json.loads((tmp_path / "retrieval.json").read_text())["rows"]] == ["salsa", "salsa+sgv"]
+
+
+def test_train_refuses_to_overwrite_a_run_without_resume(trained):
+    result = salsa("train", "--config", trained["config"], "--out", trained["run"])
+    assert result.exit_code == 2 and "--resume" in result.output
+
+
+def test_train_on_a_bag_with_reference(tmp_path):
+    drive = toy_sequence(1)
+    with BagWriter(tmp_path / "bag") as bag:
+        for i in range(len(drive)):
+            bag.write_pointcloud("/points", PointCloud(points=drive.load(i).astype(np.float64), stamp=float(drive.stamps[i])))
+    write_tum(tmp_path / "ref.tum", [StampedPose(float(t), T) for t, T in zip(drive.stamps, drive.poses)])
+    config = tmp_path / "train.yaml"
+    config.write_text(yaml.safe_dump(tiny_train_config([])))
+    result = salsa("train", "--config", config, "--out", tmp_path / "run", "--bag", tmp_path / "bag", "--reference", tmp_path / "ref.tum")
+    assert result.exit_code == 0, result.output
+    assert load_train_state(tmp_path / "run" / "checkpoints" / "final.pt").metadata["data"] == [{"name": "bag", "place": "bag", "scans": 10}]
+
+
+def test_bag_options_map_onto_the_data_recipe(tmp_path):
+    for folder in ("a", "b", "run1/bag", "run2/bag"):
+        (tmp_path / folder).mkdir(parents=True)
+    (tmp_path / "ref.tum").write_text("")
+    config = tmp_path / "train.yaml"
+    config.write_text(yaml.safe_dump({"data": [{"kind": "kitti", "path": "seq00"}]}))
+    weak = training_config(config, [tmp_path / "a", tmp_path / "b"], topic="/os/points")
+    assert [(s.kind, s.path, s.topic) for s in weak.data] == [("kitti", "seq00", "/points"), ("bag_weak", str(tmp_path / "a"), "/os/points"), ("bag_weak", str(tmp_path / "b"), "/os/points")]
+    referenced = training_config(config, [tmp_path / "a"], [tmp_path / "ref.tum"])
+    assert (referenced.data[1].kind, referenced.data[1].reference) == ("bag", str(tmp_path / "ref.tum"))
+    same_stem = training_config(config, [tmp_path / "run1" / "bag", tmp_path / "run2" / "bag"])
+    assert [s.name for s in same_stem.data[1:]] == ["run1_bag", "run2_bag"]
+    with pytest.raises(ValueError, match="one reference per bag"):
+        training_config(config, [tmp_path / "a", tmp_path / "b"], [tmp_path / "ref.tum"])
+
+
+def test_overrides_parse_dotted_keys_and_yaml_values():
+    assert parse_overrides(["sensor.rate_hz=1", "max_scans=20", "frame_id=os"]) == {"sensor": {"rate_hz": 1}, "max_scans": 20, "frame_id": "os"}
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        parse_overrides(["rate_hz"])
+
+
+def test_evaluate_says_when_salsa_has_random_weights(toy_kitti):
+    result = salsa("evaluate", toy_kitti, "--map-duration", 50)
+    assert result.exit_code == 0, result.output
+    assert "| scan_context |" in result.output and "| salsa |" in result.output and "RANDOM weights" in result.output
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["evaluate", "no_such_bag", "--reference", "ref.tum"], "no_such_bag not found"),
+        (["replay", "no_such_bag", "--out", "x"], "no_such_bag not found"),
+        (["evaluate", "--sim-preset", "corridor", "--descriptor", "sift"], "'sift' is not one of"),
+        (["evaluate", "--sim-preset", "nowhere"], "unknown simulation preset 'nowhere'"),
+        (["evaluate"], "give exactly one input"),
+        (["simulate", "--out", "x", "--set", "sensor.bogus=1"], "bogus: unknown key"),
+        (["simulate", "--out", "x", "--set", "sensor.rate_hz"], "not KEY=VALUE"),
+        (["fit-pca", "no_such.pt", "--out", "x.pt"], "no_such.pt not found"),
+    ],
+)
+def test_bad_inputs_exit_2_naming_the_problem(args, message, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    result = salsa(*args)
+    assert result.exit_code == 2, result.output
+    assert message in result.output
+
+
+def test_bad_config_keys_exit_2_naming_the_key(tmp_path, sim_dir, toy_kitti):
+    train_yaml = tmp_path / "train.yaml"
+    train_yaml.write_text(yaml.safe_dump({**tiny_train_config([]), "optim": {"epochs": 1, "learning_rate": 0.1}}))
+    result = salsa("train", "--config", train_yaml, "--out", tmp_path / "run")
+    assert result.exit_code == 2 and "optim.learning_rate: unknown key" in result.output
+    pipeline_yaml = tmp_path / "pipeline.yaml"
+    pipeline_yaml.write_text("scan_context:\n  rings: 20\n")
+    result = salsa("evaluate", toy_kitti, "--config", pipeline_yaml, "--descriptor", "scan_context")
+    assert result.exit_code == 2 and "scan_context.rings: unknown key" in result.output
+    result = salsa("evaluate", sim_dir / "bag", "--descriptor", "scan_context")
+    assert result.exit_code == 2 and "needs --reference" in result.output
+
+
+def test_play_help_names_every_bag_player_option():
+    result = salsa("play", "--help")
+    assert result.exit_code == 0, result.output
+    assert "BAG" in result.output
+    pytest.importorskip("rclpy")
+    from salsa_ros.bag_player import _parser
+
+    flags = [flag for action in _parser()._actions if action.dest != "help" for flag in action.option_strings]
+    assert len(flags) >= 7
+    for flag in flags:
+        assert flag in result.output, flag
+
+
+def test_play_passes_its_arguments_to_the_bag_player(tmp_path):
+    pytest.importorskip("rclpy")
+    drive = toy_sequence(2, scans=4)
+    with BagWriter(tmp_path / "bag") as bag:
+        for i in range(len(drive)):
+            bag.write_pointcloud("/points", PointCloud(points=drive.load(i).astype(np.float64), stamp=float(drive.stamps[i])))
+    # 4 clouds 10 s apart at 1000x: about 30 ms of playback, nobody listening
+    result = salsa("play", tmp_path / "bag", "--rate", "1000", "--out-topic", "/cli_test_points")
+    assert result.exit_code == 0, result.output
+    result = salsa("play", tmp_path / "bag", "--topic", "/nothing")
+    assert result.exit_code == 2 and "no PointCloud2 topic '/nothing'" in result.output
+
+
+def test_play_checks_the_bag_before_starting_ros(tmp_path):
+    pytest.importorskip("rclpy")
+    result = salsa("play", tmp_path / "missing_bag", "--rate", "2")
+    assert result.exit_code == 2 and "missing_bag not found" in result.output
+
+
+def test_play_without_rclpy_says_what_to_install(monkeypatch, tmp_path):
+    import salsa_ros
+
+    monkeypatch.setitem(sys.modules, "rclpy", None)  # import rclpy -> ImportError
+    monkeypatch.delitem(sys.modules, "salsa_ros.bag_player", raising=False)
+    monkeypatch.delattr(salsa_ros, "bag_player", raising=False)
+    result = salsa("play", tmp_path / "bag")
+    assert result.exit_code == 2 and "ros-jazzy-rclpy" in result.output and "rclpy" in result.output
