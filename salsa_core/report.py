@@ -116,7 +116,8 @@ def write_result_bag(run: ReplayRun, path: Path, frames: Frames = Frames()) -> P
 
 
 def plot_trajectory(run: ReplayRun, path: Path, reference: np.ndarray | None = None) -> Path:
-    """Top view: odometry, corrected trajectory, optional reference, and loop edges."""
+    """Top view: odometry, corrected trajectory, optional reference, and the accepted loop edges
+    (rejected candidates are in loops.csv and the result bag; drawn here they hide the rest)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -128,15 +129,14 @@ def plot_trajectory(run: ReplayRun, path: Path, reference: np.ndarray | None = N
         ax.plot(reference[:, 0], reference[:, 1], color="0.6", lw=3, label="reference", zorder=1)
     ax.plot(run.T_odom_sensor[:, 0, 3], run.T_odom_sensor[:, 1, 3], color="tab:orange", lw=1.2, label="odometry (KISS-ICP)")
     ax.plot(corrected[:, 0, 3], corrected[:, 1, 3], color="tab:blue", lw=1.2, label="loop-corrected")
-    for accepted, colour, label in ((False, "tab:red", "rejected candidate"), (True, "tab:green", "accepted loop")):
-        a, b = _loop_segments(run.decisions, run.keyframe_poses, accepted)
-        for i, (p, q) in enumerate(zip(a, b)):
-            ax.plot([p[0], q[0]], [p[1], q[1]], color=colour, lw=0.8 if not accepted else 1.5,
-                    alpha=0.4 if not accepted else 1.0, label=label if i == 0 else None)
+    a, b = _loop_segments(run.decisions, run.keyframe_poses, True)
+    for i, (p, q) in enumerate(zip(a, b)):
+        ax.plot([p[0], q[0]], [p[1], q[1]], color="tab:green", lw=1.2, label=f"accepted loop ({len(a)})" if i == 0 else None)
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.set_title("Trajectory before and after loop closure")
+    rejected = sum(not d.accepted for d in run.decisions)
+    ax.set_title(f"Trajectory before and after loop closure ({rejected} rejected candidates not drawn)")
     ax.legend(loc="best", fontsize=8)
     ax.grid(True, alpha=0.3)
     fig.tight_layout()

@@ -56,3 +56,20 @@ def test_no_loops_and_unknown_keyframes(out_and_back):
     assert result.precision == 1.0 and result.recall == 0.0 and result.num_revisits == 4
     with pytest.raises(KeyError, match="99"):
         evaluate_loops([loop(99, 1)], poses, stamps)
+
+
+def test_loop_pose_errors_flag_a_wrong_relative_pose(out_and_back):
+    from salsa_core.eval.loops import loop_pose_errors
+    from salsa_core.geometry import invert_transform, make_transform, yaw_matrix
+
+    poses, _ = out_and_back
+    exact = invert_transform(poses[7]) @ poses[11]
+    shifted = exact @ make_transform(translation=[0.3, 0.0, 0.0])
+    rotated = exact @ make_transform(rotation=yaw_matrix(np.radians(5.0))[:3, :3])
+    result = loop_pose_errors([(loop(11, 7), exact), (loop(11, 7), shifted), (loop(11, 7), rotated)], poses, tolerance_m=0.5, tolerance_deg=3.0)
+    np.testing.assert_allclose(result.translation_m, [0.0, 0.3, 0.0], atol=1e-9)
+    np.testing.assert_allclose(result.rotation_deg, [0.0, 0.0, 5.0], atol=1e-6)
+    assert result.num_wrong == 1
+    assert result.summary()["loop_pose_error_max_m"] == pytest.approx(0.3)
+    with pytest.raises(KeyError, match="99"):
+        loop_pose_errors([(loop(99, 7), exact)], poses)

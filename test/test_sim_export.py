@@ -88,11 +88,11 @@ def test_simulate_to_bag_writes_a_revisit_list(tmp_path):
     assert [k for k in rows[0]] == ["query", "match", "query_stamp", "match_stamp", "distance_m", "heading_diff_deg"]
 
 
-def test_demo_preset_drives_60_to_90_s_with_same_and_opposite_revisits():
+def test_demo_preset_drives_3_minutes_with_same_and_opposite_revisits():
     demo = simulate_sequence(simulation_preset("demo"))
     duration = demo.stamps[-1] - demo.stamps[0]
-    assert 60.0 <= duration <= 90.0
-    assert demo.config.sensor.beams == 64
+    assert 150.0 <= duration <= 180.0
+    assert demo.config.sensor.beams == 16
     directions = [e.direction for e in demo.revisits.events() if e.last_query - e.first_query >= 30]
     assert directions.count("same") >= 1 and directions.count("opposite") >= 1 and len(directions) <= 4
     gaps = demo.stamps[demo.revisits.query] - demo.stamps[demo.revisits.match]

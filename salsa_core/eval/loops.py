@@ -1,4 +1,5 @@
-"""Accepted loop closures against ground truth: precision, and recall over the true revisits."""
+"""Accepted loop closures against ground truth: precision, recall over the true revisits, and the
+error of their measured relative poses."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from salsa_core.eval.revisits import nearest_past_distance
+from salsa_core.geometry import invert_transform, rotation_angle
 from salsa_core.types import LoopCandidate
 
 
@@ -94,3 +96,61 @@ def evaluate_loops(
         is_true=is_true,
         is_false=is_false,
     )
+
+
+@dataclass(frozen=True)
+class LoopPoseErrors:
+    """How well the accepted loops' relative poses agree with the ground truth.
+
+    A loop's error is that of its measured ``T_match_query`` against the ground-truth
+    ``inv(T_world_match) @ T_world_query``: the translation norm (m) and the rotation angle (deg)
+    of their difference. A loop is wrong when either exceeds its tolerance: such a factor pulls
+    the graph away from the truth even when the two places do overlap.
+
+    Attributes:
+        translation_m, rotation_deg: (L,) error per loop with a measured pose, in input order.
+        num_wrong: loops beyond ``tolerance_m`` or ``tolerance_deg``.
+        tolerance_m, tolerance_deg: the tolerances used.
+    """
+
+    translation_m: np.ndarray
+    rotation_deg: np.ndarray
+    num_wrong: int
+    tolerance_m: float
+    tolerance_deg: float
+
+    def summary(self) -> dict:
+        """Median and max errors (m, deg) and the wrong count; zeros when there is no loop."""
+        t, r = self.translation_m, self.rotation_deg
+        return {
+            "loop_pose_error_median_m": float(np.median(t)) if t.size else 0.0,
+            "loop_pose_error_max_m": float(t.max()) if t.size else 0.0,
+            "loop_pose_error_median_deg": float(np.median(r)) if r.size else 0.0,
+            "loop_pose_error_max_deg": float(r.max()) if r.size else 0.0,
+            "loops_wrong_pose": self.num_wrong,
+        }
+
+
+def loop_pose_errors(
+    loops: Sequence[tuple[LoopCandidate, np.ndarray]],
+    ground_truth: Mapping[int, np.ndarray],
+    *,
+    tolerance_m: float = 1.0,
+    tolerance_deg: float = 3.0,
+) -> LoopPoseErrors:
+    """Errors of measured loop poses (``(candidate, T_match_query)`` pairs) against ``ground_truth``
+    (keyframe id -> (4, 4) ``T_world_sensor``).
+
+    Raises:
+        KeyError: a loop names a keyframe without ground truth.
+    """
+    translation, rotation = [], []
+    for candidate, T_match_query in loops:
+        if candidate.query_id not in ground_truth or candidate.match_id not in ground_truth:
+            raise KeyError(f"no ground-truth pose for loop {candidate.query_id} -> {candidate.match_id}")
+        T_true = invert_transform(np.asarray(ground_truth[candidate.match_id])) @ np.asarray(ground_truth[candidate.query_id])
+        delta = invert_transform(T_true) @ np.asarray(T_match_query, dtype=np.float64)
+        translation.append(float(np.linalg.norm(delta[:3, 3])))
+        rotation.append(float(np.degrees(rotation_angle(delta))))
+    t, r = np.array(translation, dtype=np.float64), np.array(rotation, dtype=np.float64)
+    return LoopPoseErrors(t, r, int(np.sum((t > tolerance_m) | (r > tolerance_deg))), tolerance_m, tolerance_deg)

@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from salsa_core.eval.loops import evaluate_loops
+from salsa_core.eval.loops import evaluate_loops, loop_pose_errors
 from salsa_core.eval.trajectory import associate, evaluate_trajectory
 from salsa_core.io.trajectory import StampedPose
 from salsa_core.replay import ReplayRun
@@ -27,6 +27,10 @@ class ReplayEvaluation:
         loop_precision: true / (true + false); 1.0 when no loop was accepted.
         revisits / revisits_closed / loop_recall: keyframes that revisit a place (reference),
             those closed by a true loop, and their ratio.
+        loop_pose_error_median_m / _max_m / _median_deg / _max_deg: error of the accepted loops'
+            measured relative poses against the reference (m, deg).
+        loops_wrong_pose: accepted loops whose pose error exceeds ``pose_tolerance_m`` or
+            ``pose_tolerance_deg``, whatever their distance class.
     """
 
     ate_odometry_m: float
@@ -40,6 +44,11 @@ class ReplayEvaluation:
     revisits: int
     revisits_closed: int
     loop_recall: float
+    loop_pose_error_median_m: float
+    loop_pose_error_max_m: float
+    loop_pose_error_median_deg: float
+    loop_pose_error_max_deg: float
+    loops_wrong_pose: int
 
     def as_dict(self) -> dict:
         return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in asdict(self).items()}
@@ -53,6 +62,8 @@ def evaluate_replay(
     true_radius_m: float = 4.0,
     false_radius_m: float = 20.0,
     exclusion_s: float = 30.0,
+    pose_tolerance_m: float = 1.0,
+    pose_tolerance_deg: float = 3.0,
 ) -> ReplayEvaluation:
     """Compare ``run`` with ``reference`` (T_world_sensor per stamp, any world frame).
 
@@ -76,13 +87,20 @@ def evaluate_replay(
             f"{max_time_diff_s} s; the reference must cover the whole replay"
         )
     ground_truth = {kf_ids[e]: ref_poses[r] for r, e in zip(pairs.reference_indices, pairs.estimate_indices)}
+    accepted = [d for d in run.decisions if d.accepted]
     loops = evaluate_loops(
-        [d.candidate for d in run.decisions if d.accepted],
+        [d.candidate for d in accepted],
         ground_truth,
         run.keyframe_stamps,
         true_radius_m=true_radius_m,
         false_radius_m=false_radius_m,
         exclusion_s=exclusion_s,
+    )
+    pose_errors = loop_pose_errors(
+        [(d.candidate, d.T_match_query) for d in accepted if d.T_match_query is not None],
+        ground_truth,
+        tolerance_m=pose_tolerance_m,
+        tolerance_deg=pose_tolerance_deg,
     )
     return ReplayEvaluation(
         ate_odometry_m=odometry.ate.translation_m.rmse,
@@ -96,4 +114,5 @@ def evaluate_replay(
         revisits=loops.num_revisits,
         revisits_closed=loops.num_revisits_closed,
         loop_recall=loops.recall,
+        **pose_errors.summary(),
     )

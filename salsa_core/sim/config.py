@@ -257,8 +257,9 @@ def _demo() -> dict:
     return {
         "world": "city",
         "city": {"blocks_x": 3, "blocks_y": 3, "block_min_m": 45.0, "block_max_m": 60.0},
-        "route": {"duration_s": 90.0, "speed_min_mps": 7.0, "speed_max_mps": 10.0},
-        "sensor": {**SENSOR_PRESETS["hdl64"], "columns": 512},
+        "route": {"duration_s": 180.0, "speed_min_mps": 7.0, "speed_max_mps": 10.0},
+        "sensor": {**SENSOR_PRESETS["vlp16"], "columns": 1024},
+        "noise": {"range_sigma_m": 0.03},
     }
 
 
@@ -273,8 +274,8 @@ def _corridor() -> dict:
 
 
 SIMULATION_PRESETS = {"demo": _demo, "corridor": _corridor}
-"""Named simulations: ``demo`` (a 3x3-block city drive of 90 s with same- and opposite-direction
-revisits, 64 beams x 512 columns) and ``corridor`` (three passes through identical bays)."""
+"""Named simulations: ``demo`` (a 3x3-block city drive of 180 s with same- and opposite-direction
+revisits, 16 beams x 1024 columns: sparse enough that KISS-ICP drifts by about a metre) and ``corridor`` (three passes through identical bays)."""
 
 
 def simulation_preset(name: str, overrides: dict | None = None) -> SimulationConfig:
