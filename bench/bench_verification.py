@@ -12,7 +12,10 @@ within 2 m and 5 deg, mean RTE (m) and RRE (deg) over successes, as in the SALSA
 evaluation, for the RANSAC pose (the paper's protocol) and after ICP; plus how many pairs the
 SALSA verifier's default gates accept.
 
-Run:  .venv/bin/python bench/bench_verification.py [--repeats 15] [--pairs 60] [--skip-localisation]
+Run:  .venv/bin/python bench/bench_verification.py [--repeats 15] [--pairs 60] [--threads N] [--skip-localisation]
+
+Targets (2 CPU cores): SpectralGV over the top 20 <= 50 ms, RANSAC <= 30 ms and ICP <= 30 ms per
+candidate. The load average is printed: other processes on the same cores inflate wall time.
 
 OMP_WAIT_POLICY defaults to PASSIVE here (set before torch is imported): with torch's default
 spinning OpenMP workers, torch on 2 threads and numpy's BLAS both slow down by up to 10x when the
@@ -29,6 +32,7 @@ import argparse
 import statistics
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
@@ -101,6 +105,7 @@ def _descriptor(keypoints: np.ndarray, features: np.ndarray) -> SalsaDescriptor:
 
 
 def latency(repeats: int, top_k: int, keypoints: int, scan_points: int) -> None:
+    load_start = os.getloadavg()[0]
     rng = np.random.default_rng(0)
     world = _box_world(rng)
     T_world_query = make_transform(yaw_matrix(2.0), [4.0, -3.0, 0.0])
@@ -145,10 +150,12 @@ def latency(repeats: int, top_k: int, keypoints: int, scan_points: int) -> None:
     iterations = icp_per_candidate().icp.iterations
 
     print(f"latency on {torch.get_num_threads()} torch threads, {os.cpu_count()} CPUs, OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']}, "
-          f"load average {os.getloadavg()[0]:.1f} at start; medians of {repeats} runs (after one warm-up)")
-    print(f"  SpectralGV, top {top_k}: {sgv_ms}  (query {keypoints} keypoints -> N={min(keypoints, sgv_config.num_points)} "
+          f"1-min load average {load_start:.1f} at start, {os.getloadavg()[0]:.1f} at end; medians of {repeats} runs (after one warm-up)")
+    n = min(keypoints, sgv_config.num_points)
+    print(f"  SpectralGV, top {top_k}: {sgv_ms}  (query {keypoints} keypoints -> N={n} "
           f"correspondences, candidates {keypoints} -> {min(keypoints, sgv_config.candidate_points)} searched; "
-          f"block memory {(sgv_config.batch_size + 1) * sgv_config.num_points ** 2 * 4 / 2**20:.0f} MiB)")
+          f"batch_size {sgv_config.batch_size}: compatibility memory (batch_size + 1) N^2 4 B = "
+          f"{(min(sgv_config.batch_size, top_k) + 1) * n ** 2 * 4 / 2**20:.1f} MiB)")
     print(f"  RANSAC per candidate (mutual NN of {min(keypoints, ransac_config.num_points)} query keypoints against {keypoints} and back "
           f"against {keypoints}, then hypotheses): {ransac_ms}  ({result.num_correspondences} correspondences, "
           f"{result.num_inliers} inliers, {result.iterations} hypotheses)")
@@ -156,7 +163,8 @@ def latency(repeats: int, top_k: int, keypoints: int, scan_points: int) -> None:
           f"{hard.num_inliers} inliers, {hard.iterations} hypotheses)")
     print(f"  ICP per candidate: {icp_ms}  ({len(match_scan)} -> {len(moving)} moving points, "
           f"{len(fixed.points)} fixed points, {iterations} iterations, {icp_config.method})")
-    print(f"  ICP query preparation (KD-tree + normals, once per query): {query_prepare_ms}")
+    print(f"  ICP query preparation (voxel grid, KD-tree + normals of {len(fixed.points)} points, once per query, shared by its "
+          f"candidates): {query_prepare_ms}")
 
 
 def _render(world, sensor, noise, T_world_sensor: np.ndarray, seed: int) -> np.ndarray:
@@ -179,7 +187,7 @@ def localisation(pairs: int, ground_z_m: float, radius_m: float) -> None:
     queries, matches = revisits.query[first], revisits.match[first]
     chosen = np.linspace(0, len(queries) - 1, min(pairs, len(queries))).round().astype(int)
     verifier = SalsaVerifier()
-    truths, ransac_poses, refined_poses, accepted, times = [], [], [], 0, []
+    truths, ransac_poses, refined_poses, accepted, times, rejections = [], [], [], 0, [], Counter()
     for k in chosen:
         q, m = int(queries[k]), int(matches[k])
         query = _fpfh_keyframe(q, _render(world, sensor, noise, poses[q], q), poses[q], ground_z_m, radius_m)
@@ -198,6 +206,8 @@ def localisation(pairs: int, ground_z_m: float, radius_m: float) -> None:
         (decision,) = verifier.verify(query, [(match, LoopCandidate(q, m, 0, DescriptorMatch(0.0)))])
         times.append((time.perf_counter() - start) * 1e3)
         accepted += decision.accepted
+        if not decision.accepted:
+            rejections[decision.failure.gate] += 1
     heading = revisits.heading_diff_deg[first][chosen]
     print(f"metric localisation: {len(chosen)} revisit pairs of the 'demo' route ({len(queries)} revisiting scans; "
           f"{int((heading > 135).sum())} opposite-direction), FPFH features (radius {radius_m} m), keypoints above z = {ground_z_m} m")
@@ -205,8 +215,11 @@ def localisation(pairs: int, ground_z_m: float, radius_m: float) -> None:
         result = evaluate_localization(estimates, truths)
         print(f"  {name}: success {100 * result.success_rate:.1f}% (2 m, 5 deg), mean RTE {result.mean_rte_m:.3f} m, "
               f"mean RRE {result.mean_rre_deg:.3f} deg")
-    print(f"  accepted by the default SALSA gates: {accepted}/{len(chosen)}; verify() median {statistics.median(times):.0f} ms per pair "
-          "(SpectralGV + RANSAC + ICP, one candidate); paper (SALSA features, KITTI easy): 99.1%, 0.13 m, 0.25 deg")
+    rejected = ", ".join(f"{gate} {count}" for gate, count in rejections.most_common()) or "none"
+    print(f"  accepted by the default SALSA gates: {accepted}/{len(chosen)} (rejected by: {rejected}); verify() median "
+          f"{statistics.median(times):.0f} ms per pair (SpectralGV + RANSAC + ICP, one candidate)")
+    print("  paper (learned SALSA features, KITTI easy, RANSAC): 99.1% success, RTE 0.13 m, RRE 0.25 deg; the figures above use "
+          "FPFH stand-in features on simulated scans (no trained SALSA weights)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -218,8 +231,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pairs", type=int, default=60, help="revisit pairs for metric localisation")
     parser.add_argument("--ground-z", type=float, default=-1.5, help="keypoints below this sensor-frame height are dropped (m)")
     parser.add_argument("--fpfh-radius", type=float, default=2.5, help="FPFH support radius (m)")
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's choice, one per core)")
     parser.add_argument("--skip-localisation", action="store_true", help="latency only")
     args = parser.parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     print(f"rerun: {COMMAND} {' '.join(sys.argv[1:])}".rstrip())
     latency(args.repeats, args.top_k, args.keypoints, args.scan_points)
     if not args.skip_localisation:

@@ -6,6 +6,7 @@ from test_verification_scenes import box_scene, candidate, keyframe, observe, pl
 
 from salsa_core.config import PipelineConfig
 from salsa_core.config.verification import IcpConfig, IcpGatesConfig
+from salsa_core.factories import make_verifier
 from salsa_core.geometry import invert_transform, make_transform, rotation_angle, yaw_matrix
 from salsa_core.verification.base import Verifier
 from salsa_core.verification.gates import odometry_correction
@@ -130,7 +131,9 @@ def test_odometry_correction_is_expressed_in_the_query_frame():
     assert correction.rotation_deg == pytest.approx(3.0)
 
 
-def test_from_config_uses_the_pipeline_sections():
+def test_the_pipeline_builds_the_icp_verifier_for_scan_context():
     config = PipelineConfig(icp=IcpConfig(method="point_to_point"), icp_gates=IcpGatesConfig(min_overlap=0.7))
-    verifier = IcpVerifier.from_config(config)
+    assert config.descriptor != "salsa"
+    verifier = make_verifier(config)
+    assert isinstance(verifier, IcpVerifier)
     assert verifier.icp.method == "point_to_point" and verifier.gates.min_overlap == 0.7

@@ -29,15 +29,16 @@ def scene_points():
     return box_scene(np.random.default_rng(0)).astype(np.float32)
 
 
-def test_score_matches_the_reference_formula(scene_points):
+@pytest.mark.parametrize("count", [120, 700])  # one row block, several row blocks (the last one partial)
+def test_score_matches_the_reference_formula(scene_points, count):
     rng = np.random.default_rng(1)
-    pair = keypoint_pairs(scene_points, planar_pose(4.0, 1.0, 2.0), rng, count=120, outlier_fraction=0.5)
+    pair = keypoint_pairs(scene_points, planar_pose(4.0, 1.0, 2.0), rng, count=count, outlier_fraction=0.5)
     query, match = pair.query, pair.match
-    result = SpectralGV(SpectralGVConfig(num_points=500, candidate_points=500)).score(
+    result = SpectralGV(SpectralGVConfig(num_points=1000, candidate_points=1000)).score(
         query.keypoints, query.local_features, [match.keypoints], [match.local_features]
     )
     expected = _reference_score(query.keypoints.astype(np.float64), query.local_features, match.keypoints.astype(np.float64), match.local_features)
-    assert result.num_correspondences == 120
+    assert result.num_correspondences == count
     assert result.scores[0] == pytest.approx(expected, rel=1e-3)
 
 

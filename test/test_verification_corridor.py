@@ -7,6 +7,9 @@ keyframe when retrieval missed it. SALSA keyframes carry hand-crafted FPFH local
 trained SALSA weights). Odometry drifts by 1% of the path and 0.2 deg per 10 m.
 
 A false loop is an accepted decision whose T_match_query is more than 1 m or 5 deg from the truth.
+With the odometry-implied poses (same session, as the pipeline passes them) no false loop passes
+either verifier; without them (another session) only the ambiguity gate remains, and the SALSA
+verifier lets one bay-aliased loop through (recorded as an expected failure).
 """
 
 from dataclasses import dataclass
@@ -93,6 +96,15 @@ def _false_loops(decisions, query: Scan, database_by_id: dict[int, Scan]) -> int
     return false
 
 
+def _assert_failure_is_measured(failure):
+    """A rejection names its gate, and its value lies on the failing side of the threshold."""
+    assert failure is not None and np.isfinite(failure.threshold) and not np.isnan(failure.value)
+    if failure.gate.startswith("min_"):
+        assert failure.value < failure.threshold, failure
+    else:
+        assert failure.gate.startswith("max_") and failure.value >= failure.threshold, failure
+
+
 def _run(verifier, corridor, with_odometry):
     database, queries = corridor
     by_id = {scan.keyframe.id: scan for scan in database}
@@ -103,7 +115,9 @@ def _run(verifier, corridor, with_odometry):
         priors = [invert_transform(m.T_odom_sensor) @ odometry for m, _ in pairs] if with_odometry else None
         decisions = verifier.verify(query.keyframe, pairs, priors)
         assert len(decisions) == len(pairs)
-        assert all(d.failure is not None for d in decisions if not d.accepted)
+        for decision in decisions:
+            if not decision.accepted:
+                _assert_failure_is_measured(decision.failure)
         false += _false_loops(decisions, query, by_id)
         accepted += sum(d.accepted for d in decisions)
     return false, accepted
@@ -125,3 +139,16 @@ def test_the_corridor_is_hard_without_the_gates(corridor):
     verifier = IcpVerifier(gates=IcpGatesConfig(max_ambiguity_m=None, max_correction_m=None, max_correction_deg=None))
     false, _ = _run(verifier, corridor, with_odometry=True)
     assert false > 0
+
+
+@pytest.mark.xfail(strict=True, reason="known limit: without an odometry prior (another session) the SALSA verifier with "
+                   "FPFH stand-in features accepts one bay-aliased loop here, its only accepted candidate, so the "
+                   "ambiguity gate has nothing to compare it with")
+def test_no_false_loop_without_odometry_salsa(corridor):
+    false, _ = _run(SalsaVerifier(), corridor, with_odometry=False)
+    assert false == 0
+
+
+def test_no_false_loop_without_odometry_icp(corridor):
+    false, _ = _run(IcpVerifier(), corridor, with_odometry=False)
+    assert false == 0

@@ -7,10 +7,11 @@ from test_verification_scenes import box_scene, candidate, keyframe, keypoint_pa
 from salsa_core.config import PipelineConfig
 from salsa_core.config.verification import IcpGatesConfig, SalsaGatesConfig
 from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
+from salsa_core.factories import make_verifier
 from salsa_core.geometry import invert_transform, make_transform, rotation_angle
 from salsa_core.types import DescriptorMatch
 from salsa_core.verification.base import Verifier
-from salsa_core.verification.salsa_verifier import SalsaVerifier
+from salsa_core.verification.salsa_verifier import SalsaVerifier, match_keypoints
 
 
 def _pose_error(T_estimate, T_true):
@@ -23,30 +24,53 @@ def world():
     return box_scene(np.random.default_rng(0))
 
 
-def _revisit(world, rng, yaw_deg, offset_m, outlier_fraction):
-    """Match keyframe at the origin, query keyframe offset_m away turned by yaw_deg."""
+def _revisit(world, rng, yaw_deg, offset_m, outlier_fraction, outliers="random"):
+    """Match keyframe at the origin, query keyframe offset_m away turned by yaw_deg (see
+    keypoint_pairs for the two kinds of outlier features)."""
     heading = rng.uniform(0.0, 2.0 * np.pi)
     T_world_query = planar_pose(offset_m * np.cos(heading), offset_m * np.sin(heading), np.radians(yaw_deg))
     match_points = observe(world, np.eye(4), rng)
     query_points = observe(world, T_world_query, rng)
-    pair = keypoint_pairs(match_points, T_world_query, rng, outlier_fraction=outlier_fraction)
+    pair = keypoint_pairs(match_points, T_world_query, rng, outlier_fraction=outlier_fraction, outliers=outliers)
     return keyframe(50, query_points, pair.query), keyframe(3, match_points, pair.match), T_world_query
 
 
 @pytest.mark.parametrize("outlier_fraction", [0.3, 0.5, 0.7])
 @pytest.mark.parametrize("yaw_deg, offset_m", [(180.0, 10.0), (-100.0, 6.0), (20.0, 2.0)])
 def test_ransac_and_icp_recover_the_pose(world, outlier_fraction, yaw_deg, offset_m):
+    """The mutual correspondences RANSAC sees hold ``outlier_fraction`` wrong pairs (swapped
+    features survive mutual matching); ICP then refines on the keyframes' points."""
     rng = np.random.default_rng(abs(int(yaw_deg)) + int(100 * outlier_fraction))
-    query, match, T_match_query = _revisit(world, rng, yaw_deg, offset_m, outlier_fraction)
+    query, match, T_match_query = _revisit(world, rng, yaw_deg, offset_m, outlier_fraction, outliers="swapped")
     verifier = SalsaVerifier()
     assert isinstance(verifier, Verifier)
     (decision,) = verifier.verify(query, [(match, candidate(50, 3))])
     assert decision.accepted, decision.reason
     translation_m, rotation_deg = _pose_error(decision.T_match_query, T_match_query)
     assert translation_m < 0.1 and rotation_deg < 0.5
-    assert decision.scores["inlier_ratio"] > 0.5 * (1.0 - outlier_fraction)
+    assert decision.scores["inlier_ratio"] == pytest.approx(1.0 - outlier_fraction, abs=0.05)
     for key in ("sgv_score", "inliers", "inlier_ratio", "overlap", "rmse_m", "icp_correspondences"):
         assert key in decision.scores
+
+
+@pytest.mark.parametrize("seed", [12, 13, 14])
+def test_icp_refines_the_ransac_pose(world, seed):
+    """Few noisy keypoints (200, 0.25 m noise, half of them wrong pairs) leave RANSAC centimetres
+    and tenths of a degree off; ICP on the keyframes' points brings the pose closer."""
+    rng = np.random.default_rng(seed)
+    heading = rng.uniform(0.0, 2.0 * np.pi)
+    T_match_query = planar_pose(8.0 * np.cos(heading), 8.0 * np.sin(heading), np.radians(170.0))
+    match_points = observe(world, np.eye(4), rng)
+    pair = keypoint_pairs(match_points, T_match_query, rng, count=200, outlier_fraction=0.5, noise_m=0.25, outliers="swapped")
+    query, match = keyframe(50, observe(world, T_match_query, rng), pair.query), keyframe(3, match_points, pair.match)
+    verifier = SalsaVerifier()
+    ransac = match_keypoints(pair.query, pair.match, verifier.ransac)
+    (decision,) = verifier.verify(query, [(match, candidate(50, 3))])
+    assert decision.accepted, decision.reason
+    ransac_m, ransac_deg = _pose_error(ransac.T_target_source, T_match_query)
+    refined_m, refined_deg = _pose_error(decision.T_match_query, T_match_query)
+    assert refined_m < 0.1 and refined_deg < 0.5
+    assert refined_m < ransac_m and refined_deg < ransac_deg
 
 
 def test_true_match_is_re_ranked_first_and_distractors_are_rejected(world):
@@ -124,8 +148,9 @@ def test_non_salsa_descriptor_is_a_clear_error(world):
     assert SalsaVerifier().verify(query, []) == []
 
 
-def test_from_config_uses_the_pipeline_sections():
-    config = PipelineConfig(salsa_gates=SalsaGatesConfig(min_inliers=77), icp_gates=IcpGatesConfig(max_correction_m=4.0))
-    verifier = SalsaVerifier.from_config(config)
+def test_the_pipeline_builds_the_salsa_verifier_for_the_salsa_descriptor():
+    config = PipelineConfig(descriptor="salsa", salsa_gates=SalsaGatesConfig(min_inliers=77), icp_gates=IcpGatesConfig(max_correction_m=4.0))
+    verifier = make_verifier(config)
+    assert isinstance(verifier, SalsaVerifier)
     assert verifier.gates.min_inliers == 77 and verifier.icp_gates.max_correction_m == 4.0
-    assert verifier.spectral_gv.config == config.spectral_gv
+    assert verifier.spectral_gv.config == config.spectral_gv and verifier.ransac == config.ransac and verifier.icp == config.icp

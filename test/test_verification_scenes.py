@@ -15,7 +15,7 @@ import numpy as np
 from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
 from salsa_core.geometry import invert_transform, make_transform, transform_points, yaw_matrix
 from salsa_core.types import DescriptorMatch, Keyframe, LoopCandidate
-from salsa_core.verification.matching import nearest_neighbours, normalize_features
+from salsa_core.verification.matching import mutual_nearest_neighbours, nearest_neighbours, normalize_features
 
 GROUND_Z_M = -1.7
 FEATURE_DIM = 16
@@ -61,13 +61,16 @@ class DescriptorPair:
 
 
 def keypoint_pairs(match_points: np.ndarray, T_match_query: np.ndarray, rng: np.random.Generator, count: int = 1500,
-                   outlier_fraction: float = 0.5, noise_m: float = 0.03, feature_noise: float = 0.05):
+                   outlier_fraction: float = 0.5, noise_m: float = 0.03, feature_noise: float = 0.05, outliers: str = "random"):
     """SALSA-like descriptors of a query and its match with a known fraction of true features.
 
     The match's keypoints are ``count`` of its points with random unit features. The query's
     keypoints are the same places seen from the query (moved by inv(T_match_query), plus noise);
-    a ``1 - outlier_fraction`` share carry a noisy copy of the match feature, the rest carry
-    random features (their nearest neighbour is then some unrelated keypoint).
+    a ``1 - outlier_fraction`` share carry a noisy copy of the match feature. The rest carry
+    ``outliers="random"`` features (their nearest neighbour is some unrelated keypoint, and
+    mutual matching drops most of them), or ``outliers="swapped"``: a noisy copy of another
+    outlier's match feature, so that they still pair mutually with a wrong keypoint and the
+    mutual correspondences hold the same ``outlier_fraction`` of outliers.
 
     Returns:
         DescriptorPair of the query's and the match's SalsaDescriptor.
@@ -77,8 +80,14 @@ def keypoint_pairs(match_points: np.ndarray, T_match_query: np.ndarray, rng: np.
     match_features = rng.normal(size=(count, FEATURE_DIM)).astype(np.float32)
     query_keypoints = transform_points(invert_transform(T_match_query), match_keypoints) + rng.normal(0.0, noise_m, size=(count, 3))
     query_features = match_features + feature_noise * rng.normal(size=(count, FEATURE_DIM)).astype(np.float32)
-    outliers = rng.random(count) < outlier_fraction
-    query_features[outliers] = rng.normal(size=(int(outliers.sum()), FEATURE_DIM))
+    wrong = np.flatnonzero(rng.random(count) < outlier_fraction)
+    if outliers == "random":
+        query_features[wrong] = rng.normal(size=(len(wrong), FEATURE_DIM))
+    elif outliers == "swapped":
+        wrong = rng.permutation(wrong)
+        query_features[wrong] = query_features[np.roll(wrong, 1)]  # a cycle: each outlier takes another's feature
+    else:
+        raise ValueError(f"outliers must be 'random' or 'swapped', got {outliers!r}")
     order = rng.permutation(count)  # no meaning in the order of the query's keypoints
     query = SalsaDescriptor(np.zeros(256, np.float32), query_keypoints[order].astype(np.float32), query_features[order].astype(np.float32))
     match = SalsaDescriptor(np.zeros(256, np.float32), match_keypoints, match_features)
@@ -111,3 +120,14 @@ def test_keypoint_pairs_true_features_mark_the_same_place():
     nearest = nearest_neighbours(normalize_features(query.local_features), normalize_features(match.local_features))
     moved = transform_points(T_match_query, query.keypoints)
     np.testing.assert_allclose(moved, match.keypoints[nearest], atol=1e-4)
+
+
+def test_swapped_outliers_survive_mutual_matching_as_wrong_pairs():
+    rng = np.random.default_rng(2)
+    T_match_query = planar_pose(3.0, 1.0, 0.7)
+    pair = keypoint_pairs(box_scene(rng), T_match_query, rng, count=1000, outlier_fraction=0.6, outliers="swapped")
+    pairs = mutual_nearest_neighbours(normalize_features(pair.query.local_features), normalize_features(pair.match.local_features))
+    moved = transform_points(T_match_query, pair.query.keypoints[pairs.source])
+    true_pair = np.linalg.norm(moved - pair.match.keypoints[pairs.target], axis=1) < 0.5
+    assert len(pairs) > 950
+    assert 0.35 < true_pair.mean() < 0.45

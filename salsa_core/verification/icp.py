@@ -86,8 +86,9 @@ def estimate_normals(points: np.ndarray, tree: cKDTree, neighbours: int) -> np.n
     k = min(neighbours, points.shape[0])
     _, index = tree.query(points, k=k)
     index = index.reshape(points.shape[0], k)
-    local = points[index] - points[index].mean(axis=1, keepdims=True)  # (M, k, 3)
-    covariance = np.einsum("mki,mkj->mij", local, local)
+    neighbourhood = points[index]  # (M, k, 3)
+    local = neighbourhood - neighbourhood.mean(axis=1, keepdims=True)
+    covariance = np.matmul(local.transpose(0, 2, 1), local)  # (M, 3, 3); faster than einsum here
     _, vectors = np.linalg.eigh(covariance)  # ascending eigenvalues
     return vectors[:, :, 0]
 

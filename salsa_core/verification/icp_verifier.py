@@ -15,7 +15,6 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from salsa_core.config import PipelineConfig
 from salsa_core.config.verification import IcpConfig, IcpGatesConfig
 from salsa_core.geometry import make_transform, yaw_matrix
 from salsa_core.types import GateFailure, Keyframe, LoopCandidate, LoopDecision
@@ -31,11 +30,6 @@ class IcpVerifier:
     def __init__(self, icp: IcpConfig | None = None, gates: IcpGatesConfig | None = None):
         self.icp = icp or IcpConfig()
         self.gates = gates or IcpGatesConfig()
-
-    @classmethod
-    def from_config(cls, config: PipelineConfig) -> IcpVerifier:
-        """The baseline verifier with the ``icp`` and ``icp_gates`` sections of ``config``."""
-        return cls(config.icp, config.icp_gates)
 
     def yaw_seeds(self, candidate: LoopCandidate) -> list[float]:
         """Initial yaws (rad) of ``T_match_query``: the descriptor's hint, or evenly spaced seeds."""

@@ -2,6 +2,9 @@
 
 The similarity products run in torch: numpy's threaded BLAS slows down by an order of magnitude
 when it competes with torch's OpenMP worker threads in the same process (measured on 2 cores).
+The row-wise arg-max runs in numpy, several times faster than torch.max(dim=1) on the same block
+(measured: 0.5 ms against 2.4 ms for 1000 x 3000 similarities), on blocks small enough to stay
+in cache.
 """
 
 from __future__ import annotations
@@ -11,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-_ROW_BLOCK = 1024  # rows of the similarity matrix held at once: memory _ROW_BLOCK * Nt * 4 bytes
+_BLOCK_ELEMENTS = 1 << 18  # similarities held at once (1 MiB of float32): rows per block = this // Nr
 
 
 @dataclass(frozen=True)
@@ -47,13 +50,23 @@ def nearest_neighbours(query_features: np.ndarray, reference_features: np.ndarra
         reference_features: (Nr, D) L2-normalised float32, Nr >= 1.
 
     Returns:
-        (Nq,) int64 indices into ``reference_features`` (ties: any of the best). Memory: 1024 * Nr * 4 bytes.
+        (Nq,) int64 indices into ``reference_features`` (ties: the first of the best). Memory:
+        one block of max(8, 2^18 // Nr) rows x Nr similarities (about 1 MiB of float32).
     """
     query = torch.from_numpy(np.ascontiguousarray(query_features, dtype=np.float32))
-    reference = torch.from_numpy(np.ascontiguousarray(reference_features, dtype=np.float32))
-    # torch.max(dim=1) measured several times faster than torch.argmax(dim=1) here
-    nearest = [torch.max(block @ reference.T, dim=1).indices for block in torch.split(query, _ROW_BLOCK)]
-    return torch.cat(nearest).numpy().astype(np.int64) if nearest else np.zeros(0, dtype=np.int64)
+    reference_t = torch.from_numpy(np.ascontiguousarray(np.asarray(reference_features, dtype=np.float32).T))  # (D, Nr)
+    count, width = query.shape[0], reference_t.shape[1]
+    nearest = np.zeros(count, dtype=np.int64)
+    if count == 0:
+        return nearest
+    rows = min(count, max(8, _BLOCK_ELEMENTS // width))
+    block = np.empty((rows, width), dtype=np.float32)
+    block_t = torch.from_numpy(block)  # shares memory: torch writes the products, numpy reads them
+    for start in range(0, count, rows):
+        stop = min(start + rows, count)
+        torch.mm(query[start:stop], reference_t, out=block_t[: stop - start])
+        nearest[start:stop] = block[: stop - start].argmax(axis=1)
+    return nearest
 
 
 def mutual_nearest_neighbours(
@@ -70,7 +83,7 @@ def mutual_nearest_neighbours(
 
     Returns:
         Correspondences (indices into the full arrays), sorted by source index. Cost
-        S * Nt + U * Ns similarities (U <= S distinct targets), in row blocks of 1024.
+        S * Nt + U * Ns similarities (U <= S distinct targets), in blocks of about 1 MiB.
     """
     subset = np.arange(source_features.shape[0], dtype=np.int64) if source_subset is None else np.asarray(source_subset, dtype=np.int64)
     if subset.size == 0 or target_features.shape[0] == 0:

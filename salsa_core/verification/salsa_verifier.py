@@ -21,7 +21,6 @@ from dataclasses import replace
 
 import numpy as np
 
-from salsa_core.config import PipelineConfig
 from salsa_core.config.verification import IcpConfig, IcpGatesConfig, RansacConfig, SalsaGatesConfig, SpectralGVConfig
 from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
 from salsa_core.types import GateFailure, Keyframe, LoopCandidate, LoopDecision
@@ -75,11 +74,6 @@ class SalsaVerifier:
         self.icp = icp or IcpConfig()
         self.icp_gates = icp_gates or IcpGatesConfig()
         self.gates = gates or SalsaGatesConfig()
-
-    @classmethod
-    def from_config(cls, config: PipelineConfig) -> SalsaVerifier:
-        """The SALSA verifier with the spectral_gv, ransac, icp, icp_gates, salsa_gates sections."""
-        return cls(config.spectral_gv, config.ransac, config.icp, config.icp_gates, config.salsa_gates)
 
     def verify(
         self,

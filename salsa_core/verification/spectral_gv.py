@@ -6,16 +6,19 @@ motion could map one onto the other: M_ij = max(0, 1 - (||p_i - p_j|| - ||q_i - 
 The leading eigenvector v of M (power iteration from ones) weights the consistent cluster and
 the score is v^T M v / N. A true revisit has a large consistent cluster; a distractor does not.
 
-Bounded cost: the query is subsampled uniformly to N = ``num_points`` keypoints and each candidate
-to ``candidate_points``; the query's (N, N) distances are computed once for all candidates, and
-compatibility matrices are built ``batch_size`` candidates at a time in a reused float32 buffer,
-so memory is (batch_size + 1) * N^2 * 4 bytes (8 MB for the defaults N = 1000, batch_size = 1).
-One candidate per block was measured fastest on 2 CPU cores: its 4 MB matrix stays in L2.
+Bounded cost: the query is subsampled uniformly (seeded, whatever the input order) to
+N = ``num_points`` keypoints and each candidate to ``candidate_points``; the query's (N, N)
+distances are computed once for all candidates, and the candidates' compatibility matrices are
+built ``batch_size`` at a time, as one (B, N, N) float32 batch. Peak memory is therefore
+(batch_size + 1) * N^2 * 4 bytes plus 1 MiB of blocks: 8 MB for the defaults (N = 1000,
+batch_size = 1), 84 MB for all top-20 candidates at once (batch_size = 20), whatever the
+keypoint counts. Each batch is built in row blocks of about 1 MiB that stay in cache, and the
+first power iteration (M 1 = the row sums) is taken from those blocks while they are there.
+One candidate per batch was measured fastest on 2 CPU cores (its 4 MB matrix stays in cache).
 """
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -25,8 +28,6 @@ import torch
 from salsa_core.config.verification import SpectralGVConfig
 from salsa_core.verification.matching import nearest_neighbours, normalize_features
 from salsa_core.verification.sampling import uniform_subsample
-
-logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -46,19 +47,65 @@ class SpectralGVResult:
         return np.argsort(-self.scores, kind="stable").astype(np.int64)
 
 
-def _scaled_distances(points: torch.Tensor, scale: float, out: torch.Tensor | None = None) -> torch.Tensor:
-    """(B, N, N) pairwise distances / scale of (B, N, 3) points via one batched matrix product.
+_BLOCK_ELEMENTS = 1 << 18  # compatibility entries built at once (1 MiB of float32)
 
-    Points are centred first so that the Gram expansion keeps float32 precision.
+
+def _distance_factors(points: torch.Tensor, scale: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, N, 5) left and (B, 5, N) right factors whose product is the (B, N, N) squared
+    pairwise distances / scale^2 of (B, N, 3) points (Gram expansion).
+
+    Points are centred first so that the expansion keeps float32 precision.
     """
     points = points - points.mean(dim=1, keepdim=True)
     squared = (points * points).sum(dim=2, keepdim=True)
     ones = torch.ones_like(squared)
     inv = 1.0 / (scale * scale)
-    left = torch.cat([points * inv, squared * inv, ones * inv], dim=2)  # (B, N, 5)
-    right = torch.cat([-2.0 * points, ones, squared], dim=2)  # (B, N, 5)
-    out = torch.bmm(left, right.transpose(1, 2), out=out)
-    return out.clamp_(min=0.0).sqrt_()
+    left = torch.cat([points * inv, squared * inv, ones * inv], dim=2)
+    right = torch.cat([-2.0 * points, ones, squared], dim=2).transpose(1, 2).contiguous()
+    return left, right
+
+
+def _scaled_distances(points: torch.Tensor, scale: float) -> torch.Tensor:
+    """(B, N, N) pairwise distances / scale of (B, N, 3) points."""
+    left, right = _distance_factors(points, scale)
+    return torch.bmm(left, right).clamp_(min=0.0).sqrt_()
+
+
+def _compatibility(query_distances: torch.Tensor, matched: torch.Tensor, scale: float, out: torch.Tensor) -> torch.Tensor:
+    """Fill ``out`` (B, N, N) with M_ij = max(0, 1 - (|p_i - p_j| / d - |q_i - q_j| / d)^2).
+
+    Args:
+        query_distances: (N, N) query keypoint distances / d.
+        matched: (B, N, 3) each candidate's keypoints matched to the query keypoints.
+        scale: d (m).
+        out: (B, N, N) float32 buffer.
+
+    Returns:
+        (B, N) row sums of M (its product with a vector of ones).
+    """
+    left, right = _distance_factors(matched, scale)
+    count, n = matched.shape[0], matched.shape[1]
+    row_sums = torch.empty(count, n)
+    one = torch.tensor(1.0)
+    rows = max(1, _BLOCK_ELEMENTS // (count * n))
+    for start in range(0, n, rows):
+        block = out[:, start:start + rows]
+        torch.bmm(left[:, start:start + rows], right, out=block)
+        block.clamp_(min=0.0).sqrt_().sub_(query_distances[start:start + rows])
+        torch.addcmul(one, block, block, value=-1.0, out=block).clamp_(min=0.0)  # 1 - x^2 in one pass
+        torch.sum(block, dim=2, out=row_sums[:, start:start + rows])
+    return row_sums
+
+
+def _power_scores(compatibility: torch.Tensor, row_sums: torch.Tensor, iterations: int) -> torch.Tensor:
+    """(B,) v^T M v / N for the (B, N, N) matrices after ``iterations`` power iterations from
+    ones; ``row_sums`` (B, N) is the first iteration's product M 1."""
+    vector = row_sums[:, :, None]
+    vector = vector / vector.norm(dim=1, keepdim=True).clamp_(min=1e-12)
+    for _ in range(iterations - 1):
+        vector = torch.bmm(compatibility, vector)
+        vector = vector / vector.norm(dim=1, keepdim=True).clamp_(min=1e-12)
+    return (vector * torch.bmm(compatibility, vector)).sum(dim=(1, 2)) / compatibility.shape[1]
 
 
 class SpectralGV:
@@ -100,24 +147,19 @@ class SpectralGV:
         query_distances = _scaled_distances(query_points[None], config.distance_m)[0]  # (N, N)
 
         matched = []  # (index, (N, 3) matched candidate keypoints)
-        for index, (points, candidate) in enumerate(zip(candidate_keypoints, candidate_features)):
-            if len(points) == 0:
+        for index, (keypoints, candidate) in enumerate(zip(candidate_keypoints, candidate_features)):
+            if len(keypoints) == 0:
                 continue
-            subset = uniform_subsample(len(points), config.candidate_points, rng)
+            subset = uniform_subsample(len(keypoints), config.candidate_points, rng)
             nearest = nearest_neighbours(features, normalize_features(candidate[subset]))
-            matched.append((index, np.asarray(points, dtype=np.float32)[subset][nearest]))
+            matched.append((index, np.asarray(keypoints, dtype=np.float32)[subset][nearest]))
 
         buffer = torch.empty(min(config.batch_size, max(len(matched), 1)), n, n)
         for start in range(0, len(matched), config.batch_size):
             block = matched[start:start + config.batch_size]
             compatibility = buffer[: len(block)]
-            _scaled_distances(torch.from_numpy(np.stack([points for _, points in block])), config.distance_m, out=compatibility)
-            compatibility.sub_(query_distances).square_().neg_().add_(1.0).clamp_(min=0.0)
-            vector = torch.ones(len(block), n, 1)
-            for _ in range(config.power_iterations):
-                vector = torch.bmm(compatibility, vector)
-                vector = vector / vector.norm(dim=1, keepdim=True).clamp_(min=1e-12)
-            block_scores = (vector * torch.bmm(compatibility, vector)).sum(dim=(1, 2)) / n
-            for (index, _), value in zip(block, block_scores.tolist()):
+            block_points = torch.from_numpy(np.stack([matched_points for _, matched_points in block]))
+            row_sums = _compatibility(query_distances, block_points, config.distance_m, compatibility)
+            for (index, _), value in zip(block, _power_scores(compatibility, row_sums, config.power_iterations).tolist()):
                 scores[index] = value
         return SpectralGVResult(scores, n)
