@@ -104,8 +104,9 @@ class LoopPoseErrors:
 
     A loop's error is that of its measured ``T_match_query`` against the ground-truth
     ``inv(T_world_match) @ T_world_query``: the translation norm (m) and the rotation angle (deg)
-    of their difference. A loop is wrong when either exceeds its tolerance: such a factor pulls
-    the graph away from the truth even when the two places do overlap.
+    of their difference. A loop is wrong when either exceeds its tolerance (by default the
+    field's 6-DoF success bound, 2 m and 5 deg): such a factor pulls the graph away from the truth
+    even when the two places do overlap.
 
     Attributes:
         translation_m, rotation_deg: (L,) error per loop with a measured pose, in input order.
@@ -135,8 +136,8 @@ def loop_pose_errors(
     loops: Sequence[tuple[LoopCandidate, np.ndarray]],
     ground_truth: Mapping[int, np.ndarray],
     *,
-    tolerance_m: float = 1.0,
-    tolerance_deg: float = 3.0,
+    tolerance_m: float = 2.0,
+    tolerance_deg: float = 5.0,
 ) -> LoopPoseErrors:
     """Errors of measured loop poses (``(candidate, T_match_query)`` pairs) against ``ground_truth``
     (keyframe id -> (4, 4) ``T_world_sensor``).

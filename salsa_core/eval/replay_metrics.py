@@ -62,8 +62,8 @@ def evaluate_replay(
     true_radius_m: float = 4.0,
     false_radius_m: float = 20.0,
     exclusion_s: float = 30.0,
-    pose_tolerance_m: float = 1.0,
-    pose_tolerance_deg: float = 3.0,
+    pose_tolerance_m: float = 2.0,
+    pose_tolerance_deg: float = 5.0,
 ) -> ReplayEvaluation:
     """Compare ``run`` with ``reference`` (T_world_sensor per stamp, any world frame).
 

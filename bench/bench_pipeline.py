@@ -1,0 +1,64 @@
+"""Whole-pipeline benchmark: replay a simulated 64-beam drive and time every stage.
+
+The drive is the ``demo`` city and route with an HDL-64E-like sensor (64 beams x 1024 columns
+unless --columns says otherwise), rendered once into memory and then fed scan by scan, as fast as
+the pipeline goes, through ``LoopClosurePipeline`` with the default config (Scan Context + ICP
+verifier; the keyframe stages run on the worker thread, as in the node). Prints:
+- median ms per call of each stage (odometry per scan; descriptor, retrieval, verification and
+  optimisation per keyframe);
+- wall ms per scan over the whole replay and the ratio to real time (the sensor's 10 Hz);
+- process CPU ms per scan (all threads; less sensitive to other load on shared cores);
+- the load average, so a noisy figure can be recognised as such.
+
+Run:  .venv/bin/python bench/bench_pipeline.py [--seconds 60] [--columns 1024] [--descriptor scan_context]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+from salsa_core.config import load_config
+from salsa_core.pipeline import LoopClosurePipeline
+from salsa_core.replay import replay
+from salsa_core.sim import simulate_sequence, simulation_preset
+from salsa_core.sim.config import SENSOR_PRESETS
+
+COMMAND = ".venv/bin/python bench/bench_pipeline.py"
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--seconds", type=float, default=60.0, help="drive length (s of sensor time)")
+    parser.add_argument("--columns", type=int, default=1024, help="firings per revolution of the 64-beam sensor")
+    parser.add_argument("--descriptor", choices=["scan_context", "salsa"], default="scan_context")
+    args = parser.parse_args(argv)
+
+    sensor = {**SENSOR_PRESETS["hdl64"], "columns": args.columns}
+    sequence = simulate_sequence(
+        simulation_preset("demo", {"sensor": sensor, "route": {"duration_s": args.seconds}, "noise": {"range_sigma_m": 0.02}})
+    )
+    clouds = list(sequence.clouds())
+    points = sum(len(c) for c in clouds) / len(clouds)
+    config = load_config(None, {"descriptor": args.descriptor, "threaded": True, "queue_full": "wait", "stamp_reference": "sweep_start"})
+
+    cpu_start = time.process_time()
+    with LoopClosurePipeline(config) as pipeline:
+        run = replay(pipeline, clouds, total=len(clouds), progress=True)
+    cpu_ms = (time.process_time() - cpu_start) * 1e3 / len(clouds)
+
+    stats = run.stats
+    wall_ms = run.wall_s * 1e3 / len(clouds)
+    period_ms = 1e3 * sequence.sensor.period_s
+    print(f"simulated {sequence.config.sensor.beams}x{args.columns} drive: {len(clouds)} scans, {points:.0f} points per scan, "
+          f"{stats.keyframes} keyframes, {stats.loops_accepted} loops accepted, {stats.loops_rejected} candidates rejected")
+    print("median ms per call: " + ", ".join(f"{stage} {ms:.1f}" for stage, ms in stats.stage_ms.items()))
+    print(f"whole pipeline: {wall_ms:.1f} ms per scan wall ({period_ms / wall_ms:.2f}x real time at {1e3 / period_ms:.0f} Hz), "
+          f"{cpu_ms:.1f} ms per scan CPU (all threads); keyframes dropped {stats.keyframes_dropped}")
+    print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    print(f"rerun: {COMMAND} --seconds {args.seconds:g} --columns {args.columns} --descriptor {args.descriptor}")
+
+
+if __name__ == "__main__":
+    main()
