@@ -1,8 +1,8 @@
-"""Benchmark loop_node as deployed: 64-beam simulated scans played at 10 Hz into the node running
-in its own process (loopback, private ROS domain); prints scan-in -> odometry-out latency
-(median, p95), scans dropped, and keyframe -> loop latency.
+"""Benchmark loop_node as deployed: 64-beam (HDL-64-like) simulated scans of the demo city drive
+played at 10 Hz into the node running in its own process (loopback, private ROS domain); prints
+scan-in -> odometry-out latency (median, p95), scans dropped, and keyframe -> loop latency.
 
-Rerun: .venv/bin/python bench/bench_node.py [--scans 750] [--rate-hz 10] [--descriptor scan_context]
+Rerun: .venv/bin/python bench/bench_node.py [--scans 1000] [--columns 1024] [--rate-hz 10] [--descriptor scan_context]
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import numpy as np
 
 from salsa_core.io.stamps import RosTime
 from salsa_core.sim import simulate_sequence
-from salsa_core.sim.config import simulation_preset
+from salsa_core.sim.config import sensor_preset, simulation_preset
 from salsa_ros.messages import cloud_msg
 from salsa_ros.probe import NodeProbe, spawn_loop_node
 
@@ -36,15 +36,20 @@ def _percentiles(values_ms: list[float]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scans", type=int, default=750, help="scans of the demo drive to play (default: all 750)")
+    parser.add_argument("--scans", type=int, default=1000, help="scans of the demo drive to play, from its start (default 1000)")
+    parser.add_argument("--columns", type=int, default=1024, help="firings per revolution of the 64-beam sensor (default 1024)")
     parser.add_argument("--rate-hz", type=float, default=10.0, help="publishing rate (default 10)")
     parser.add_argument("--descriptor", default="scan_context", choices=("scan_context", "salsa"))
     args = parser.parse_args(argv)
 
     t0 = time.perf_counter()
-    sequence = simulate_sequence(simulation_preset("demo", {"max_scans": args.scans}))
+    sensor = sensor_preset("hdl64", columns=args.columns)
+    sequence = simulate_sequence(simulation_preset("demo", {"max_scans": args.scans, "sensor": sensor.model_dump()}))
     scans = list(sequence.clouds())
-    print(f"simulated {len(scans)} scans of ~{int(np.median([len(c) for c in scans]))} points (64 beams x 512) in {time.perf_counter() - t0:.0f} s")
+    print(
+        f"simulated {len(scans)} scans of ~{int(np.median([len(c) for c in scans]))} points "
+        f"({sensor.beams} beams x {sensor.columns}) in {time.perf_counter() - t0:.0f} s"
+    )
 
     log = Path(tempfile.mkdtemp(prefix="bench_node_")) / "node.log"
     with log.open("w") as handle:
@@ -86,7 +91,10 @@ def main(argv: list[str] | None = None) -> int:
     print("counters: " + ", ".join(f"{k} {diagnostics.get(k, '?')}" for k in counters)
           + ", skipped " + str(sum(int(v) for k, v in diagnostics.items() if k.startswith("skipped_"))))
     print(f"node log: {log}")
-    print(f"rerun: {sys.executable} bench/bench_node.py --scans {args.scans} --rate-hz {args.rate_hz} --descriptor {args.descriptor}")
+    print(
+        f"rerun: {sys.executable} bench/bench_node.py --scans {args.scans} --columns {args.columns} "
+        f"--rate-hz {args.rate_hz} --descriptor {args.descriptor}"
+    )
     return 0
 
 

@@ -1,9 +1,11 @@
 """`loop_node`: PointCloud2 in; odometry, corrected odometry, path, loop markers, TF and diagnostics out.
 
 A thin adapter around ``salsa_core.pipeline.LoopClosurePipeline``: the scan callback decodes the
-cloud and runs odometry (the pipeline's keyframe work runs on its worker thread), then publishes.
-Services ``~/save_session`` and ``~/reset`` (std_srvs/Trigger) and the diagnostics timer run in
-their own callback group, so they answer while a scan is being processed.
+cloud and runs odometry (the pipeline's keyframe work runs on its worker thread), then publishes
+odometry and TF. Services ``~/save_session`` and ``~/reset`` (std_srvs/Trigger), the diagnostics
+timer and the map timer (``~/path`` and ``~/loop_closures`` once the worker has optimised a new
+keyframe or decided a loop) run in their own callback group, so they answer while a scan is being
+processed.
 
 Run: ``loop_node --ros-args --params-file config/loop_node.yaml`` (or ``ros2 run salsa_ros loop_node``).
 """
@@ -36,7 +38,7 @@ from visualization_msgs.msg import MarkerArray
 from salsa_core.config import ConfigError, PipelineConfig
 from salsa_core.odometry import OdometryError
 from salsa_core.pipeline import LoopClosurePipeline, PipelineStats
-from salsa_core.types import ScanResult
+from salsa_core.types import LoopDecision, ScanResult
 from salsa_ros.diagnostics import DiagnosticsReporter, LatencyWindow
 from salsa_ros.input_gate import Admitted, InputGate, Skipped, SkipReason
 from salsa_ros.messages import LoopEdge, loop_line_markers, marker_array_msg, odometry_msg, path_msg, time_msg, transform_stamped
@@ -53,6 +55,8 @@ EXECUTOR_THREADS = 3
 STOP_POLL_S = 0.5
 KEYFRAMES_TIMED = 1000
 """Keyframes whose creation time is kept to measure keyframe-to-loop latency."""
+MAP_POLL_S = 0.1
+"""Period (s) of the check for worker progress; the path and markers follow each optimisation within it."""
 
 
 class Pipeline(Protocol):
@@ -62,6 +66,7 @@ class Pipeline(Protocol):
     def corrected_keyframe_poses(self) -> dict[int, np.ndarray]: ...
     def odometry_keyframe_poses(self) -> dict[int, np.ndarray]: ...
     def keyframe_stamps(self) -> dict[int, float]: ...
+    def drain_decisions(self) -> tuple[LoopDecision, ...]: ...
     def stats(self) -> PipelineStats: ...
     def save(self, path) -> None: ...
     def close(self) -> None: ...
@@ -106,7 +111,8 @@ class LoopNode(Node):
         self._loop_ms = LatencyWindow()
         self._keyframe_t0: OrderedDict[int, float] = OrderedDict()
         self._edges: list[LoopEdge] = []
-        self._edges_lock = threading.Lock()
+        self._loops_lock = threading.Lock()  # _edges and _keyframe_t0: the scan callback and the map timer both use them
+        self._map_published: tuple[int, int] | None = None
         self._diagnostics = DiagnosticsReporter(hardware_id=self.get_fully_qualified_name())
 
         scan_group = MutuallyExclusiveCallbackGroup()
@@ -122,7 +128,7 @@ class LoopNode(Node):
         self._markers_pub = self.create_publisher(MarkerArray, "~/loop_closures", latched)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", OUTPUT_QOS_DEPTH)
         self._tf = TfOutput(self, settings.publish_tf)
-        self._map_update = self.create_guard_condition(self._publish_map, callback_group=service_group)
+        self.create_timer(MAP_POLL_S, self._poll_map, callback_group=service_group)
         self.create_service(Trigger, "~/save_session", self._on_save, callback_group=service_group)
         self.create_service(Trigger, "~/reset", self._on_reset, callback_group=service_group)
         self.create_timer(settings.diagnostics_period_s, self._publish_diagnostics, callback_group=service_group)
@@ -161,6 +167,11 @@ class LoopNode(Node):
             except OdometryError as error:
                 self._skip(Skipped(SkipReason.ODOMETRY_FAILED, f"odometry could not register the scan at {cloud.stamp:.3f} s: {error}"))
                 return
+        if result.keyframe_id is not None:  # at once, so its loop decisions find it whichever thread takes them
+            with self._loops_lock:
+                self._keyframe_t0[result.keyframe_id] = t0
+                if len(self._keyframe_t0) > KEYFRAMES_TIMED:
+                    self._keyframe_t0.popitem(last=False)
         settings = self._config.node
         child = settings.sensor_frame or cloud.frame_id
         stamp = msg.header.stamp if result.stamp == cloud.stamp else time_msg(result.stamp)  # the time the poses hold at
@@ -172,24 +183,19 @@ class LoopNode(Node):
         ])
         self._callback_ms.add((time.perf_counter() - t0) * 1e3)
         self._counters["scans_published"] += 1
-        self._time_loops(result, t0)
-        if result.loops:
-            with self._edges_lock:
-                self._edges += [LoopEdge(d.candidate.query_id, d.candidate.match_id, d.accepted) for d in result.loops]
-        if result.is_keyframe or result.loops:
-            self._map_update.trigger()
+        self._note_loops(result.loops)
 
-    def _time_loops(self, result: ScanResult, t0: float) -> None:
-        """Keyframe-to-loop latency: from the arrival of a keyframe's scan to the publication of its
-        accepted loop (ms)."""
-        if result.keyframe_id is not None:
-            self._keyframe_t0[result.keyframe_id] = t0
-            if len(self._keyframe_t0) > KEYFRAMES_TIMED:
-                self._keyframe_t0.popitem(last=False)
-        for decision in result.accepted_loops:
-            start = self._keyframe_t0.pop(decision.candidate.query_id, None)
-            if start is not None:
-                self._loop_ms.add((time.perf_counter() - start) * 1e3)
+    def _note_loops(self, decisions: Sequence[LoopDecision]) -> None:
+        """Keep the loop edges for the markers and time the accepted ones: keyframe-to-loop latency
+        runs from the arrival of the keyframe's scan to the node taking its accepted decision from
+        the pipeline (ms); the markers follow within MAP_POLL_S."""
+        now = time.perf_counter()
+        with self._loops_lock:
+            self._edges += [LoopEdge(d.candidate.query_id, d.candidate.match_id, d.accepted) for d in decisions]
+            for decision in decisions:
+                start = self._keyframe_t0.pop(decision.candidate.query_id, None) if decision.accepted else None
+                if start is not None:
+                    self._loop_ms.add((now - start) * 1e3)
 
     def _note_clipping(self, admitted: Admitted) -> None:
         if admitted.clipped_from is None:
@@ -214,7 +220,20 @@ class LoopNode(Node):
 
     # --- map outputs (service group) ------------------------------------------------------
 
+    def _map_state(self) -> tuple[int, int]:
+        """(keyframes the worker has finished, loop edges known): the path and markers change with it."""
+        with self._loops_lock:
+            return self._pipeline.stats().keyframes, len(self._edges)
+
+    def _poll_map(self) -> None:
+        """Publish the path and markers when the worker has optimised a keyframe or decided a loop
+        since the last publication (also when no scan follows, e.g. at the end of a bag)."""
+        self._note_loops(self._pipeline.drain_decisions())
+        if self._map_state() != self._map_published:
+            self._publish_map()
+
     def _publish_map(self) -> None:
+        self._map_published = self._map_state()
         pipeline = self._pipeline
         poses = pipeline.corrected_keyframe_poses()
         live = pipeline.odometry_keyframe_poses()
@@ -222,7 +241,7 @@ class LoopNode(Node):
         settings = self._config.node
         stamp = self.get_clock().now().to_msg()
         self._path_pub.publish(path_msg({k: T for k, T in poses.items() if k in live}, stamps, stamp, settings.map_frame))
-        with self._edges_lock:
+        with self._loops_lock:
             edges = list(self._edges)
         self._markers_pub.publish(marker_array_msg(loop_line_markers(edges, poses, settings.map_frame, settings.publish_rejected), stamp))
 
@@ -258,8 +277,8 @@ class LoopNode(Node):
                 self._pipeline.close()
                 self._pipeline = self._pipeline_factory(self._config.pipeline, settings.map_file or None)
                 self._gate.reset()
-                self._keyframe_t0.clear()
-                with self._edges_lock:
+                with self._loops_lock:
+                    self._keyframe_t0.clear()
                     self._edges = []
         except (OSError, ValueError) as error:
             response.success, response.message = False, f"reset failed: {error}"

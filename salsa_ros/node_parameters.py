@@ -8,7 +8,6 @@ model's message when it fails.
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Callable, Sequence
 
 from rcl_interfaces.msg import SetParametersResult
@@ -19,8 +18,6 @@ from rclpy.parameter import Parameter
 from salsa_core.config import ConfigError, PipelineConfig
 from salsa_ros.node_config import NodeConfig
 from salsa_ros.parameters import RosValue, build_config, node_specs, pipeline_specs
-
-logger = logging.getLogger(__name__)
 
 
 def _reason(error: Exception, name: str) -> str:

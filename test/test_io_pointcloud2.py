@@ -158,6 +158,13 @@ def test_velodyne_negative_relative_times():
     np.testing.assert_allclose(decoded.times, [0.0, 0.05, 0.1, 0.025], atol=1e-7)
 
 
+def test_livox_offset_time_is_nanoseconds_from_the_frame_start():
+    packed = np.zeros(3, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("tag", "u1"), ("line", "u1"), ("offset_time", "<u4")])
+    packed["offset_time"] = [2_000_000, 0, 99_000_000]
+    decoded = decode_pointcloud2(cloud_message_from_array(packed, 0.0, "livox_frame"))
+    np.testing.assert_allclose(decoded.times, [0.002, 0.0, 0.099], atol=1e-9)
+
+
 @pytest.mark.parametrize(
     ("numpy_type", "scale"),
     [("<f8", 1.0), ("<f8", 1e9)],

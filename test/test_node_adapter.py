@@ -1,9 +1,12 @@
 """The node's adapter logic over a scripted fake pipeline, in one process: what is published when,
-loop markers, odometry failures and internal errors counted, parameter changes, reset, save."""
+loop markers, TF, odometry failures and internal errors counted, parameter changes, reset, save,
+and the subscription's topic and QoS."""
 
 from __future__ import annotations
 
+import sys
 import threading
+import types
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +21,7 @@ rclpy = pytest.importorskip("rclpy")
 
 from rclpy.executors import MultiThreadedExecutor  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import ReliabilityPolicy  # noqa: E402
 
 from salsa_ros.loop_node import LoopNode  # noqa: E402
 from salsa_ros.messages import cloud_msg  # noqa: E402
@@ -39,6 +43,7 @@ class FakePipeline:
         self.scans, self.poses, self.stamps = 0, {}, {}
         self.T_map_odom = np.eye(4)
         self.saved: list[str] = []
+        self.late: list[LoopDecision] = []
         self.closed = False
         FakePipeline.instances.append(self)
 
@@ -70,6 +75,11 @@ class FakePipeline:
     def keyframe_stamps(self):
         return dict(self.stamps)
 
+    def drain_decisions(self):
+        """Decisions the 'worker' finished after the last scan (tests append to ``late``)."""
+        decisions, self.late = tuple(self.late), []
+        return decisions
+
     def stats(self):
         return PipelineStats(scans=self.scans, keyframes=len(self.poses), queue_depth=0, keyframes_dropped=0, loops_accepted=1, loops_rejected=1)
 
@@ -87,9 +97,22 @@ def _cloud(k: int, n: int = 100, first_x: float = 1.0) -> PointCloud:
     return PointCloud(points=points, stamp=50.0 + 0.1 * k, frame_id="velodyne")
 
 
+class RecordingBroadcaster:
+    """Stands in for tf2_ros.TransformBroadcaster (absent from the PyPI wheels)."""
+
+    sent: list[list] = []
+
+    def __init__(self, node):
+        RecordingBroadcaster.sent = []
+
+    def sendTransform(self, transforms):  # noqa: N802 (tf2_ros spelling)
+        RecordingBroadcaster.sent.append(list(transforms))
+
+
 @pytest.fixture
-def running(tmp_path: Path):
+def running(tmp_path: Path, monkeypatch):
     FakePipeline.instances.clear()
+    monkeypatch.setitem(sys.modules, "tf2_ros", types.SimpleNamespace(TransformBroadcaster=RecordingBroadcaster))
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=DOMAIN_ID)
     node = LoopNode(
@@ -104,6 +127,7 @@ def running(tmp_path: Path):
     spinner.start()
     probe = NodeProbe(DOMAIN_ID)
     assert probe.wait_for_node(30.0)
+    assert probe.wait_for(lambda: node.count_publishers("/points") > 0, 30.0)  # the node's side of discovery too
     yield node, probe, tmp_path
     probe.close()
     executor.shutdown()
@@ -124,6 +148,14 @@ def test_outputs_follow_the_pipeline(running):
     assert corrected.header.frame_id == "map" and corrected.pose.pose.position.y == 0.5  # map->odom applied
     assert probe.corrected[LOOP_SCAN - 1].msg.pose.pose.position.y == 0.0  # before the loop
 
+    assert node._tf.backend == "tf2_ros" and len(RecordingBroadcaster.sent) == LOOP_SCAN + 2
+    for k, (map_odom, odom_sensor) in enumerate(RecordingBroadcaster.sent):  # REP-105: only map->odom jumps at the loop
+        assert (map_odom.header.frame_id, map_odom.child_frame_id) == ("map", "odom")
+        assert (odom_sensor.header.frame_id, odom_sensor.child_frame_id) == ("odom", "base_link")
+        assert map_odom.header.stamp == odom_sensor.header.stamp == probe.odometry[k].msg.header.stamp
+        assert map_odom.transform.translation.y == (0.5 if k >= LOOP_SCAN else 0.0)
+        assert (odom_sensor.transform.translation.x, odom_sensor.transform.translation.y) == (k, 0.0)
+
     assert probe.wait_for(lambda: probe.markers and probe.markers[-1].msg.markers[0].points, 5.0)
     accepted = probe.markers[-1].msg.markers[0]
     assert [(p.x, p.y) for p in accepted.points] == [(6.0, 0.5), (0.0, 0.5)]
@@ -141,6 +173,19 @@ def test_outputs_follow_the_pipeline(running):
     assert probe.wait_for(lambda: len(probe.markers[-1].msg.markers) == 2, 5.0)
     rejected = probe.markers[-1].msg.markers[1]
     assert rejected.ns == "rejected" and [(p.x, p.y) for p in rejected.points] == [(6.0, 0.5), (2.0, 0.5)]
+
+
+def test_map_outputs_follow_the_worker_when_no_scan_follows(running):
+    _, probe, _ = running
+    for k in range(3):
+        probe.publish(cloud_msg(_cloud(k)))
+    assert probe.wait_for(lambda: probe.paths and len(probe.paths[-1].msg.poses) == 2, 5.0)
+    pipeline = FakePipeline.instances[-1]
+    pipeline.poses[4], pipeline.stamps[4] = make_transform(translation=[4.0, 0.0, 0.0]), 50.4  # the worker finishes a keyframe
+    assert probe.wait_for(lambda: len(probe.paths[-1].msg.poses) == 3, 5.0), "a keyframe optimised after the last scan must reach ~/path"
+    pipeline.late.append(LoopDecision(LoopCandidate(4, 0, 0, DescriptorMatch(0.1)), True, np.eye(4)))  # and then a loop
+    assert probe.wait_for(lambda: probe.markers and [(p.x, p.y) for p in probe.markers[-1].msg.markers[0].points] == [(4.0, 0.0), (0.0, 0.0)], 5.0)
+    assert len(probe.odometry) == 3
 
 
 def test_failures_are_counted_and_the_node_goes_on(running):
@@ -167,3 +212,22 @@ def test_reset_applies_changed_pipeline_parameters_and_save_writes_the_file(runn
     assert first.closed and FakePipeline.instances[-1] is not first
     assert FakePipeline.instances[-1].config.odometry.voxel_size_m == 0.25
     assert probe.wait_for(lambda: probe.paths and len(probe.paths[-1].msg.poses) == 0, 5.0), "reset publishes an empty path"
+
+
+def test_subscription_follows_the_topic_and_qos_parameters():
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=DOMAIN_ID)
+    try:
+        nodes = [
+            LoopNode(pipeline_factory=FakePipeline, context=context, node_name=f"qos_{k}", cli_args=["--ros-args", *args] if args else None)
+            for k, args in enumerate([(), ("-p", "qos_reliability:=reliable", "-p", "input_topic:=/velodyne_points", "-p", "qos_depth:=7")])
+        ]
+        (default,), (reliable,) = (node.subscriptions for node in nodes)
+        assert default.topic_name == "/points" and default.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
+        assert reliable.topic_name == "/velodyne_points" and reliable.qos_profile.reliability == ReliabilityPolicy.RELIABLE
+        assert reliable.qos_profile.depth == 7
+        for node in nodes:
+            node.close()
+            node.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)

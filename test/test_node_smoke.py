@@ -1,7 +1,9 @@
-"""loop_node in its own process: odometry for every scan, diagnostics, services, clean SIGINT exit."""
+"""loop_node in its own process: odometry for every scan, diagnostics, services, the TF fallback,
+multi-session relocalisation against a map_file, clean SIGINT exit."""
 
 from __future__ import annotations
 
+import importlib.util
 import signal
 import subprocess
 from pathlib import Path
@@ -120,6 +122,8 @@ def test_node_publishes_odometry_diagnostics_and_answers_services(node_process):
         assert bad not in output, output
     assert "shut down cleanly" in output
     assert session.is_file(), "save_on_shutdown did not write the session file"
+    if importlib.util.find_spec("tf2_ros") is None and importlib.util.find_spec("tf2_msgs") is None:  # the PyPI wheels
+        assert "TF backend none" in output and output.count("TF map->odom and odom->sensor are not published") == 1, output
 
 
 def test_map_file_loads_a_saved_session(node_process, tmp_path: Path):
@@ -140,13 +144,26 @@ def test_map_file_loads_a_saved_session(node_process, tmp_path: Path):
         probe.close()
         process.send_signal(signal.SIGINT)
         process.wait(timeout=60)
-    relocalising = spawn_loop_node({"map_file": str(session), "diagnostics_period_s": 0.2}, DOMAIN_ID, subprocess.DEVNULL)
+    parameters = {"map_file": str(session), "diagnostics_period_s": 0.2, "qos_reliability": "reliable", "qos_depth": 50}
+    relocalising = spawn_loop_node(parameters, DOMAIN_ID, subprocess.DEVNULL)
     probe = NodeProbe(DOMAIN_ID)
     try:
         assert probe.wait_for(lambda: probe.latest_diagnostics().get("keyframes") == str(saved_keyframes), STARTUP_S), (
             "the loaded session's keyframes must be in the new node's graph", probe.latest_diagnostics()
         )
         assert probe.latest_diagnostics()["scans_received"] == "0"
+        assert probe.wait_for_node(STARTUP_S)
+        # a second run starting 0.5 m into the first one: its odometry starts at 0, the loop to the
+        # loaded session puts it where it is in the saved map
+        start = SCANS // 2
+        for k in range(start, SCANS):
+            probe.publish(cloud_msg(scan_at(world, k, seed=100)[0]))
+        assert probe.wait_for(lambda: int(probe.latest_diagnostics().get("loops_accepted", "0")) >= 1, 30.0), probe.latest_diagnostics()
+        cloud, T_world_sensor = scan_at(world, SCANS, seed=100)
+        probe.publish(cloud_msg(cloud))
+        assert probe.wait_for(lambda: len(probe.corrected) == SCANS - start + 1, 10.0)
+        assert probe.odometry[-1].msg.pose.pose.position.x == pytest.approx(T_world_sensor[0, 3] - SPEED_MPS * PERIOD_S * start, abs=0.1)
+        assert probe.corrected[-1].msg.pose.pose.position.x == pytest.approx(T_world_sensor[0, 3], abs=0.1)
     finally:
         probe.close()
         relocalising.send_signal(signal.SIGINT)

@@ -5,7 +5,7 @@ import pytest
 
 from salsa_core.config import ConfigError
 from salsa_core.geometry import make_transform, yaw_matrix
-from salsa_core.sim.config import NoiseConfig, RosetteLidarConfig, SpinningLidarConfig, sensor_preset, simulation_preset
+from salsa_core.sim.config import SENSOR_PRESETS, NoiseConfig, RosetteLidarConfig, SpinningLidarConfig, sensor_preset, simulation_preset
 from salsa_core.sim.scanner import render_scan
 from salsa_core.sim.scene import Heightfield, SceneBuilder
 from salsa_core.sim.sensors import RosetteLidar, SpinningLidar, make_sensor
@@ -67,7 +67,7 @@ def test_sensor_config_rejects_contradictions():
     with pytest.raises(ValueError, match="collapses"):
         RosetteLidarConfig(prism_1_hz=50.0, prism_2_hz=50.0)
     with pytest.raises(ConfigError, match="disagree"):
-        simulation_preset("demo", {"sensor": {"fov_up_deg": 22.5}})
+        simulation_preset("demo", {"sensor": {**SENSOR_PRESETS["hdl64"], "fov_up_deg": 22.5}})
     with pytest.raises(KeyError, match="hdl64"):
         sensor_preset("hdl46")
 

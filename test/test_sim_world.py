@@ -8,6 +8,8 @@ from salsa_core.geometry import make_transform, yaw_matrix
 from salsa_core.sim.buildings import overlaps
 from salsa_core.sim.config import CityConfig, CorridorConfig, PoseFileConfig, SpinningLidarConfig
 from salsa_core.sim.corridor import build_corridor
+from salsa_core.sim.furniture import CLUTTER_KINDS, add_clutter, add_parked_car, add_tree
+from salsa_core.sim.scene import Heightfield, SceneBuilder
 from salsa_core.sim.scanner import cast_sweep
 from salsa_core.sim.sensors import SpinningLidar
 from salsa_core.sim.trajectory import Trajectory
@@ -29,10 +31,35 @@ def test_city_is_deterministic_per_seed_and_varied_across_seeds():
     np.testing.assert_array_equal(a.scene.boxes.center, b.scene.boxes.center)
     np.testing.assert_array_equal(a.scene.ground.heights, b.scene.ground.heights)
     assert a.scene.num_primitives != c.scene.num_primitives or not np.array_equal(a.scene.boxes.center, c.scene.boxes.center)
-    kinds = a.scene
-    assert len(kinds.boxes) > 300 and len(kinds.cylinders) > 30 and len(kinds.ellipsoids) > 10
-    assert np.any(np.abs(np.mod(kinds.boxes.yaw, np.pi / 2)) > 0.05)  # some yawed buildings
-    assert kinds.ground.max_slope < 0.08 and np.ptp(kinds.ground.heights) > 0.1  # gentle, not flat
+    scene = a.scene
+    assert len(scene.boxes) > 300 and len(scene.cylinders) > 30 and len(scene.ellipsoids) > 10
+    assert np.any(np.abs(np.mod(scene.boxes.yaw, np.pi / 2)) > 0.05)  # some yawed buildings
+    assert scene.ground.max_slope < 0.08 and np.ptp(scene.ground.heights) > 0.1  # gentle, not flat
+
+
+def test_street_furniture_shapes():
+    rng = np.random.default_rng(0)
+    tree = SceneBuilder(Heightfield.flat(1.0, extent_m=50.0))
+    add_tree(tree, rng, np.array([3.0, 4.0]))
+    trees = tree.build()
+    (trunk_xy,), (crown,) = trees.cylinders.center_xy, trees.ellipsoids.center
+    np.testing.assert_allclose(crown[:2], trunk_xy)  # the crown sits on its trunk
+    assert trees.cylinders.z_min[0] < 1.0 < trees.cylinders.z_max[0] < crown[2]
+    assert crown[2] - trees.ellipsoids.radii[0, 2] < trees.cylinders.z_max[0]  # ...and hides the trunk top
+
+    cars = SceneBuilder(Heightfield.flat(0.0, extent_m=50.0))
+    for k in range(20):
+        add_parked_car(cars, rng, np.array([6.0 * k - 60.0, 0.0]), 0.0)
+    boxes = cars.build().boxes
+    assert 20 <= len(boxes) <= 40  # body + cabin, or one van box
+    assert np.all((boxes.half_size[:, 0] <= 2.8) & (boxes.half_size[:, 1] <= 1.05) & (boxes.center[:, 2] - boxes.half_size[:, 2] > 0.2))
+
+    clutter = SceneBuilder(Heightfield.flat(0.0, extent_m=50.0))
+    for kind in CLUTTER_KINDS:
+        add_clutter(clutter, rng, np.array([0.0, 0.0]), 0.0, kind)
+    small = clutter.build()
+    assert small.num_primitives >= len(CLUTTER_KINDS)
+    assert np.all(np.concatenate([small.boxes.center[:, 2] + small.boxes.half_size[:, 2], small.cylinders.z_max]) < 3.0)
 
 
 def test_roads_are_clear_of_every_solid():

@@ -94,10 +94,6 @@ class Boxes:
     def __len__(self) -> int:
         return int(self.center.shape[0])
 
-    def footprint_radius(self) -> np.ndarray:
-        """(B,) radius of the circle around each footprint (m)."""
-        return np.hypot(self.half_size[:, 0], self.half_size[:, 1])
-
 
 @dataclass(frozen=True)
 class Cylinders:
