@@ -104,7 +104,7 @@ def _descriptor(keypoints: np.ndarray, features: np.ndarray) -> SalsaDescriptor:
     return SalsaDescriptor(np.zeros(256, np.float32), keypoints.astype(np.float32), features.astype(np.float32))
 
 
-def latency(repeats: int, top_k: int, keypoints: int, scan_points: int) -> None:
+def latency(repeats: int, top_k: int, keypoints: int, scan_points: int, sgv_config: SpectralGVConfig) -> None:
     load_start = os.getloadavg()[0]
     rng = np.random.default_rng(0)
     world = _box_world(rng)
@@ -125,7 +125,6 @@ def latency(repeats: int, top_k: int, keypoints: int, scan_points: int) -> None:
     query = query_with_outliers(0.5)
     hard_query = query_with_outliers(0.95)
 
-    sgv_config = SpectralGVConfig()
     sgv = SpectralGV(sgv_config)
     candidates_kp = [match.keypoints] + [rng.permutation(match.keypoints) for _ in range(top_k - 1)]
     candidates_f = [match.local_features] * top_k
@@ -231,13 +230,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pairs", type=int, default=60, help="revisit pairs for metric localisation")
     parser.add_argument("--ground-z", type=float, default=-1.5, help="keypoints below this sensor-frame height are dropped (m)")
     parser.add_argument("--fpfh-radius", type=float, default=2.5, help="FPFH support radius (m)")
+    parser.add_argument("--sgv-points", type=int, default=None, help="SpectralGV query points N (default: the config default)")
+    parser.add_argument("--sgv-candidate-points", type=int, default=None, help="SpectralGV candidate points searched (default: config)")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's choice, one per core)")
     parser.add_argument("--skip-localisation", action="store_true", help="latency only")
     args = parser.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     print(f"rerun: {COMMAND} {' '.join(sys.argv[1:])}".rstrip())
-    latency(args.repeats, args.top_k, args.keypoints, args.scan_points)
+    sgv_config = SpectralGVConfig(**{k: v for k, v in (("num_points", args.sgv_points), ("candidate_points", args.sgv_candidate_points)) if v})
+    latency(args.repeats, args.top_k, args.keypoints, args.scan_points, sgv_config)
     if not args.skip_localisation:
         localisation(args.pairs, args.ground_z, args.fpfh_radius)
     return 0
