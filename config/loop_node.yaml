@@ -86,6 +86,7 @@
       max_correction_m: 5.0
       max_correction_deg: 15.0
       max_ambiguity_m: 2.0
+      max_predicted_distance_m: 25.0
     spectral_gv:
       distance_m: 0.4
       num_points: 1000

@@ -7,7 +7,7 @@ from test_verification_scenes import candidate, keyframe
 from salsa_core.config.verification import IcpGatesConfig
 from salsa_core.geometry import make_transform, yaw_matrix
 from salsa_core.types import LoopDecision
-from salsa_core.verification.gates import alignment_failure, ambiguity_check, odometry_failure, per_candidate_odometry
+from salsa_core.verification.gates import alignment_failure, ambiguity_check, odometry_failure, per_candidate_odometry, prediction_failure
 from salsa_core.verification.icp import AlignmentQuality
 
 
@@ -35,6 +35,27 @@ def test_odometry_gate_is_skipped_without_a_prior_or_a_bound():
     assert odometry_failure(T, np.eye(4), IcpGatesConfig(), scores) is None
     assert scores["correction_m"] == pytest.approx(4.0)
     assert per_candidate_odometry(None, 3) == [None, None, None]
+
+
+def test_far_predictions_are_rejected_before_registration():
+    near, far = make_transform(translation=[12.0, 16.0, 0.0]), make_transform(translation=[30.0, 0.0, 0.0])
+    scores = {}
+    assert prediction_failure(near, IcpGatesConfig(max_predicted_distance_m=25.0), scores) is None
+    assert scores == {"predicted_distance_m": pytest.approx(20.0)}
+    failure = prediction_failure(far, IcpGatesConfig(max_predicted_distance_m=25.0), {})
+    assert (failure.gate, failure.value, failure.threshold) == ("max_predicted_distance_m", 30.0, 25.0)
+    assert prediction_failure(far, IcpGatesConfig(max_predicted_distance_m=None), {}) is None
+    assert prediction_failure(None, IcpGatesConfig(max_predicted_distance_m=1.0), {}) is None
+
+
+def test_icp_verifier_skips_registration_of_far_predictions():
+    from salsa_core.verification.icp_verifier import IcpVerifier
+
+    query, match = keyframe(1, np.zeros((0, 3))), keyframe(0, np.zeros((0, 3)))
+    decision, = IcpVerifier(gates=IcpGatesConfig(max_predicted_distance_m=25.0)).verify(
+        query, [(match, candidate(1, 0))], [make_transform(translation=[40.0, 0.0, 0.0])]
+    )
+    assert not decision.accepted and decision.failure.gate == "max_predicted_distance_m"
 
 
 def test_consistent_candidates_stay_accepted():

@@ -41,6 +41,13 @@ class IcpGatesConfig(Section):
     max_correction_m: float | None = Field(5.0, gt=0.0, description="reject when the loop implies a translation correction of the odometry-implied pose larger than this (m): the drift the caller trusts its prediction to (about 1% of an unclosed 500 m loop); None = no check. Applied only to candidates given an odometry-implied pose")
     max_correction_deg: float | None = Field(15.0, gt=0.0, le=180.0, description="reject when the loop implies a rotation correction of the odometry larger than this (deg; heading drift stays small, a flipped alignment in symmetric places does not); None = no check. Applied only to candidates given an odometry-implied pose")
     max_ambiguity_m: float | None = Field(2.0, gt=0.0, description="reject all of a query's accepted candidates when the query poses they imply lie farther apart than this (repeated geometry) (m); None = no check")
+    max_predicted_distance_m: float | None = Field(
+        25.0,
+        gt=0.0,
+        description="reject, before any registration, a candidate whose odometry-implied distance from the query exceeds this (m): "
+        "with max_correction_m of trusted drift it cannot be a place within max_predicted_distance_m - max_correction_m of the query "
+        "(20 m by default); saves the registration of far-away look-alikes. None = no check. Applied only to candidates given an odometry-implied pose",
+    )
 
 
 class SpectralGVConfig(Section):

@@ -6,12 +6,16 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
+import logging
+
 import numpy as np
 
 from salsa_core.eval.loops import evaluate_loops, loop_pose_errors
 from salsa_core.eval.trajectory import associate, evaluate_trajectory
 from salsa_core.io.trajectory import StampedPose
 from salsa_core.replay import ReplayRun
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -69,7 +73,8 @@ def evaluate_replay(
 
     Raises:
         ValueError: fewer than 3 scan stamps associate with the reference within
-            ``max_time_diff_s`` (check the clocks), or a keyframe stamp has no reference pose.
+            ``max_time_diff_s`` (check the clocks). Keyframes without a reference pose are left
+            out of the loop figures, with a warning.
     """
     ref_stamps = np.array([p.stamp for p in reference], dtype=np.float64)
     ref_poses = np.array([p.T_parent_child for p in reference]).reshape(-1, 4, 4)
@@ -81,13 +86,14 @@ def evaluate_replay(
     kf_ids = sorted(run.keyframe_stamps, key=lambda i: run.keyframe_stamps[i])
     kf_stamps = np.array([run.keyframe_stamps[i] for i in kf_ids], dtype=np.float64)
     pairs = associate(ref_stamps, kf_stamps, max_time_diff_s)
-    if pairs.estimate_indices.size != len(kf_ids):
-        raise ValueError(
-            f"{len(kf_ids) - pairs.estimate_indices.size} keyframe stamps have no reference pose within "
-            f"{max_time_diff_s} s; the reference must cover the whole replay"
-        )
     ground_truth = {kf_ids[e]: ref_poses[r] for r, e in zip(pairs.reference_indices, pairs.estimate_indices)}
-    accepted = [d for d in run.decisions if d.accepted]
+    missing = len(kf_ids) - len(ground_truth)
+    if missing:
+        logger.warning(
+            "%d of %d keyframes have no reference pose within %g s (e.g. after the reference ends); "
+            "they and their loops are left out of the loop figures", missing, len(kf_ids), max_time_diff_s,
+        )
+    accepted = [d for d in run.decisions if d.accepted and {d.candidate.query_id, d.candidate.match_id} <= ground_truth.keys()]
     loops = evaluate_loops(
         [d.candidate for d in accepted],
         ground_truth,

@@ -1,5 +1,5 @@
-"""Acceptance gates shared by the verifiers: post-ICP alignment, odometry agreement, and the
-ambiguity of a query's accepted candidates.
+"""Acceptance gates shared by the verifiers: the odometry-implied distance (before registration),
+post-ICP alignment, odometry agreement, and the ambiguity of a query's accepted candidates.
 
 The per-candidate checks return the first GateFailure (gate = config field name, measured value,
 threshold) or None, and write every number they looked at into the ``scores`` dict given.
@@ -67,6 +67,18 @@ def odometry_failure(
         return GateFailure("max_correction_m", correction.translation_m, gates.max_correction_m)
     if gates.max_correction_deg is not None and correction.rotation_deg > gates.max_correction_deg:
         return GateFailure("max_correction_deg", correction.rotation_deg, gates.max_correction_deg)
+    return None
+
+
+def prediction_failure(T_match_query_odom: np.ndarray | None, gates: IcpGatesConfig, scores: dict[str, float]) -> GateFailure | None:
+    """Gate max_predicted_distance_m, checked before any registration: the odometry-implied
+    distance between the two keyframes (m); skipped when ``T_match_query_odom`` is None."""
+    if T_match_query_odom is None or gates.max_predicted_distance_m is None:
+        return None
+    distance = float(np.linalg.norm(np.asarray(T_match_query_odom, dtype=np.float64)[:3, 3]))
+    scores["predicted_distance_m"] = distance
+    if distance > gates.max_predicted_distance_m:
+        return GateFailure("max_predicted_distance_m", distance, gates.max_predicted_distance_m)
     return None
 
 

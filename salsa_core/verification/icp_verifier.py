@@ -18,7 +18,7 @@ import numpy as np
 from salsa_core.config.verification import IcpConfig, IcpGatesConfig
 from salsa_core.geometry import make_transform, yaw_matrix
 from salsa_core.types import GateFailure, Keyframe, LoopCandidate, LoopDecision
-from salsa_core.verification.gates import alignment_failure, ambiguity_check, odometry_failure, per_candidate_odometry
+from salsa_core.verification.gates import alignment_failure, ambiguity_check, odometry_failure, per_candidate_odometry, prediction_failure
 from salsa_core.verification.icp import IcpTarget, prepare_source, prepare_target, refine_match_pose
 
 logger = logging.getLogger(__name__)
@@ -56,6 +56,10 @@ class IcpVerifier:
         return ambiguity_check(decisions, [match for match, _ in candidates], priors, self.gates)
 
     def _verify_one(self, fixed: IcpTarget | None, match: Keyframe, candidate: LoopCandidate, prior: np.ndarray | None) -> LoopDecision:
+        scores: dict[str, float] = {}
+        failure = prediction_failure(prior, self.gates, scores)
+        if failure is not None:
+            return LoopDecision(candidate, False, None, scores, failure)
         moving = prepare_source(match.points, self.icp)
         if fixed is None or len(moving) == 0:
             failure = GateFailure("min_correspondences", 0.0, float(self.gates.min_correspondences))
@@ -65,7 +69,7 @@ class IcpVerifier:
             trial = refine_match_pose(fixed, moving, make_transform(yaw_matrix(yaw)), self.icp, self.gates.inlier_distance_m)
             if best is None or (trial.quality.overlap, -trial.quality.rmse_m) > (best.quality.overlap, -best.quality.rmse_m):
                 best_yaw, best = yaw, trial
-        scores = {"yaw_seed_rad": best_yaw, "icp_iterations": float(best.icp.iterations), "icp_converged": float(best.icp.converged)}
+        scores.update(yaw_seed_rad=best_yaw, icp_iterations=float(best.icp.iterations), icp_converged=float(best.icp.converged))
         failure = alignment_failure(best.quality, self.gates, scores) or odometry_failure(best.T_match_query, prior, self.gates, scores)
         decision = LoopDecision(candidate, failure is None, best.T_match_query, scores, failure)
         logger.debug("ICP verification %d -> %d: %s", candidate.query_id, candidate.match_id, decision.reason)

@@ -24,7 +24,7 @@ import numpy as np
 from salsa_core.config.verification import IcpConfig, IcpGatesConfig, RansacConfig, SalsaGatesConfig, SpectralGVConfig
 from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
 from salsa_core.types import GateFailure, Keyframe, LoopCandidate, LoopDecision
-from salsa_core.verification.gates import alignment_failure, ambiguity_check, odometry_failure, per_candidate_odometry
+from salsa_core.verification.gates import alignment_failure, ambiguity_check, odometry_failure, per_candidate_odometry, prediction_failure
 from salsa_core.verification.icp import IcpTarget, prepare_source, prepare_target, refine_match_pose
 from salsa_core.verification.matching import mutual_nearest_neighbours, normalize_features
 from salsa_core.verification.sampling import uniform_subsample
@@ -103,7 +103,7 @@ class SalsaVerifier:
         for position, index in enumerate(order):
             match, candidate = candidates[index]
             scores = {"sgv_score": float(sgv.scores[index]), "sgv_rank": float(position)}
-            failure = self._ranking_failure(scores["sgv_score"], position)
+            failure = self._ranking_failure(scores["sgv_score"], position) or prediction_failure(priors[index], self.icp_gates, scores)
             if failure is not None:
                 decisions.append(LoopDecision(candidate, False, None, scores, failure))
             else:
