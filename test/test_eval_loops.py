@@ -73,3 +73,16 @@ def test_loop_pose_errors_flag_a_wrong_relative_pose(out_and_back):
     assert result.summary()["loop_pose_error_max_m"] == pytest.approx(0.3)
     with pytest.raises(KeyError, match="99"):
         loop_pose_errors([(loop(99, 7), exact)], poses)
+
+
+def test_revisit_errors_measure_the_offset_between_passes(out_and_back):
+    from salsa_core.eval.loops import revisit_errors
+
+    poses, stamps = out_and_back
+    drifted = {i: T.copy() for i, T in poses.items()}
+    for i in range(10, 15):
+        drifted[i][:3, 3] += [0.0, 0.5 * (i - 9), 0.0]  # the return pass drifts sideways
+    errors = revisit_errors(poses, drifted, stamps, radius_m=4.0, exclusion_s=30.0)
+    # revisits: 11..14 (10 is within 30 s of 9); each is off by its drift
+    np.testing.assert_allclose(errors, [1.0, 1.5, 2.0, 2.5])
+    assert revisit_errors(poses, poses, stamps).max() == pytest.approx(0.0)

@@ -125,6 +125,10 @@ def print_summary(summary: dict, out: Path) -> None:
             f"max {evaluation['loop_pose_error_max_m']:.3f} m / {evaluation['loop_pose_error_max_deg']:.2f} deg, wrong {evaluation['loops_wrong_pose']}"
         )
         typer.echo(f"  ATE odometry {evaluation['ate_odometry_m']:.3f} m -> corrected {evaluation['ate_corrected_m']:.3f} m")
+        typer.echo(
+            f"  revisit offset (RMS, same place on two passes) odometry {evaluation['revisit_error_odometry_m']:.3f} m "
+            f"-> corrected {evaluation['revisit_error_corrected_m']:.3f} m"
+        )
     rt = summary.get("realtime_factor")
     typer.echo(f"  {summary['ms_per_scan']:.1f} ms per scan" + (f", {rt:.2f}x real time" if rt else ""))
     typer.echo(f"  results in {out}/ (summary.json, trajectory.png, loops.csv, result_bag/)")

@@ -155,3 +155,42 @@ def loop_pose_errors(
         rotation.append(float(np.degrees(rotation_angle(delta))))
     t, r = np.array(translation, dtype=np.float64), np.array(rotation, dtype=np.float64)
     return LoopPoseErrors(t, r, int(np.sum((t > tolerance_m) | (r > tolerance_deg))), tolerance_m, tolerance_deg)
+
+
+def revisit_errors(
+    ground_truth: Mapping[int, np.ndarray],
+    estimates: Mapping[int, np.ndarray],
+    stamps: Mapping[int, float],
+    *,
+    radius_m: float = 4.0,
+    exclusion_s: float = 30.0,
+) -> np.ndarray:
+    """How consistent a trajectory is where it revisits a place: per revisit keyframe (one with a
+    keyframe stamped more than ``exclusion_s`` earlier within ``radius_m`` by the ground truth),
+    the error (m) of its estimated position relative to that nearest earlier keyframe.
+
+    Loop closure exists to drive this to zero: odometry drift shows up here as the offset between
+    two passes of the same street, whatever the global alignment.
+
+    Args:
+        ground_truth, estimates: keyframe id -> (4, 4) T_world_sensor (each in its own world frame).
+        stamps: keyframe id -> stamp (s).
+
+    Returns:
+        (R,) float64 errors (m), one per revisit keyframe, in time order.
+    """
+    ids = sorted(set(ground_truth) & set(estimates) & set(stamps), key=lambda i: (stamps[i], i))
+    if not ids:
+        return np.zeros(0)
+    truth = np.array([ground_truth[i] for i in ids], dtype=np.float64)
+    estimate = np.array([estimates[i] for i in ids], dtype=np.float64)
+    times = np.array([stamps[i] for i in ids], dtype=np.float64)
+    distance = np.linalg.norm(truth[:, None, :3, 3] - truth[None, :, :3, 3], axis=2)
+    distance[times[None, :] >= times[:, None] - exclusion_s] = np.inf  # only keyframes well before
+    errors = []
+    for q in np.flatnonzero(distance.min(axis=1) <= radius_m):
+        m = int(np.argmin(distance[q]))
+        true_rel = invert_transform(truth[m]) @ truth[q]
+        estimated_rel = invert_transform(estimate[m]) @ estimate[q]
+        errors.append(float(np.linalg.norm(true_rel[:3, 3] - estimated_rel[:3, 3])))
+    return np.array(errors, dtype=np.float64)

@@ -10,7 +10,7 @@ import logging
 
 import numpy as np
 
-from salsa_core.eval.loops import evaluate_loops, loop_pose_errors
+from salsa_core.eval.loops import evaluate_loops, loop_pose_errors, revisit_errors
 from salsa_core.eval.trajectory import associate, evaluate_trajectory
 from salsa_core.io.trajectory import StampedPose
 from salsa_core.replay import ReplayRun
@@ -35,6 +35,10 @@ class ReplayEvaluation:
             measured relative poses against the reference (m, deg).
         loops_wrong_pose: accepted loops whose pose error exceeds ``pose_tolerance_m`` or
             ``pose_tolerance_deg``, whatever their distance class.
+        revisit_error_odometry_m / revisit_error_corrected_m: RMSE over the revisit keyframes of
+            their position relative to the nearest earlier keyframe, against the reference
+            (salsa_core.eval.loops.revisit_errors): how far apart two passes of the same place
+            are drawn, before and after loop closure (m).
     """
 
     ate_odometry_m: float
@@ -53,6 +57,8 @@ class ReplayEvaluation:
     loop_pose_error_median_deg: float
     loop_pose_error_max_deg: float
     loops_wrong_pose: int
+    revisit_error_odometry_m: float
+    revisit_error_corrected_m: float
 
     def as_dict(self) -> dict:
         return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in asdict(self).items()}
@@ -108,6 +114,10 @@ def evaluate_replay(
         tolerance_m=pose_tolerance_m,
         tolerance_deg=pose_tolerance_deg,
     )
+    revisit = {
+        name: revisit_errors(ground_truth, poses, run.keyframe_stamps, radius_m=true_radius_m, exclusion_s=exclusion_s)
+        for name, poses in (("odometry", run.keyframe_odometry), ("corrected", run.keyframe_poses))
+    }
     return ReplayEvaluation(
         ate_odometry_m=odometry.ate.translation_m.rmse,
         ate_corrected_m=corrected.ate.translation_m.rmse,
@@ -121,4 +131,10 @@ def evaluate_replay(
         revisits_closed=loops.num_revisits_closed,
         loop_recall=loops.recall,
         **pose_errors.summary(),
+        revisit_error_odometry_m=_rms(revisit["odometry"]),
+        revisit_error_corrected_m=_rms(revisit["corrected"]),
     )
+
+
+def _rms(values: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(values**2))) if values.size else 0.0
