@@ -95,7 +95,7 @@ def test_help_lists_every_command():
 
 def test_simulate_writes_a_bag_and_ground_truth(sim_dir):
     assert (sim_dir / "bag" / "metadata.yaml").is_file()
-    assert len(read_tum(sim_dir / "ground_truth.tum")) == 136
+    assert len(read_tum(sim_dir / "ground_truth.tum")) == 136 + 1  # every sweep start, and the last sweep's end
     assert yaml.safe_load((sim_dir / "simulation.yaml").read_text())["sensor"]["beams"] == 16
 
 

@@ -74,6 +74,14 @@ class SimulatedSequence:
         pattern_time = stamp - self.config.start_time_s  # small numbers keep the rosette phase exact
         return render_scan(self.scene, self.sensor, self.trajectory, stamp, self.config.noise, rng, stamp, self.config.frame_id, pattern_time)
 
+    def ground_truth(self) -> list[StampedPose]:
+        """T_world_sensor at every sweep's first and last firing (time order, no duplicates), so
+        that poses stamped at either end of a sweep find their reference (KISS-ICP's hold at
+        the last firing)."""
+        times = np.sort(np.concatenate([self.stamps, self.stamps + self.sensor.period_s]))
+        times = times[np.concatenate([[True], np.diff(times) > 1e-6])]
+        return [StampedPose(float(t), T) for t, T in zip(times, self.trajectory.pose_at(times))]
+
     def clouds(self) -> Iterator[PointCloud]:
         """Every scan in order."""
         for index in range(len(self)):
@@ -132,7 +140,7 @@ class SequenceFiles:
 
     Attributes:
         bag: ROS 2 bag folder (PointCloud2 on /points, nav_msgs/Odometry on /ground_truth).
-        ground_truth_tum: TUM trajectory of T_world_sensor at the scan stamps.
+        ground_truth_tum: TUM trajectory of T_world_sensor at every sweep's first and last firing.
         revisits_csv: one row per true revisit pair.
         config_yaml: the effective SimulationConfig.
     """
@@ -178,7 +186,7 @@ def write_sequence(sequence: SimulatedSequence, out_dir: str | Path, storage: Ba
                 logger.info("rendered %d / %d scans", index + 1, len(sequence))
     files = SequenceFiles(
         bag=out / "bag",
-        ground_truth_tum=write_tum(out / "ground_truth.tum", [StampedPose(float(t), T) for t, T in zip(sequence.stamps, sequence.poses)]),
+        ground_truth_tum=write_tum(out / "ground_truth.tum", sequence.ground_truth()),
         revisits_csv=write_revisits_csv(out / "revisits.csv", sequence.revisits, sequence.stamps),
         config_yaml=dump_config(config, out / "simulation.yaml"),
     )
