@@ -7,6 +7,10 @@ processes on shared cores); the process's peak resident memory; and training for
 per cloud. Weights are random (the cost does not depend on their values). On shared cores, two
 torch threads can be many times slower than one: compare with the load average printed.
 
+OMP_WAIT_POLICY defaults to PASSIVE here (set before torch is imported): with OpenMP's default
+spinning, two threads on two cores shared with other processes wait for each other at every
+parallel region. Rerun with OMP_WAIT_POLICY=ACTIVE to see the difference.
+
 Run:  .venv/bin/python bench/bench_descriptor.py [--threads 2 1] [--repeats 5]
 """
 
@@ -14,6 +18,8 @@ from __future__ import annotations
 
 import argparse
 import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads its OpenMP runtime
 import resource
 import statistics
 import sys
@@ -122,7 +128,10 @@ def main(argv: list[str] | None = None) -> None:
     datasets = {"kitti00 (real, HDL-64E)": kitti_scans(), "simulated HDL-64E city": simulated_scans()}
     model = build_model(seed=0).eval()
     baseline = peak_rss_mb()
-    print(f"cpu: {os.cpu_count()} logical cores, load average {os.getloadavg()[0]:.2f} (other processes share the cores)")
+    print(
+        f"cpu: {os.cpu_count()} logical cores, load average {os.getloadavg()[0]:.2f} (other processes share the cores), "
+        f"OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']}, torch {torch.__version__}"
+    )
     for threads in args.threads:
         torch.set_num_threads(threads)
         for name, scans in datasets.items():

@@ -132,3 +132,29 @@ def test_invalid_coordinates_are_refused():
         SparseLevel(torch.tensor([[-1, 0, 0]]), torch.zeros(1, dtype=torch.int64), torch.zeros(1, 3), 1)
     with pytest.raises(ValueError, match="fit the key"):
         SparseLevel(torch.tensor([[1 << 20, 0, 0]]), torch.zeros(1, dtype=torch.int64), torch.zeros(1, 3), 1)
+
+
+def test_neighbour_maps_are_built_once_per_level_and_reused(monkeypatch):
+    from salsa_core.descriptor.model import SalsaModelConfig, VoxelBatch, build_model
+    from salsa_core.descriptor.preprocess import voxelize
+
+    calls = {"neighbours": 0, "downsample": 0}
+    neighbours, downsampled = SparseLevel._neighbours, SparseLevel._downsampled.func
+
+    def counted_neighbours(self):
+        calls["neighbours"] += 1
+        return neighbours(self)
+
+    def counted_downsampled(self):
+        calls["downsample"] += 1
+        return downsampled(self)
+
+    monkeypatch.setattr(SparseLevel, "_neighbours", counted_neighbours)
+    monkeypatch.setattr(SparseLevel, "_downsampled", sparse_tensor.cached_property(counted_downsampled))
+    SparseLevel._downsampled.__set_name__(SparseLevel, "_downsampled")
+    points = torch.rand((2000, 3), generator=torch.Generator().manual_seed(2)) * torch.tensor([30.0, 30.0, 4.0]) - torch.tensor([15.0, 15.0, 1.0])
+    model = build_model(SalsaModelConfig(channels=(16, 32, 64), head_dim=8, num_tokens=32, mixer_tokens=8, pca_dim=16)).train()
+    output = model(VoxelBatch.from_clouds([voxelize(points)]))
+    assert calls == {"neighbours": 3, "downsample": 2}  # 3 levels, each map once, for 4+ convolutions per level
+    output.local_features.sum().backward()  # the backward pass reuses the same maps
+    assert calls == {"neighbours": 3, "downsample": 2}

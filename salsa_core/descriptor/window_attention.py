@@ -79,10 +79,6 @@ class WindowPartition:
     table_length: int
 
     @property
-    def num_points(self) -> int:
-        return int(self.restore.shape[0])
-
-    @property
     def cell_axes(self) -> int:
         return int(self.cells.shape[1])
 
