@@ -1,0 +1,166 @@
+"""LoopClosurePipeline end to end on simulated drives: loops at true revisits, no false loop,
+drift removed; the corridor's repeated bays; threaded == inline; sessions saved and reloaded."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+
+import numpy as np
+import pytest
+
+from salsa_core.config import load_config
+from salsa_core.eval.replay_metrics import evaluate_replay
+from salsa_core.geometry import invert_transform
+from salsa_core.pipeline import LoopClosurePipeline
+from salsa_core.replay import replay
+from salsa_core.sim import simulate_sequence, simulation_preset
+from salsa_core.session import SessionFileError
+
+SHORT_DRIVE = {"max_scans": 150, "sensor": {"columns": 512}}
+"""The demo world's first 15 s (no revisit), cheap enough for the session and threading tests."""
+
+
+def _config(**overrides):
+    # The simulator stamps each cloud at its sweep's first firing.
+    return load_config(None, {"stamp_reference": "sweep_start", **overrides})
+
+
+@pytest.fixture(scope="module")
+def demo_run():
+    """The built-in demo drive (3 minutes, 16 beams, same- and opposite-direction revisits)
+    replayed with the default (Scan Context + ICP) pipeline."""
+    sequence = simulate_sequence(simulation_preset("demo"))
+    with LoopClosurePipeline(_config(threaded=True, queue_full="wait")) as pipeline:
+        run = replay(pipeline, sequence.clouds(), total=len(sequence), progress=False)
+    return run, evaluate_replay(run, sequence.ground_truth())
+
+
+def test_demo_loops_close_true_revisits_only(demo_run):
+    run, evaluation = demo_run
+    assert not run.skipped
+    assert evaluation.revisits > 0
+    assert evaluation.loops_true > 0
+    assert evaluation.loop_recall >= 0.5, evaluation
+    assert evaluation.loops_false == 0, evaluation
+    assert evaluation.loops_wrong_pose == 0, evaluation
+
+
+def test_demo_loop_closure_removes_drift(demo_run):
+    """The 16-beam odometry drifts about 1 m, mostly in height. Loop closure draws the two passes
+    of a street on top of each other (the revisit offset) and lowers the ATE; it cannot undo the
+    height drift of stretches that are never revisited, so the ATE falls less than the offset."""
+    _, evaluation = demo_run
+    assert evaluation.ate_odometry_m > 0.5 and evaluation.revisit_error_odometry_m > 0.5, "the demo must drift for this test to mean anything"
+    assert evaluation.revisit_error_corrected_m < 0.3 * evaluation.revisit_error_odometry_m, evaluation
+    assert evaluation.ate_corrected_m < 0.9 * evaluation.ate_odometry_m, evaluation
+
+
+@pytest.mark.parametrize("descriptor", ["scan_context"])
+def test_corridor_repeated_bays_give_no_false_loop(descriptor):
+    """Three passes through identical bays (6 m apart): every bay looks like the others. A false
+    loop here is a registration onto the wrong bay, which the loop pose error exposes."""
+    overrides = {"sensor": {"columns": 512}}
+    sequence = simulate_sequence(simulation_preset("corridor", overrides))
+    with LoopClosurePipeline(_config(descriptor=descriptor)) as pipeline:
+        run = replay(pipeline, sequence.clouds(), total=len(sequence), progress=False)
+    evaluation = evaluate_replay(run, sequence.ground_truth(), true_radius_m=2.0, false_radius_m=6.0)
+    assert any(not d.accepted for d in run.decisions), "the corridor must propose aliased candidates"
+    assert evaluation.loops_false == 0, evaluation
+    assert evaluation.loops_wrong_pose == 0, evaluation
+
+
+@pytest.fixture(scope="module")
+def short_drive():
+    return simulate_sequence(simulation_preset("demo", SHORT_DRIVE))
+
+
+def _clouds(sequence, time_shift_s: float = 0.0):
+    for cloud in sequence.clouds():
+        yield dataclasses.replace(cloud, stamp=cloud.stamp + time_shift_s)
+
+
+def test_threaded_equals_inline(short_drive):
+    runs = []
+    for threaded in (False, True):
+        with LoopClosurePipeline(_config(threaded=threaded, queue_full="wait")) as pipeline:
+            runs.append(replay(pipeline, _clouds(short_drive), progress=False))
+    inline, threaded = runs
+    np.testing.assert_allclose(inline.T_odom_sensor, threaded.T_odom_sensor)
+    assert inline.keyframe_stamps == threaded.keyframe_stamps
+    assert [(d.candidate.query_id, d.candidate.match_id, d.accepted) for d in inline.decisions] == [
+        (d.candidate.query_id, d.candidate.match_id, d.accepted) for d in threaded.decisions
+    ]
+    for kf, T in inline.keyframe_poses.items():
+        np.testing.assert_allclose(threaded.keyframe_poses[kf], T, atol=1e-9)
+
+
+class _SlowExtractor:
+    """Wraps the real extractor and sleeps, so the worker falls behind."""
+
+    def __init__(self, inner, delay_s: float):
+        self.inner, self.delay_s = inner, delay_s
+
+    def compute(self, points):
+        time.sleep(self.delay_s)
+        return self.inner.compute(points)
+
+
+def test_a_full_queue_drops_keyframes_with_a_warning(short_drive, caplog):
+    from salsa_core.factories import make_extractor
+
+    config = _config(threaded=True, queue_size=1, queue_full="drop", keyframes={"min_distance_m": 0.0})
+    with caplog.at_level(logging.WARNING, logger="salsa_core.pipeline"):
+        with LoopClosurePipeline(config, extractor=_SlowExtractor(make_extractor(config), 0.5)) as pipeline:
+            for cloud in list(short_drive.clouds())[:20]:
+                pipeline.process_scan(cloud.points, cloud.times, cloud.stamp)
+        stats = pipeline.stats()  # after close: the queued keyframes are done
+    assert stats.keyframes_dropped > 0
+    assert stats.keyframes + stats.keyframes_dropped == 20
+    assert any("dropped keyframe" in r.getMessage() for r in caplog.records)
+
+
+def test_saved_session_relocalises_a_second_drive(short_drive, tmp_path):
+    """Session 0 drives the route and is saved; a new pipeline loads it and drives the same route
+    again (new sensor noise, an hour later): its keyframes close loops against session 0 with the
+    true relative pose, and the second drive ends up in session 0's map frame."""
+    path = tmp_path / "map.salsa"
+    with LoopClosurePipeline(_config()) as first:
+        first_run = replay(first, _clouds(short_drive), progress=False)
+        first.save(path)
+
+    second_drive = simulate_sequence(simulation_preset("demo", {**SHORT_DRIVE, "noise_seed": 1}))
+    with LoopClosurePipeline.load(path, _config()) as second:
+        assert set(second.keyframe_stamps()) == set(first_run.keyframe_stamps)
+        second_run = replay(second, _clouds(second_drive, 3600.0), progress=False)
+        poses = second.corrected_keyframe_poses()
+
+    cross = [d for d in second_run.decisions if d.accepted and d.candidate.match_id in first_run.keyframe_stamps]
+    assert len(cross) >= 3, "the second drive must relocalise against the saved session"
+    new_ids = sorted(set(second_run.keyframe_stamps) - set(first_run.keyframe_stamps))
+    assert new_ids and min(new_ids) > max(first_run.keyframe_stamps), "keyframe ids stay unique across sessions"
+
+    def true_pose(stamp: float, shift: float) -> np.ndarray:
+        """Ground truth at a keyframe stamp: both drives share the world frame and the route."""
+        return short_drive.trajectory.pose_at(np.array([stamp - shift]))[0]
+
+    errors = []
+    for old in sorted(first_run.keyframe_stamps)[::5]:
+        for new in new_ids[::5]:
+            T_true = invert_transform(true_pose(first_run.keyframe_stamps[old], 0.0)) @ true_pose(second_run.keyframe_stamps[new], 3600.0)
+            T_est = invert_transform(poses[old]) @ poses[new]
+            errors.append(np.linalg.norm(T_true[:3, 3] - T_est[:3, 3]))
+    assert np.median(errors) < 0.5, f"median relative position error {np.median(errors):.2f} m between the sessions"
+
+
+def test_a_damaged_session_file_is_refused(short_drive, tmp_path):
+    path = tmp_path / "map.salsa"
+    with LoopClosurePipeline(_config()) as pipeline:
+        for cloud in list(short_drive.clouds())[:30]:
+            pipeline.process_scan(cloud.points, cloud.times, cloud.stamp)
+        pipeline.save(path)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(SessionFileError):
+        LoopClosurePipeline.load(path, _config())
