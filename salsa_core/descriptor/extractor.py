@@ -38,8 +38,9 @@ class DescriptorExtractor:
 
     ``config.num_threads`` sets torch's intra-op threads for the whole process. On cores shared
     with other busy processes one thread is faster than two (OpenMP threads wait for each other);
-    two threads need ``OMP_WAIT_POLICY=PASSIVE`` in the environment before torch is imported
-    (bench/bench_descriptor.py, KITTI, load ~5: 9.9 s per scan with the default spinning, 0.31 s passive).
+    two threads need ``OMP_WAIT_POLICY=PASSIVE`` in the environment before torch is imported, which
+    importing salsa_core sets unless the environment says otherwise (bench/bench_descriptor.py,
+    KITTI, load ~5: 9.9 s per scan with the default spinning, 0.31 s passive).
     """
 
     def __init__(self, config: SalsaConfig | str | Path | None = None, device: str | torch.device | None = None) -> None:
