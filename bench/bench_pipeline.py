@@ -10,7 +10,7 @@ verifier; the keyframe stages run on the worker thread, as in the node). Prints:
 - process CPU ms per scan (all threads; less sensitive to other load on shared cores);
 - the load average, so a noisy figure can be recognised as such.
 
-Run:  .venv/bin/python bench/bench_pipeline.py [--seconds 60] [--columns 1024] [--descriptor scan_context]
+Run:  .venv/bin/python bench/bench_pipeline.py [--seconds 90] [--columns 1024] [--descriptor scan_context]
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ COMMAND = ".venv/bin/python bench/bench_pipeline.py"
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seconds", type=float, default=60.0, help="drive length (s of sensor time)")
+    parser.add_argument("--seconds", type=float, default=90.0, help="drive length (s of sensor time; the demo city needs about 90 s for its revisits)")
     parser.add_argument("--columns", type=int, default=1024, help="firings per revolution of the 64-beam sensor")
     parser.add_argument("--descriptor", choices=["scan_context", "salsa"], default="scan_context")
     args = parser.parse_args(argv)
