@@ -44,6 +44,8 @@ class PipelineStats:
         keyframes_dropped: keyframes dropped because the worker queue was full.
         loops_accepted / loops_rejected: verification outcomes so far.
         stage_ms: median latency per stage over the last 100 calls (ms).
+        database_bytes_per_keyframe: descriptor database memory per entry (B; the keyframes'
+            points for verification are held beside it and not counted).
     """
 
     scans: int
@@ -53,6 +55,7 @@ class PipelineStats:
     loops_accepted: int
     loops_rejected: int
     stage_ms: dict[str, float] = field(default_factory=dict)
+    database_bytes_per_keyframe: float = 0.0
 
 
 @dataclass
@@ -278,6 +281,7 @@ class LoopClosurePipeline:
             loops_accepted=self._accepted,
             loops_rejected=self._rejected,
             stage_ms={s: float(np.median(v)) for s, v in self._latency.items() if v},
+            database_bytes_per_keyframe=self._database.bytes_per_keyframe(),
         )
 
     # --- lifecycle -----------------------------------------------------------------------

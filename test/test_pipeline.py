@@ -94,6 +94,8 @@ def test_threaded_equals_inline(short_drive):
     ]
     for kf, T in inline.keyframe_poses.items():
         np.testing.assert_allclose(threaded.keyframe_poses[kf], T, atol=1e-9)
+    # Scan Context: 20 x 60 float32 bins + a 20-d ring key per keyframe, plus the index row.
+    assert 20 * 60 * 4 < inline.stats.database_bytes_per_keyframe < 20 * 60 * 4 * 4
 
 
 class _SlowExtractor:
