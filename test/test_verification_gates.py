@@ -48,14 +48,22 @@ def test_far_predictions_are_rejected_before_registration():
     assert prediction_failure(None, IcpGatesConfig(max_predicted_distance_m=1.0), {}) is None
 
 
-def test_icp_verifier_skips_registration_of_far_predictions():
+def test_icp_verifier_skips_registration_of_far_predictions(monkeypatch):
+    from salsa_core.verification import icp
     from salsa_core.verification.icp_verifier import IcpVerifier
 
-    query, match = keyframe(1, np.zeros((0, 3))), keyframe(0, np.zeros((0, 3)))
+    prepared = []
+    real_prepare = icp.prepare_target
+    monkeypatch.setattr(icp, "prepare_target", lambda points, config: prepared.append(len(points)) or real_prepare(points, config))
+    points = np.random.default_rng(0).uniform(-20.0, 20.0, (2000, 3))
+    query, match = keyframe(1, points), keyframe(0, points)
     decision, = IcpVerifier(gates=IcpGatesConfig(max_predicted_distance_m=25.0)).verify(
         query, [(match, candidate(1, 0))], [make_transform(translation=[40.0, 0.0, 0.0])]
     )
     assert not decision.accepted and decision.failure.gate == "max_predicted_distance_m"
+    assert prepared == [], "no candidate reached ICP: the query's KD-tree and normals must not be built"
+    IcpVerifier().verify(query, [(match, candidate(1, 0, yaw_rad=0.0))], [np.eye(4)])
+    assert prepared == [2000]
 
 
 def test_consistent_candidates_stay_accepted():

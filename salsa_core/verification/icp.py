@@ -111,6 +111,25 @@ def prepare_target(points: np.ndarray, config: IcpConfig) -> IcpTarget:
     return IcpTarget(points, tree, normals)
 
 
+class LazyTarget:
+    """A query's ICP target, prepared on first use and then reused for every candidate: queries
+    whose candidates all fail the gates checked before registration never pay for the KD-tree
+    and the normals.
+
+    ``get()`` returns the IcpTarget of ``points`` (M, 3) (m, query sensor frame), or None when
+    there are no points.
+    """
+
+    def __init__(self, points: np.ndarray, config: IcpConfig):
+        self._points, self._config = points, config
+        self._target: IcpTarget | None = None
+
+    def get(self) -> IcpTarget | None:
+        if self._target is None and len(self._points):
+            self._target = prepare_target(self._points, self._config)
+        return self._target
+
+
 def _point_to_plane_step(source: np.ndarray, target: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """(4, 4) linearised update minimising sum ((dT s - t) . n)^2 for (n, 3) matched arrays."""
     residual = np.einsum("ij,ij->i", source - target, normals)

@@ -4,7 +4,7 @@ Pose convention: the descriptor's ``yaw_rad`` is the yaw of ``T_match_query`` (r
 the sensor z axis taking query-sensor points into the match sensor frame). ICP starts from
 ``T_match_query = [Rz(yaw_rad) | 0]``; without a hint it starts from ``icp.yaw_seeds`` yaws evenly
 spaced over 360 deg and keeps the one with the largest overlap. The query is ICP's fixed cloud
-(KD-tree and normals built once per query); each candidate's points move onto it
+(KD-tree and normals built once per query, when a candidate first needs them); each candidate's points move onto it
 (salsa_core.verification.icp.refine_match_pose).
 """
 
@@ -19,7 +19,7 @@ from salsa_core.config.verification import IcpConfig, IcpGatesConfig
 from salsa_core.geometry import make_transform, yaw_matrix
 from salsa_core.types import GateFailure, Keyframe, LoopCandidate, LoopDecision
 from salsa_core.verification.gates import alignment_failure, ambiguity_check, odometry_failure, per_candidate_odometry, prediction_failure
-from salsa_core.verification.icp import IcpTarget, prepare_source, prepare_target, refine_match_pose
+from salsa_core.verification.icp import LazyTarget, prepare_source, refine_match_pose
 
 logger = logging.getLogger(__name__)
 
@@ -51,16 +51,17 @@ class IcpVerifier:
         priors = per_candidate_odometry(T_match_query_odom, len(candidates))
         if not candidates:
             return []
-        fixed = prepare_target(query.points, self.icp) if len(query.points) else None
+        fixed = LazyTarget(query.points, self.icp)
         decisions = [self._verify_one(fixed, match, candidate, prior) for (match, candidate), prior in zip(candidates, priors)]
         return ambiguity_check(decisions, [match for match, _ in candidates], priors, self.gates)
 
-    def _verify_one(self, fixed: IcpTarget | None, match: Keyframe, candidate: LoopCandidate, prior: np.ndarray | None) -> LoopDecision:
+    def _verify_one(self, query_target: LazyTarget, match: Keyframe, candidate: LoopCandidate, prior: np.ndarray | None) -> LoopDecision:
         scores: dict[str, float] = {}
         failure = prediction_failure(prior, self.gates, scores)
         if failure is not None:
             return LoopDecision(candidate, False, None, scores, failure)
         moving = prepare_source(match.points, self.icp)
+        fixed = query_target.get()
         if fixed is None or len(moving) == 0:
             failure = GateFailure("min_correspondences", 0.0, float(self.gates.min_correspondences))
             return LoopDecision(candidate, False, None, {"icp_correspondences": 0.0}, failure)

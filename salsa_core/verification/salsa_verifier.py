@@ -10,7 +10,7 @@ candidates: ``max_ambiguity_m`` (accepted candidates must agree on where the que
 
 ``T_match_query`` maps query-sensor points into the match sensor frame: RANSAC aligns the query's
 keypoints to the match's, and ICP refines that pose on the keyframes' points (the query is ICP's
-fixed cloud, prepared once per query; each candidate's points move onto it).
+fixed cloud, prepared once per query when a candidate first reaches ICP; each candidate's points move onto it).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from salsa_core.config.verification import IcpConfig, IcpGatesConfig, RansacConf
 from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
 from salsa_core.types import GateFailure, Keyframe, LoopCandidate, LoopDecision
 from salsa_core.verification.gates import alignment_failure, ambiguity_check, odometry_failure, per_candidate_odometry, prediction_failure
-from salsa_core.verification.icp import IcpTarget, prepare_source, prepare_target, refine_match_pose
+from salsa_core.verification.icp import LazyTarget, prepare_source, refine_match_pose
 from salsa_core.verification.matching import mutual_nearest_neighbours, normalize_features
 from salsa_core.verification.sampling import uniform_subsample
 from salsa_core.verification.ransac import RansacResult, ransac_pose
@@ -97,7 +97,7 @@ class SalsaVerifier:
             [d.keypoints for d in match_descriptors],
             [d.local_features for d in match_descriptors],
         )
-        fixed = prepare_target(query.points, self.icp) if len(query.points) else None
+        fixed = LazyTarget(query.points, self.icp)
         order = sgv.ranking()
         decisions = []
         for position, index in enumerate(order):
@@ -138,7 +138,7 @@ class SalsaVerifier:
         candidate: LoopCandidate,
         query: SalsaDescriptor,
         match: SalsaDescriptor,
-        fixed: IcpTarget | None,
+        query_target: LazyTarget,
         match_keyframe: Keyframe,
         prior: np.ndarray | None,
         scores: dict[str, float],
@@ -159,6 +159,7 @@ class SalsaVerifier:
             failure = GateFailure("min_inlier_ratio", ransac.inlier_ratio, self.gates.min_inlier_ratio)
             return LoopDecision(candidate, False, T_ransac, scores, failure)
         moving = prepare_source(match_keyframe.points, self.icp)
+        fixed = query_target.get()
         if fixed is None or len(moving) == 0:
             failure = GateFailure("min_correspondences", 0.0, float(self.icp_gates.min_correspondences))
             return LoopDecision(candidate, False, T_ransac, scores, failure)
