@@ -72,7 +72,7 @@ class Keyframe:
     """A scan kept for place recognition and the pose graph.
 
     Attributes:
-        id: keyframe index, 0-based, increasing in time within a session.
+        id: keyframe index, 0-based, increasing in time and unique across sessions (a loaded session's ids are kept; new keyframes continue after its largest).
         stamp: seconds.
         T_odom_sensor: (4, 4) float64 odometry pose of the sensor at ``stamp``.
         points: (M, 3) float32 deskewed points subsampled for verification, sensor frame, metres.
