@@ -3,6 +3,7 @@ played at 10 Hz into the node running in its own process (loopback, private ROS 
 scan-in -> odometry-out latency (median, p95), scans dropped, and keyframe -> loop latency.
 
 Rerun: .venv/bin/python bench/bench_node.py [--scans 1000] [--columns 1024] [--rate-hz 10] [--descriptor scan_context]
+       [--worker inline|thread|process]
 """
 
 from __future__ import annotations
@@ -40,6 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--columns", type=int, default=1024, help="firings per revolution of the 64-beam sensor (default 1024)")
     parser.add_argument("--rate-hz", type=float, default=10.0, help="publishing rate (default 10)")
     parser.add_argument("--descriptor", default="scan_context", choices=("scan_context", "salsa"))
+    parser.add_argument("--worker", default=None, choices=("inline", "thread", "process"),
+                        help="the node's keyframe worker (default: the node's default)")
     args = parser.parse_args(argv)
 
     t0 = time.perf_counter()
@@ -53,8 +56,11 @@ def main(argv: list[str] | None = None) -> int:
 
     log = Path(tempfile.mkdtemp(prefix="bench_node_")) / "node.log"
     with log.open("w") as handle:
+        parameters = {"qos_reliability": "reliable", "qos_depth": 100, "descriptor": args.descriptor, "diagnostics_period_s": 1.0}
+        if args.worker:
+            parameters["worker"] = args.worker
         node = spawn_loop_node(
-            {"qos_reliability": "reliable", "qos_depth": 100, "descriptor": args.descriptor, "diagnostics_period_s": 1.0},
+            parameters,
             DOMAIN_ID,
             handle,
         )
@@ -93,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"node log: {log}")
     print(
         f"rerun: {sys.executable} bench/bench_node.py --scans {args.scans} --columns {args.columns} "
-        f"--rate-hz {args.rate_hz} --descriptor {args.descriptor}"
+        f"--rate-hz {args.rate_hz} --descriptor {args.descriptor}" + (f" --worker {args.worker}" if args.worker else "")
     )
     return 0
 

@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     clouds = list(sequence.clouds())
     points = sum(len(c) for c in clouds) / len(clouds)
-    config = load_config(None, {"descriptor": args.descriptor, "threaded": True, "queue_full": "wait", "stamp_reference": "sweep_start"})
+    config = load_config(None, {"descriptor": args.descriptor, "worker": "thread", "queue_full": "wait", "stamp_reference": "sweep_start"})
 
     cpu_start = time.process_time()
     with LoopClosurePipeline(config) as pipeline:

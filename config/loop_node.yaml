@@ -18,7 +18,7 @@
     diagnostics_period_s: 1.0
     warn_throttle_s: 5.0
     descriptor: scan_context
-    threaded: true
+    worker: process
     queue_size: 4
     queue_full: drop
     stamp_reference: sweep_end

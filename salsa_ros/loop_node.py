@@ -1,7 +1,7 @@
 """`loop_node`: PointCloud2 in; odometry, corrected odometry, path, loop markers, TF and diagnostics out.
 
 A thin adapter around ``salsa_core.pipeline.LoopClosurePipeline``: the scan callback decodes the
-cloud and runs odometry (the pipeline's keyframe work runs on its worker thread), then publishes
+cloud and runs odometry (the pipeline's keyframe work runs on its worker, parameter ``worker``), then publishes
 odometry and TF. Services ``~/save_session`` and ``~/reset`` (std_srvs/Trigger), the diagnostics
 timer and the map timer (``~/path`` and ``~/loop_closures`` once the worker has optimised a new
 keyframe or decided a loop) run in their own callback group, so they answer while a scan is being

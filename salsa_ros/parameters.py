@@ -234,8 +234,10 @@ def config_values(config: BaseModel, specs: Sequence[ParameterSpec]) -> dict[str
     return values
 
 
-NODE_PIPELINE_DEFAULTS = PipelineConfig(threaded=True)
-"""The pipeline defaults of the node: keyframe work on the worker thread, never in the callback."""
+NODE_PIPELINE_DEFAULTS = PipelineConfig(worker="process")
+"""The pipeline defaults of the node: keyframe work in a worker process, never in the callback (a
+worker thread shares the GIL that KISS-ICP holds while it registers: bench/bench_node.py measured
+scan-in -> odometry-out median 2469 ms with the thread, 517.7 ms with the process, 64 x 1024)."""
 
 
 def node_specs() -> list[ParameterSpec]:

@@ -1,4 +1,4 @@
-"""The pipeline as the node runs it (``threaded=True``): a stalled keyframe worker never stalls
+"""The pipeline as the node runs it (a keyframe worker thread): a stalled keyframe worker never stalls
 odometry, and keyframes that overflow the bounded queue are dropped with a counter and a throttled
 warning, never silently."""
 
@@ -33,9 +33,9 @@ class StalledExtractor:
 
 
 def test_a_stalled_worker_drops_keyframes_with_a_counter_and_one_warning(caplog):
-    config = NODE_PIPELINE_DEFAULTS.model_copy(update={"queue_size": QUEUE_SIZE})
+    config = NODE_PIPELINE_DEFAULTS.model_copy(update={"queue_size": QUEUE_SIZE, "worker": "thread"})  # the stalled extractor holds Events
     config = config.model_copy(update={"keyframes": config.keyframes.model_copy(update={"min_distance_m": 0.0})})  # every scan
-    assert config.threaded and config.queue_full == "drop"
+    assert NODE_PIPELINE_DEFAULTS.worker != "inline" and config.queue_full == "drop"
     extractor = StalledExtractor(config)
     pipeline = LoopClosurePipeline(config, extractor=extractor)
     world = room_points()

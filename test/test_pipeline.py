@@ -1,10 +1,13 @@
 """LoopClosurePipeline end to end on simulated drives: loops at true revisits, no false loop,
-drift removed; the corridor's repeated bays; threaded == inline; sessions saved and reloaded."""
+drift removed; the corridor's repeated bays; inline == thread == process workers; sessions saved and
+reloaded; a dead worker process is an error, not a hang."""
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+import os
+import signal
 import time
 
 import numpy as np
@@ -13,7 +16,7 @@ import pytest
 from salsa_core.config import load_config
 from salsa_core.eval.replay_metrics import evaluate_replay
 from salsa_core.geometry import invert_transform
-from salsa_core.pipeline import LoopClosurePipeline
+from salsa_core.pipeline import KeyframeWorkerError, LoopClosurePipeline
 from salsa_core.replay import replay
 from salsa_core.sim import simulate_sequence, simulation_preset
 from salsa_core.session import SessionFileError
@@ -32,7 +35,7 @@ def demo_run():
     """The built-in demo drive (3 minutes, 16 beams, same- and opposite-direction revisits)
     replayed with the default (Scan Context + ICP) pipeline."""
     sequence = simulate_sequence(simulation_preset("demo"))
-    with LoopClosurePipeline(_config(threaded=True, queue_full="wait")) as pipeline:
+    with LoopClosurePipeline(_config(worker="thread", queue_full="wait")) as pipeline:
         run = replay(pipeline, sequence.clouds(), total=len(sequence), progress=False)
     return run, evaluate_replay(run, sequence.ground_truth())
 
@@ -81,21 +84,29 @@ def _clouds(sequence, time_shift_s: float = 0.0):
         yield dataclasses.replace(cloud, stamp=cloud.stamp + time_shift_s)
 
 
-def test_threaded_equals_inline(short_drive):
-    runs = []
-    for threaded in (False, True):
-        with LoopClosurePipeline(_config(threaded=threaded, queue_full="wait")) as pipeline:
-            runs.append(replay(pipeline, _clouds(short_drive), progress=False))
-    inline, threaded = runs
-    np.testing.assert_allclose(inline.T_odom_sensor, threaded.T_odom_sensor)
-    assert inline.keyframe_stamps == threaded.keyframe_stamps
-    assert [(d.candidate.query_id, d.candidate.match_id, d.accepted) for d in inline.decisions] == [
-        (d.candidate.query_id, d.candidate.match_id, d.accepted) for d in threaded.decisions
-    ]
-    for kf, T in inline.keyframe_poses.items():
-        np.testing.assert_allclose(threaded.keyframe_poses[kf], T, atol=1e-9)
+def test_thread_and_process_workers_equal_inline(short_drive):
+    runs = {}
+    for worker in ("inline", "thread", "process"):
+        with LoopClosurePipeline(_config(worker=worker, queue_full="wait")) as pipeline:
+            runs[worker] = replay(pipeline, _clouds(short_drive), progress=False)
+    inline = runs["inline"]
+    assert inline.keyframe_stamps, "the drive must make keyframes"
+    for worker in ("thread", "process"):
+        other = runs[worker]
+        np.testing.assert_allclose(inline.T_odom_sensor, other.T_odom_sensor)
+        assert inline.keyframe_stamps == other.keyframe_stamps, worker
+        assert [(d.candidate.query_id, d.candidate.match_id, d.accepted) for d in inline.decisions] == [
+            (d.candidate.query_id, d.candidate.match_id, d.accepted) for d in other.decisions
+        ], worker
+        assert set(other.keyframe_poses) == set(inline.keyframe_poses), worker
+        for kf, T in inline.keyframe_poses.items():
+            np.testing.assert_allclose(other.keyframe_poses[kf], T, atol=1e-9)
+        assert other.stats.keyframes == inline.stats.keyframes and other.stats.queue_depth == 0, worker
+        assert other.stats.loops_accepted == inline.stats.loops_accepted, worker
+        assert set(other.stats.stage_ms) == set(inline.stats.stage_ms), worker
     # Scan Context: 20 x 60 float32 bins + a 20-d ring key per keyframe, plus the index row.
     assert 20 * 60 * 4 < inline.stats.database_bytes_per_keyframe < 20 * 60 * 4 * 4
+    assert runs["process"].stats.database_bytes_per_keyframe == inline.stats.database_bytes_per_keyframe
 
 
 class _SlowExtractor:
@@ -109,10 +120,11 @@ class _SlowExtractor:
         return self.inner.compute(points)
 
 
-def test_a_full_queue_drops_keyframes_with_a_warning(short_drive, caplog):
+@pytest.mark.parametrize("worker", ["thread", "process"])
+def test_a_full_queue_drops_keyframes_with_a_warning(short_drive, caplog, worker):
     from salsa_core.factories import make_extractor
 
-    config = _config(threaded=True, queue_size=1, queue_full="drop", keyframes={"min_distance_m": 0.0})
+    config = _config(worker=worker, queue_size=1, queue_full="drop", keyframes={"min_distance_m": 0.0})
     with caplog.at_level(logging.WARNING, logger="salsa_core.pipeline"):
         with LoopClosurePipeline(config, extractor=_SlowExtractor(make_extractor(config), 0.5)) as pipeline:
             for cloud in list(short_drive.clouds())[:20]:
@@ -123,17 +135,19 @@ def test_a_full_queue_drops_keyframes_with_a_warning(short_drive, caplog):
     assert any("dropped keyframe" in r.getMessage() for r in caplog.records)
 
 
-def test_saved_session_relocalises_a_second_drive(short_drive, tmp_path):
+@pytest.mark.parametrize("worker", ["inline", "process"])
+def test_saved_session_relocalises_a_second_drive(short_drive, tmp_path, worker):
     """Session 0 drives the route and is saved; a new pipeline loads it and drives the same route
     again (new sensor noise, an hour later): its keyframes close loops against session 0 with the
     true relative pose, and the second drive ends up in session 0's map frame."""
     path = tmp_path / "map.salsa"
-    with LoopClosurePipeline(_config()) as first:
+    with LoopClosurePipeline(_config(worker=worker, queue_full="wait")) as first:
         first_run = replay(first, _clouds(short_drive), progress=False)
         first.save(path)
 
     second_drive = simulate_sequence(simulation_preset("demo", {**SHORT_DRIVE, "noise_seed": 1}))
-    with LoopClosurePipeline.load(path, _config()) as second:
+    with LoopClosurePipeline.load(path, _config(worker=worker, queue_full="wait")) as second:
+        assert second.stats().keyframes == len(first_run.keyframe_stamps)
         assert set(second.keyframe_stamps()) == set(first_run.keyframe_stamps)
         second_run = replay(second, _clouds(second_drive, 3600.0), progress=False)
         poses = second.corrected_keyframe_poses()
@@ -166,3 +180,28 @@ def test_a_damaged_session_file_is_refused(short_drive, tmp_path):
     path.write_bytes(data[: len(data) // 2])
     with pytest.raises(SessionFileError):
         LoopClosurePipeline.load(path, _config())
+
+
+def test_a_killed_worker_process_is_a_clear_error(short_drive):
+    """SIGKILL the worker process: the next calls raise KeyframeWorkerError (none hangs), and close()
+    still returns."""
+    clouds = list(short_drive.clouds())[:10]
+    pipeline = LoopClosurePipeline(_config(worker="process", queue_full="wait", keyframes={"min_distance_m": 0.0}))
+    try:
+        for cloud in clouds[:5]:
+            pipeline.process_scan(cloud.points, cloud.times, cloud.stamp)
+        pipeline.flush()
+        assert pipeline.stats().keyframes == 5
+        os.kill(pipeline._runner.pid, signal.SIGKILL)
+        t0 = time.monotonic()
+        with pytest.raises(KeyframeWorkerError, match="died"):
+            pipeline.corrected_keyframe_poses()
+        assert time.monotonic() - t0 < 10.0
+        with pytest.raises(KeyframeWorkerError, match="died"):
+            pipeline.process_scan(clouds[5].points, clouds[5].times, clouds[5].stamp)
+        with pytest.raises(KeyframeWorkerError):
+            pipeline.save("/nonexistent/never.salsa")
+    finally:
+        t0 = time.monotonic()
+        pipeline.close()
+        assert time.monotonic() - t0 < 10.0

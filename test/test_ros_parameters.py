@@ -112,7 +112,7 @@ def test_every_pipeline_field_is_a_parameter_and_defaults_round_trip():
     assert not names & {s.name for s in node_specs()}
     config = build_config(PipelineConfig, specs, config_values(NODE_PIPELINE_DEFAULTS, specs), "test")
     assert config == NODE_PIPELINE_DEFAULTS
-    assert config.threaded, "the node must run keyframe work on the worker thread by default"
+    assert config.worker != "inline", "the node must run keyframe work off the scan callback by default"
     node = build_config(NodeConfig, node_specs(), config_values(NodeConfig(), node_specs()), "test")
     assert node == NodeConfig()
 

@@ -24,8 +24,12 @@ from salsa_core.config.verification import (
 
 class PipelineConfig(Section):
     descriptor: Literal["scan_context", "salsa"] = Field("scan_context", description="place descriptor used for retrieval")
-    threaded: bool = Field(False, description="run keyframe work (descriptor, retrieval, verification, optimisation) on a worker thread")
-    queue_size: int = Field(4, ge=1, le=1000, description="keyframes waiting for the worker at most")
+    worker: Literal["inline", "thread", "process"] = Field(
+        "inline",
+        description="where keyframe work (descriptor, retrieval, verification, optimisation) runs: inline in the scan call, "
+        "on a worker thread (shares the GIL with odometry) or in a worker process (spawned, its own GIL) behind a queue of queue_size",
+    )
+    queue_size: int = Field(4, ge=1, le=1000, description="keyframes waiting for the worker thread or process at most (count)")
     queue_full: Literal["drop", "wait"] = Field(
         "drop", description="when the worker queue is full: drop the keyframe with a warning (live) or wait for room (offline replay)"
     )

@@ -1,0 +1,352 @@
+"""Where the pipeline's KeyframeBackend runs (``PipelineConfig.worker``):
+
+- ``inline``: on the caller's thread, inside ``process_scan``.
+- ``thread``: on a worker thread behind a bounded queue. KISS-ICP keeps the GIL while it
+  registers, so odometry and the keyframe stages still take turns on one interpreter.
+- ``process``: in a worker process (multiprocessing, ``spawn`` start: never ``fork``, the ROS node
+  has DDS threads) with its own interpreter and GIL. Jobs and requests travel down one FIFO
+  command queue; results, replies and the worker's log records come back on one result queue,
+  read by a listener thread in the parent that keeps the latest BackendSummary and the pending
+  loop decisions. Requests (``call``) are answered after every job queued before them, so
+  ``flush``/``save`` see every keyframe submitted so far. A worker process that dies makes the
+  next call raise ``KeyframeWorkerError`` instead of hanging.
+
+Every runner has ``submit(job, block) -> bool`` (False: the queue was full and ``block`` is
+False), ``call(method, *args)`` (a KeyframeBackend method's result), ``summary()`` and
+``take_decisions()`` (non-blocking), ``queue_depth()``, ``flush()`` and ``close()``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import logging.handlers
+import multiprocessing
+import queue
+import signal
+import threading
+import traceback
+from typing import Any
+
+from salsa_core.config import PipelineConfig
+from salsa_core.keyframe_backend import BackendSummary, KeyframeBackend, KeyframeJob
+from salsa_core.types import LoopDecision
+
+logger = logging.getLogger(__name__)
+
+POLL_S = 0.2
+"""How often a waiting parent thread checks that the worker process is still alive (s)."""
+CLOSE_TIMEOUT_S = 30.0
+"""How long ``close`` waits for a worker process to exit after its queue is done (s)."""
+
+
+class KeyframeWorkerError(RuntimeError):
+    """The keyframe worker process failed to start or died; the pipeline cannot go on."""
+
+
+def _run_job(backend: KeyframeBackend, job: KeyframeJob) -> None:
+    """A worker's keyframe: a failure is logged and the pipeline goes on without the keyframe."""
+    try:
+        backend.process(job)
+    except Exception:
+        logger.exception("keyframe %d failed; the pipeline goes on without it", job.keyframe.id)
+
+
+class InlineRunner:
+    """The backend called directly on the caller's thread (errors propagate to the caller)."""
+
+    def __init__(self, backend: KeyframeBackend):
+        self.backend = backend
+
+    def submit(self, job: KeyframeJob, block: bool) -> bool:
+        self.backend.process(job)
+        return True
+
+    def call(self, method: str, *args: Any) -> Any:
+        return getattr(self.backend, method)(*args)
+
+    def summary(self) -> BackendSummary:
+        return self.backend.summary()
+
+    def take_decisions(self) -> tuple[LoopDecision, ...]:
+        return self.backend.drain_decisions()
+
+    def queue_depth(self) -> int:
+        return 0
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+class ThreadRunner(InlineRunner):
+    """The backend on a daemon worker thread behind a queue of ``queue_size`` keyframes; requests
+    are answered at once from the shared state (under the backend's lock)."""
+
+    def __init__(self, backend: KeyframeBackend, queue_size: int):
+        super().__init__(backend)
+        self._queue: queue.Queue[KeyframeJob | None] = queue.Queue(maxsize=queue_size)
+        self._worker: threading.Thread | None = threading.Thread(target=self._work, name="salsa-keyframes", daemon=True)
+        self._worker.start()
+
+    def _work(self) -> None:
+        while True:
+            job = self._queue.get()
+            try:
+                if job is None:
+                    return
+                _run_job(self.backend, job)
+            finally:
+                self._queue.task_done()
+
+    def submit(self, job: KeyframeJob, block: bool) -> bool:
+        try:
+            self._queue.put(job, block=block)
+        except queue.Full:
+            return False
+        return True
+
+    def queue_depth(self) -> int:
+        return self._queue.qsize()
+
+    def flush(self) -> None:
+        self._queue.join()
+
+    def close(self) -> None:
+        if self._worker is not None:
+            self._queue.put(None)
+            self._worker.join()
+            self._worker = None
+
+
+class _ResultLogHandler(logging.handlers.QueueHandler):
+    """In the worker process: log records go back to the parent on the result queue."""
+
+    def enqueue(self, record: logging.LogRecord) -> None:
+        self.queue.put(("log", record))
+
+
+def _worker_main(config: PipelineConfig, extractor, verifier, commands, results, log_level: int) -> None:
+    """The worker process: build the backend, then serve the command queue in order.
+
+    Commands: a KeyframeJob; ``(request id, method name, args)``; None (finish and exit).
+    Results: ``("ready",)``, ``("init_error", text)``, ``("taken",)`` when a job leaves the queue,
+    ``("job", decisions, summary)`` when it is done, ``("reply", request id, ok, value or
+    exception, summary)``, ``("log", LogRecord)``, ``("closed",)``.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent closes us in order
+    root = logging.getLogger()
+    root.handlers[:] = [_ResultLogHandler(results)]
+    root.setLevel(log_level)
+    try:
+        backend = KeyframeBackend(config, extractor, verifier)
+    except BaseException as error:  # noqa: BLE001: reported to the parent, which raises it
+        results.put(("init_error", f"{type(error).__name__}: {error}\n{traceback.format_exc()}"))
+        return
+    results.put(("ready",))
+    while True:
+        command = commands.get()
+        if command is None:
+            break
+        if isinstance(command, KeyframeJob):
+            results.put(("taken",))
+            _run_job(backend, command)
+            results.put(("job", backend.drain_decisions(), backend.summary()))
+            continue
+        request_id, method, args = command
+        try:
+            reply = ("reply", request_id, True, getattr(backend, method)(*args), backend.summary())
+        except Exception as error:  # noqa: BLE001: raised again in the caller
+            reply = ("reply", request_id, False, error, backend.summary())
+        results.put(reply)
+    results.put(("closed",))
+
+
+class _Request:
+    def __init__(self) -> None:
+        self.done = threading.Event()
+        self.ok = False
+        self.value: Any = None
+
+
+class ProcessRunner:
+    """The backend in a ``spawn``-ed worker process (see the module docstring).
+
+    The extractor/verifier overrides, when given, are pickled into the worker (define their
+    classes at module level); otherwise the worker builds them from ``config``.
+    """
+
+    def __init__(self, config: PipelineConfig, extractor=None, verifier=None):
+        self._queue_size = config.queue_size
+        context = multiprocessing.get_context("spawn")
+        self._commands = context.Queue()
+        self._results = context.Queue()
+        self._process = context.Process(
+            target=_worker_main,
+            args=(config, extractor, verifier, self._commands, self._results, logging.getLogger("salsa_core").getEffectiveLevel()),
+            name="salsa-keyframes",
+            daemon=True,
+        )
+        self._process.start()
+        self._cond = threading.Condition()
+        self._waiting_jobs = 0  # submitted and not yet taken by the worker
+        self._summary = BackendSummary()
+        self._decisions: list[LoopDecision] = []
+        self._requests: dict[int, _Request] = {}
+        self._ids = itertools.count()
+        self._error: KeyframeWorkerError | None = None
+        self._closed = False
+        self._listener = threading.Thread(target=self._listen, name="salsa-keyframes-listener", daemon=True)
+        self._listener.start()
+
+    @property
+    def pid(self) -> int | None:
+        """The worker process id."""
+        return self._process.pid
+
+    # --- the listener thread -------------------------------------------------------------
+
+    def _listen(self) -> None:
+        while True:
+            try:
+                message = self._results.get(timeout=POLL_S)
+            except queue.Empty:
+                if not self._process.is_alive():
+                    self._fail(f"the keyframe worker process (pid {self._process.pid}) died (exit code {self._process.exitcode})")
+                    return
+                continue
+            except (EOFError, OSError) as error:
+                self._fail(f"lost the keyframe worker process (pid {self._process.pid}): {error}")
+                return
+            kind = message[0]
+            if kind == "log":
+                record = message[1]
+                logging.getLogger(record.name).handle(record)
+            elif kind == "taken":
+                with self._cond:
+                    self._waiting_jobs -= 1
+                    self._cond.notify_all()
+            elif kind == "job":
+                with self._cond:
+                    self._decisions.extend(message[1])
+                    self._summary = message[2]
+            elif kind == "reply":
+                _, request_id, ok, value, summary = message
+                with self._cond:
+                    self._summary = summary
+                    request = self._requests.pop(request_id)
+                request.ok, request.value = ok, value
+                request.done.set()
+            elif kind == "init_error":
+                self._fail(f"the keyframe worker process failed to start: {message[1]}")
+                return
+            elif kind == "closed":
+                return
+
+    def _fail(self, reason: str) -> None:
+        with self._cond:
+            if self._error is None:
+                self._error = KeyframeWorkerError(reason)
+                if not self._closed:
+                    logger.error("%s", reason)
+            requests, self._requests = list(self._requests.values()), {}
+            self._cond.notify_all()
+        for request in requests:
+            request.done.set()
+
+    def _check(self) -> None:
+        if self._error is not None:
+            raise self._error
+        if self._closed:
+            raise KeyframeWorkerError("the keyframe worker process is closed")
+
+    # --- the caller's side ---------------------------------------------------------------
+
+    def submit(self, job: KeyframeJob, block: bool) -> bool:
+        with self._cond:
+            self._check()
+            while self._waiting_jobs >= self._queue_size:
+                if not block:
+                    return False
+                self._cond.wait(POLL_S)
+                self._check()
+            self._waiting_jobs += 1
+        self._commands.put(job)
+        return True
+
+    def call(self, method: str, *args: Any) -> Any:
+        """``KeyframeBackend.<method>(*args)`` in the worker, after every job queued so far.
+
+        Raises:
+            KeyframeWorkerError: the worker process died (or is closed) before answering.
+            Exception: what the backend method raised.
+        """
+        request = _Request()
+        with self._cond:
+            self._check()
+            request_id = next(self._ids)
+            self._requests[request_id] = request
+        self._commands.put((request_id, method, args))
+        while not request.done.wait(POLL_S):
+            pass
+        if not request.ok:
+            if self._error is not None and request.value is None:
+                raise self._error
+            raise request.value
+        return request.value
+
+    def summary(self) -> BackendSummary:
+        """The summary after the latest job or request the worker finished.
+
+        Raises:
+            KeyframeWorkerError: the worker died (while the runner is open).
+        """
+        with self._cond:
+            if not self._closed:
+                self._check()
+            return self._summary
+
+    def take_decisions(self) -> tuple[LoopDecision, ...]:
+        with self._cond:
+            decisions, self._decisions = tuple(self._decisions), []
+        return decisions
+
+    def queue_depth(self) -> int:
+        with self._cond:
+            return self._waiting_jobs
+
+    def flush(self) -> None:
+        self.call("summary")
+
+    def close(self) -> None:
+        """Finish the queued jobs, stop the worker process and join it (no error if it died)."""
+        with self._cond:
+            if self._closed:
+                return
+            self._closed = True
+            failed = self._error is not None
+        if not failed:
+            self._commands.put(None)
+            self._listener.join()
+        self._process.join(CLOSE_TIMEOUT_S)
+        if self._process.is_alive():
+            logger.error("the keyframe worker process (pid %d) did not exit; killing it", self._process.pid)
+            self._process.kill()
+            self._process.join()
+        self._listener.join()
+        if self._error is not None:
+            self._commands.cancel_join_thread()
+        self._commands.close()
+        self._results.close()
+
+
+def make_runner(config: PipelineConfig, extractor=None, verifier=None) -> InlineRunner | ThreadRunner | ProcessRunner:
+    """The runner ``config.worker`` names, with its backend."""
+    if config.worker == "process":
+        return ProcessRunner(config, extractor, verifier)
+    backend = KeyframeBackend(config, extractor, verifier)
+    if config.worker == "thread":
+        return ThreadRunner(backend, config.queue_size)
+    return InlineRunner(backend)
