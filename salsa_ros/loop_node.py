@@ -36,6 +36,7 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from salsa_core.config import ConfigError, PipelineConfig
+from salsa_core.keyframe_runner import KeyframeWorkerError
 from salsa_core.odometry import OdometryError
 from salsa_core.pipeline import LoopClosurePipeline, PipelineStats
 from salsa_core.types import LoopDecision, ScanResult
@@ -228,9 +229,14 @@ class LoopNode(Node):
     def _poll_map(self) -> None:
         """Publish the path and markers when the worker has optimised a keyframe or decided a loop
         since the last publication (also when no scan follows, e.g. at the end of a bag)."""
-        self._note_loops(self._pipeline.drain_decisions())
-        if self._map_state() != self._map_published:
-            self._publish_map()
+        try:
+            self._note_loops(self._pipeline.drain_decisions())
+            if self._map_state() != self._map_published:
+                self._publish_map()
+        except KeyframeWorkerError as error:  # odometry goes on; the map outputs wait for ~/reset
+            held = self._warnings.allow("keyframe_worker")
+            if held is not None:
+                self.get_logger().error(f"{error}; odometry keeps publishing, call ~/reset to start a new keyframe worker")
 
     def _publish_map(self) -> None:
         self._map_published = self._map_state()
@@ -261,7 +267,7 @@ class LoopNode(Node):
         try:
             with self._pipeline_lock:
                 path = self._save()
-        except (OSError, ValueError) as error:
+        except (OSError, ValueError, KeyframeWorkerError) as error:
             response.success, response.message = False, f"could not save the session: {error}"
             self.get_logger().error(response.message)
             return response
@@ -306,7 +312,7 @@ class LoopNode(Node):
             if self._config.node.save_on_shutdown:
                 try:
                     self.get_logger().info(f"saved the session to {self._save()}")
-                except (OSError, ValueError) as error:
+                except (OSError, ValueError, KeyframeWorkerError) as error:
                     self.get_logger().error(f"could not save the session on shutdown: {error}")
             self._pipeline.close()
 
