@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from salsa_core.geometry import make_transform
+from salsa_core.keyframe_runner import KeyframeWorkerError
 from salsa_core.odometry import OdometryError
 from salsa_core.pipeline import PipelineStats
 from salsa_core.types import DescriptorMatch, LoopCandidate, LoopDecision, PointCloud, ScanResult
@@ -45,6 +46,7 @@ class FakePipeline:
         self.saved: list[str] = []
         self.late: list[LoopDecision] = []
         self.closed = False
+        self.worker_dead = False  # tests set it: the keyframe worker process died
         FakePipeline.instances.append(self)
 
     def process_scan(self, points, times, stamp):
@@ -66,7 +68,12 @@ class FakePipeline:
         self.scans += 1
         return ScanResult(stamp, T_odom_sensor, self.T_map_odom.copy(), self.T_map_odom @ T_odom_sensor, keyframe, loops)
 
+    def _check_worker(self):
+        if self.worker_dead:
+            raise KeyframeWorkerError("keyframe worker process died (exit code -9)")
+
     def corrected_keyframe_poses(self):
+        self._check_worker()
         return {k: self.T_map_odom @ T for k, T in self.poses.items()}
 
     def odometry_keyframe_poses(self):
@@ -77,6 +84,7 @@ class FakePipeline:
 
     def drain_decisions(self):
         """Decisions the 'worker' finished after the last scan (tests append to ``late``)."""
+        self._check_worker()
         decisions, self.late = tuple(self.late), []
         return decisions
 
@@ -84,6 +92,7 @@ class FakePipeline:
         return PipelineStats(scans=self.scans, keyframes=len(self.poses), queue_depth=0, keyframes_dropped=0, loops_accepted=1, loops_rejected=1)
 
     def save(self, path):
+        self._check_worker()
         Path(path).write_text("session")
         self.saved.append(str(path))
 
@@ -198,6 +207,22 @@ def test_failures_are_counted_and_the_node_goes_on(running):
         lambda: probe.latest_diagnostics().get("skipped_odometry_failed") == "1" and probe.latest_diagnostics().get("skipped_internal_error") == "1",
         5.0,
     ), probe.latest_diagnostics()
+
+
+def test_a_dead_keyframe_worker_leaves_odometry_running_until_reset(running):
+    node, probe, _ = running
+    probe.publish(cloud_msg(_cloud(0)))
+    assert probe.wait_for(lambda: len(probe.odometry) == 1, 5.0)
+    FakePipeline.instances[-1].worker_dead = True
+    for k in range(1, 4):
+        probe.publish(cloud_msg(_cloud(k)))
+    assert probe.wait_for(lambda: len(probe.odometry) == 4, 5.0), "odometry must go on without the keyframe worker"
+    saved = probe.call("save_session")
+    assert not saved.success and "died" in saved.message
+    assert probe.call("reset").success
+    assert not FakePipeline.instances[-1].worker_dead
+    probe.publish(cloud_msg(_cloud(4)))
+    assert probe.wait_for(lambda: len(probe.odometry) == 5, 5.0)
 
 
 def test_reset_applies_changed_pipeline_parameters_and_save_writes_the_file(running):
