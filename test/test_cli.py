@@ -12,9 +12,9 @@ from typer.testing import CliRunner
 from salsa_core.cli.commands import parse_overrides, training_config
 from salsa_core.cli.main import app
 from salsa_core.io.rosbag import BagWriter
-from salsa_core.io.trajectory import StampedPose, read_tum, write_kitti_poses, write_tum
+from salsa_core.io.trajectory import StampedPose, read_tum, write_tum
 from salsa_core.train.checkpoint import load_train_state
-from salsa_core.train.toy import toy_sequence
+from salsa_core.train.toy import toy_sequence, write_kitti_folder
 from salsa_core.types import PointCloud
 
 TINY_SIM = ["--set", "sensor.beams=16", "--set", "sensor.columns=256", "--set", "sensor.rate_hz=1"]
@@ -45,17 +45,6 @@ def salsa(*args):
     return result
 
 
-def _kitti_folder(root, drive):
-    (root / "velodyne").mkdir(parents=True)
-    for i in range(len(drive)):
-        cloud = drive.load(i)
-        np.hstack([cloud, np.zeros((len(cloud), 1), np.float32)]).astype("<f4").tofile(root / "velodyne" / f"{i:06d}.bin")
-    write_kitti_poses(root / "poses.txt", drive.poses)  # identity calibration: camera = LiDAR
-    (root / "calib.txt").write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")
-    (root / "times.txt").write_text("".join(f"{t:.1f}\n" for t in drive.stamps))
-    return root
-
-
 @pytest.fixture(scope="module")
 def sim_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim")
@@ -67,7 +56,7 @@ def sim_dir(tmp_path_factory):
 @pytest.fixture(scope="module")
 def toy_kitti(tmp_path_factory):
     """A 10-scan out-and-back toy drive (0..90 s) as a KITTI-format folder."""
-    return _kitti_folder(tmp_path_factory.mktemp("kitti") / "toy", toy_sequence(0))
+    return write_kitti_folder(toy_sequence(0), tmp_path_factory.mktemp("kitti") / "toy")
 
 
 @pytest.fixture(scope="module")

@@ -5,28 +5,19 @@ import pytest
 
 from salsa_core.config.train import TrainConfig
 from salsa_core.io.rosbag import BagWriter
-from salsa_core.io.trajectory import StampedPose, write_kitti_poses, write_tum
+from salsa_core.io.trajectory import StampedPose, write_tum
 from salsa_core.train.bag_data import reference_bag_sequence
 from salsa_core.train.checkpoint import load_train_state
 from salsa_core.train.sources import build_training_set, effective_config, run_training
-from salsa_core.train.toy import toy_sequence
+from salsa_core.train.toy import toy_sequence, write_kitti_folder
 from salsa_core.types import PointCloud
 
 TINY = {"channels": [16, 16], "head_dim": 8, "block_reps": 1, "num_tokens": 16, "fuser_depth": 1, "mixer_tokens": 8, "mixer_channels": 4, "local_dim": 8, "pca_dim": 6, "drop_path_rate": 0.0}
 
 
-def _kitti_folder(root, drive):
-    (root / "velodyne").mkdir(parents=True)
-    for i in range(len(drive)):
-        cloud = drive.load(i)
-        np.hstack([cloud, np.zeros((len(cloud), 1), np.float32)]).astype("<f4").tofile(root / "velodyne" / f"{i:06d}.bin")
-    write_kitti_poses(root / "poses.txt", drive.poses)  # identity calibration: camera = LiDAR
-    (root / "calib.txt").write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")
-
-
 def test_kitti_folder_trains_through_the_recipe(tmp_path):
     drive = toy_sequence(0)
-    _kitti_folder(tmp_path / "seq", drive)
+    write_kitti_folder(drive, tmp_path / "seq")
     config = TrainConfig.model_validate(
         {
             "progress": False,

@@ -8,6 +8,8 @@ recognition model worth shipping.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 from torch import nn
@@ -16,7 +18,8 @@ from salsa_core.descriptor.aggregator import SalsaAggregator
 from salsa_core.descriptor.model import SalsaOutput, VoxelBatch
 from salsa_core.descriptor.pca import PcaWhitening
 from salsa_core.geometry import invert_transform, make_transform, transform_points, yaw_matrix
-from salsa_core.train.datasets import ArraySequence
+from salsa_core.io.trajectory import write_kitti_poses
+from salsa_core.train.datasets import ArraySequence, ScanSequence
 
 
 class PointMlpModel(nn.Module):
@@ -74,3 +77,18 @@ def toy_sequence(seed: int = 0, scans: int = 10, crop_m: float = 18.0) -> ArrayS
         local = transform_points(invert_transform(pose), world)
         clouds.append(local[np.linalg.norm(local[:, :2], axis=1) < crop_m].astype(np.float32))
     return ArraySequence(f"toy{seed}", f"toy{seed}", clouds, poses, np.arange(len(route)) * 10.0)
+
+
+def write_kitti_folder(sequence: ScanSequence, root: str | Path) -> Path:
+    """Write ``sequence`` as a KITTI odometry folder under ``root``: velodyne/NNNNNN.bin (x, y, z,
+    intensity 0 as float32), poses.txt (the sensor poses; calib.txt is the identity, so camera =
+    LiDAR) and times.txt (the stamps, s). Returns ``root``."""
+    root = Path(root)
+    (root / "velodyne").mkdir(parents=True)
+    for i in range(len(sequence)):
+        cloud = sequence.load(i)
+        np.hstack([cloud, np.zeros((len(cloud), 1), np.float32)]).astype("<f4").tofile(root / "velodyne" / f"{i:06d}.bin")
+    write_kitti_poses(root / "poses.txt", sequence.poses)
+    (root / "calib.txt").write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")
+    (root / "times.txt").write_text("".join(f"{t:.1f}\n" for t in sequence.stamps))
+    return root
