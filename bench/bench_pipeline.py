@@ -3,20 +3,23 @@
 The drive is the ``demo`` city and route with an HDL-64E-like sensor (64 beams x 1024 columns
 unless --columns says otherwise), rendered once into memory and then fed scan by scan, as fast as
 the pipeline goes, through ``LoopClosurePipeline`` with the default config (Scan Context + ICP
-verifier; the keyframe stages run on the worker thread, as in the node). Prints:
+verifier; the keyframe stages run on a worker process, as in the node, or a worker thread with
+--worker thread). Prints:
 - median ms per call of each stage (odometry per scan; descriptor, retrieval, verification and
   optimisation per keyframe);
 - wall ms per scan over the whole replay and the ratio to real time (the sensor's 10 Hz);
-- process CPU ms per scan (all threads; less sensitive to other load on shared cores);
+- CPU ms per scan of all threads and of the worker process (less sensitive to other load on
+  shared cores);
 - the load average, so a noisy figure can be recognised as such.
 
-Run:  .venv/bin/python bench/bench_pipeline.py [--seconds 90] [--columns 1024] [--descriptor scan_context]
+Run:  .venv/bin/python bench/bench_pipeline.py [--seconds 90] [--columns 1024] [--descriptor scan_context] [--worker process]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import resource
 import time
 
 from salsa_core.config import load_config
@@ -28,11 +31,18 @@ from salsa_core.sim.config import SENSOR_PRESETS
 COMMAND = ".venv/bin/python bench/bench_pipeline.py"
 
 
+def _cpu_s() -> float:
+    """CPU seconds of this process and of its finished children (the keyframe worker process)."""
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + children.ru_utime + children.ru_stime
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=90.0, help="drive length (s of sensor time; the demo city needs about 90 s for its revisits)")
     parser.add_argument("--columns", type=int, default=1024, help="firings per revolution of the 64-beam sensor")
     parser.add_argument("--descriptor", choices=["scan_context", "salsa"], default="scan_context")
+    parser.add_argument("--worker", choices=["inline", "thread", "process"], default="process", help="where the keyframe stages run")
     args = parser.parse_args(argv)
 
     sensor = {**SENSOR_PRESETS["hdl64"], "columns": args.columns}
@@ -41,12 +51,12 @@ def main(argv: list[str] | None = None) -> None:
     )
     clouds = list(sequence.clouds())
     points = sum(len(c) for c in clouds) / len(clouds)
-    config = load_config(None, {"descriptor": args.descriptor, "worker": "thread", "queue_full": "wait", "stamp_reference": "sweep_start"})
+    config = load_config(None, {"descriptor": args.descriptor, "worker": args.worker, "queue_full": "wait", "stamp_reference": "sweep_start"})
 
-    cpu_start = time.process_time()
+    cpu_start = _cpu_s()
     with LoopClosurePipeline(config) as pipeline:
         run = replay(pipeline, clouds, total=len(clouds), progress=True)
-    cpu_ms = (time.process_time() - cpu_start) * 1e3 / len(clouds)
+    cpu_ms = (_cpu_s() - cpu_start) * 1e3 / len(clouds)  # the worker process is joined by now
 
     stats = run.stats
     wall_ms = run.wall_s * 1e3 / len(clouds)
@@ -55,9 +65,9 @@ def main(argv: list[str] | None = None) -> None:
           f"{stats.keyframes} keyframes, {stats.loops_accepted} loops accepted, {stats.loops_rejected} candidates rejected")
     print("median ms per call: " + ", ".join(f"{stage} {ms:.1f}" for stage, ms in stats.stage_ms.items()))
     print(f"whole pipeline: {wall_ms:.1f} ms per scan wall ({period_ms / wall_ms:.2f}x real time at {1e3 / period_ms:.0f} Hz), "
-          f"{cpu_ms:.1f} ms per scan CPU (all threads); keyframes dropped {stats.keyframes_dropped}")
+          f"{cpu_ms:.1f} ms per scan CPU (all threads and the worker process); keyframes dropped {stats.keyframes_dropped}")
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
-    print(f"rerun: {COMMAND} --seconds {args.seconds:g} --columns {args.columns} --descriptor {args.descriptor}")
+    print(f"rerun: {COMMAND} --seconds {args.seconds:g} --columns {args.columns} --descriptor {args.descriptor} --worker {args.worker}")
 
 
 if __name__ == "__main__":
