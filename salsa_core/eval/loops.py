@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from salsa_core.eval.revisits import nearest_past_distance
+from salsa_core.eval.revisits import nearest_past, nearest_past_distance
 from salsa_core.geometry import invert_transform, rotation_angle
 from salsa_core.types import LoopCandidate
 
@@ -184,12 +184,10 @@ def revisit_errors(
         return np.zeros(0)
     truth = np.array([ground_truth[i] for i in ids], dtype=np.float64)
     estimate = np.array([estimates[i] for i in ids], dtype=np.float64)
-    times = np.array([stamps[i] for i in ids], dtype=np.float64)
-    distance = np.linalg.norm(truth[:, None, :3, 3] - truth[None, :, :3, 3], axis=2)
-    distance[times[None, :] >= times[:, None] - exclusion_s] = np.inf  # only keyframes well before
+    distance, earlier = nearest_past(truth[:, :3, 3], np.array([stamps[i] for i in ids], dtype=np.float64), exclusion_s)
     errors = []
-    for q in np.flatnonzero(distance.min(axis=1) <= radius_m):
-        m = int(np.argmin(distance[q]))
+    for q in np.flatnonzero(distance <= radius_m):
+        m = earlier[q]
         true_rel = invert_transform(truth[m]) @ truth[q]
         estimated_rel = invert_transform(estimate[m]) @ estimate[q]
         errors.append(float(np.linalg.norm(true_rel[:3, 3] - estimated_rel[:3, 3])))

@@ -36,10 +36,24 @@ def nearest_past_distance(positions: np.ndarray, stamps: np.ndarray, exclusion_s
     Returns:
         (N,) float64 distances (m); inf where no earlier scan qualifies.
     """
+    return nearest_past(positions, stamps, exclusion_s)[0]
+
+
+def nearest_past(positions: np.ndarray, stamps: np.ndarray, exclusion_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per scan, the nearest scan stamped more than ``exclusion_s`` earlier, and its distance.
+
+    Same arguments as ``nearest_past_distance``. Memory stays bounded by blocks of
+    ``_CHUNK`` queries.
+
+    Returns:
+        (N,) float64 distances (m), inf where no earlier scan qualifies; and (N,) int64 indices of
+        those scans, -1 where none qualifies.
+    """
     positions, stamps = check_positions_stamps(positions, stamps)
     n = positions.shape[0]
     num_past = np.searchsorted(stamps, stamps - exclusion_s, side="left")  # (N,) scans before the window
     nearest = np.full(n, np.inf)
+    index = np.full(n, -1, dtype=np.int64)
     for start in range(0, n, _CHUNK):
         stop = min(start + _CHUNK, n)
         limit = int(num_past[stop - 1])
@@ -47,5 +61,7 @@ def nearest_past_distance(positions: np.ndarray, stamps: np.ndarray, exclusion_s
             continue
         block = cdist(positions[start:stop], positions[:limit])  # (c, limit)
         block[np.arange(limit)[None, :] >= num_past[start:stop, None]] = np.inf
-        nearest[start:stop] = block.min(axis=1)
-    return nearest
+        best = block.argmin(axis=1)
+        nearest[start:stop] = block[np.arange(stop - start), best]
+        index[start:stop] = np.where(np.isfinite(nearest[start:stop]), best, -1)
+    return nearest, index
