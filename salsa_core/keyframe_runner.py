@@ -289,8 +289,7 @@ class ProcessRunner:
             request_id = next(self._ids)
             self._requests[request_id] = request
         self._commands.put((request_id, method, args))
-        while not request.done.wait(POLL_S):
-            pass
+        request.done.wait()  # set by the listener's reply, or by _fail when the worker dies
         if not request.ok:
             if self._error is not None and request.value is None:
                 raise self._error

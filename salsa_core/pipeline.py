@@ -127,7 +127,7 @@ class LoopClosurePipeline:
             self._next_id += 1
             keyframe = self._selector.make_keyframe(keyframe_id, stamp, T_odom_sensor, odometry.points, session=self._session)
             self._submit(KeyframeJob(keyframe, odometry.points))
-        T_map_odom = self._runner.summary().T_map_odom.copy()
+        T_map_odom = self.T_map_odom
         return ScanResult(
             stamp=stamp,
             T_odom_sensor=T_odom_sensor,
