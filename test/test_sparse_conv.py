@@ -5,7 +5,7 @@ import torch
 import torch.nn.functional as F
 
 from salsa_core.descriptor import sparse_tensor
-from salsa_core.descriptor.sparse_conv import SparseConv3d, SparseInverseConv3d, SubMConv3d, sparse_convolution
+from salsa_core.descriptor.sparse_conv import SparseConv3d, SparseInverseConv3d, SubMConv3d, sparse_convolution, submanifold_convolution
 from salsa_core.descriptor.sparse_tensor import SparseLevel
 
 GRID = 8
@@ -80,22 +80,31 @@ def test_strided_and_inverse_conv_equal_conv3d_and_conv_transpose3d(cloud):
     torch.testing.assert_close(features.grad, reference.grad, rtol=1e-12, atol=1e-12)
 
 
-def test_gradcheck_of_the_kernel_map_convolution(cloud):
+def test_gradcheck_of_the_submanifold_and_kernel_map_convolutions(cloud):
     _, level, features = cloud
     weight = SubMConv3d(4, 2).double().weight.detach().clone().requires_grad_()
-    assert torch.autograd.gradcheck(lambda x, w: sparse_convolution(x, w, level.submanifold_map), (features, weight))
+    assert torch.autograd.gradcheck(lambda x, w: submanifold_convolution(x, w, level.submanifold_table), (features, weight))
+    strided = SparseConv3d(4, 3).double().weight.detach().clone().requires_grad_()
+    assert torch.autograd.gradcheck(lambda x, w: sparse_convolution(x, w, level.downsample_map), (features, strided))
+
+
+def test_submanifold_table_is_symmetric(cloud):
+    _, level, _ = cloud
+    table = level.submanifold_table
+    n = len(level)
+    out, offset = (table < n).nonzero(as_tuple=True)
+    assert torch.equal(table[table[out, offset], 26 - offset], out)
+    assert torch.equal(table[:, 13], torch.arange(n))
 
 
 def test_dense_grid_and_binary_search_neighbours_agree(cloud, monkeypatch):
     coords, _, _ = cloud
     batch = torch.zeros(len(coords), dtype=torch.int64)
-    dense_map = SparseLevel(coords, batch, coords.float(), 1).submanifold_map
+    dense_table = SparseLevel(coords, batch, coords.float(), 1).submanifold_table
     monkeypatch.setattr(sparse_tensor, "DENSE_LOOKUP_MAX_CELLS", 0)
-    searched_map = SparseLevel(coords, batch, coords.float(), 1).submanifold_map
-    assert dense_map.bounds == searched_map.bounds
-    assert torch.equal(dense_map.in_index, searched_map.in_index)
-    assert torch.equal(dense_map.out_index, searched_map.out_index)
-    assert dense_map.bounds[-1] > len(coords)  # neighbours were found, not just the centre
+    searched_table = SparseLevel(coords, batch, coords.float(), 1).submanifold_table
+    assert torch.equal(dense_table, searched_table)
+    assert int((dense_table < len(coords)).sum()) > len(coords)  # neighbours were found, not just the centre
 
 
 def test_clouds_of_a_batch_do_not_mix():

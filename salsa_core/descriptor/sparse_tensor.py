@@ -3,7 +3,8 @@
 Voxels are addressed by (cloud index, x, y, z) packed into one int64 key; neighbours are read
 from a dense index grid over the batch's bounding box (or found by ``searchsorted`` on the sorted
 keys when that grid would be too large). Each map is computed once per level and reused by every
-convolution of that level (and, transposed, by the inverse convolution and the backward pass).
+convolution of that level (and by the backward pass; the strided map, transposed, also by the
+inverse convolution).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ _NEIGHBOUR_OFFSETS = tuple(delta for delta in itertools.product((-1, 0, 1), repe
 
 @dataclass(frozen=True)
 class KernelMap:
-    """Input -> output voxel pairs of a sparse convolution, grouped by kernel offset.
+    """Input -> output voxel pairs of a strided sparse convolution, grouped by kernel offset.
 
     Pairs of kernel offset ``k`` are ``in_index[bounds[k]:bounds[k+1]]`` ->
     ``out_index[bounds[k]:bounds[k+1]]``: output voxel ``o`` receives ``W[k]`` applied to input
@@ -35,8 +36,6 @@ class KernelMap:
         bounds: (K + 1,) python ints, start of each offset's pairs, then P.
         num_in: number of input voxels.
         num_out: number of output voxels.
-        identity_offset: an offset whose pairs are every voxel to itself (the centre of a
-            submanifold kernel); they are not listed in the pair arrays. None when absent.
     """
 
     in_index: torch.Tensor
@@ -44,7 +43,6 @@ class KernelMap:
     bounds: tuple[int, ...]
     num_in: int
     num_out: int
-    identity_offset: int | None = None
 
     @property
     def kernel_volume(self) -> int:
@@ -53,7 +51,7 @@ class KernelMap:
     @cached_property
     def transposed(self) -> KernelMap:
         """The same pairs with inputs and outputs swapped (inverse convolution, backward pass)."""
-        return KernelMap(self.out_index, self.in_index, self.bounds, self.num_out, self.num_in, self.identity_offset)
+        return KernelMap(self.out_index, self.in_index, self.bounds, self.num_out, self.num_in)
 
 
 def _group_by_offset(offset: torch.Tensor, in_index: torch.Tensor, out_index: torch.Tensor, volume: int, num_in: int, num_out: int) -> KernelMap:
@@ -134,19 +132,18 @@ class SparseLevel:
         return torch.where(sorted_keys[position] == query, order[position], -1)
 
     @cached_property
-    def submanifold_map(self) -> KernelMap:
-        """Pairs of the 3x3x3 submanifold convolution: output voxel p reads input p + d - 1.
+    def submanifold_table(self) -> torch.Tensor:
+        """(N, 27) int64: column k holds the voxel at offset k of the 3x3x3 kernel (x-major, see
+        :class:`KernelMap`) of each voxel, itself in column 13, and N where there is none.
 
-        The centre offset (13) is the identity and is not listed (see ``identity_offset``).
+        N indexes the zero row that the submanifold convolution appends to its input. The table
+        is symmetric: ``table[o, k] == i`` exactly when ``table[i, 26 - k] == o``.
         """
         n = len(self)
         neighbours = self._neighbours()
-        row, out_index = (neighbours >= 0).nonzero(as_tuple=True)  # row-major: grouped by offset already
-        in_index = neighbours[row, out_index]
-        counts = torch.bincount(row, minlength=26).tolist()
-        counts.insert(13, 0)
-        bounds = [0] + list(itertools.accumulate(counts))
-        return KernelMap(in_index, out_index, tuple(bounds), n, n, identity_offset=13)
+        centre = torch.arange(n, device=self.coords.device).unsqueeze(0)
+        table = torch.cat([neighbours[:13], centre, neighbours[13:]]).t()
+        return torch.where(table < 0, n, table).contiguous()
 
     @cached_property
     def _downsampled(self) -> tuple[SparseLevel, KernelMap]:
