@@ -94,21 +94,30 @@ class OptimConfig(Section):
 
 
 class DataSourceConfig(Section):
-    """One training sequence: a KITTI-format folder, a bag with a reference trajectory, or a bag
-    labelled by its own KISS-ICP odometry (weak labels)."""
+    """One training sequence: a KITTI-format folder, a bag with a reference trajectory, a bag
+    labelled by its own KISS-ICP odometry (weak labels), or a simulated drive rendered in memory."""
 
-    kind: Literal["kitti", "bag", "bag_weak"] = Field(..., description="kitti: velodyne/ + poses.txt + calib.txt; bag: bag + TUM reference; bag_weak: bag only, odometry as labels")
-    path: str = Field(..., min_length=1, description="KITTI sequence folder, or bag folder / file")
+    kind: Literal["kitti", "bag", "bag_weak", "sim"] = Field(
+        ..., description="kitti: velodyne/ + poses.txt + calib.txt; bag: bag + TUM reference; bag_weak: bag only, odometry as labels; sim: a simulated drive"
+    )
+    path: str | None = Field(None, min_length=1, description="KITTI sequence folder, or bag folder / file (not for sim)")
     reference: str | None = Field(None, description="TUM trajectory of the clouds' frame (kind bag only)")
     topic: str = Field("/points", min_length=1, description="PointCloud2 topic (bags)")
-    name: str | None = Field(None, description="sequence name; default the folder / bag name")
+    name: str | None = Field(None, description="sequence name; default the folder / bag name (sim: preset, sensor and seed)")
     place: str | None = Field(None, description="sequences with the same place share one world frame; default the name")
     max_points: int | None = Field(None, ge=100, description="per-cloud point cap when reading bags; None = all")
+    preset: str = Field("demo", min_length=1, description="sim: simulation preset (demo, corridor)")
+    seed: int = Field(0, ge=0, description="sim: world, route and noise seed")
+    sensor: str | None = Field(None, description="sim: sensor preset (vlp16, hdl32, hdl64, os1_64, os1_128, livox_avia); None = the preset's")
+    step: int = Field(1, ge=1, le=1000, description="sim: render every step-th sweep of the drive")
+    overrides: dict[str, Any] = Field(default_factory=dict, description="sim: SimulationConfig overrides (nested keys), applied after seed and sensor")
 
     @model_validator(mode="after")
-    def _reference_matches_kind(self) -> DataSourceConfig:
+    def _fields_match_kind(self) -> DataSourceConfig:
         if (self.kind == "bag") != (self.reference is not None):
             raise ValueError("a reference trajectory is required for kind 'bag' and only allowed there (use 'bag_weak' without one)")
+        if (self.kind == "sim") == (self.path is not None):
+            raise ValueError(f"kind {self.kind!r}: " + ("a simulated drive takes no path" if self.kind == "sim" else "give the path of the folder or bag"))
         return self
 
 

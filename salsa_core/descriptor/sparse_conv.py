@@ -21,16 +21,6 @@ from torch.autograd.function import once_differentiable
 from salsa_core.descriptor.sparse_tensor import KernelMap, SparseLevel
 
 
-def _autocast_pair(features: torch.Tensor, weight: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``features`` and ``weight`` in the dtype autocast gives matrix products (bfloat16 on the
-    CPU, float16 or bfloat16 on CUDA) when it is on for their device, else unchanged."""
-    device_type = features.device.type
-    if not torch.is_autocast_enabled(device_type):
-        return features, weight
-    dtype = torch.get_autocast_dtype(device_type)
-    return features.to(dtype), weight.to(dtype)
-
-
 def _gather_matmul_scatter(features: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
     """``out[o] = sum over pairs (i, o, k) of features[i] @ weight[k]``.
 
@@ -57,8 +47,6 @@ class _KernelMapConvolution(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, features: torch.Tensor, weight: torch.Tensor, kernel_map: KernelMap) -> torch.Tensor:
-        ctx.dtypes = (features.dtype, weight.dtype)
-        features, weight = _autocast_pair(features, weight)
         ctx.save_for_backward(features, weight)
         ctx.kernel_map = kernel_map
         return _gather_matmul_scatter(features, weight, kernel_map)
@@ -68,10 +56,10 @@ class _KernelMapConvolution(torch.autograd.Function):
     def backward(ctx, grad_output: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, None]:
         features, weight = ctx.saved_tensors
         kernel_map: KernelMap = ctx.kernel_map
-        grad_output = grad_output.contiguous().to(features.dtype)
+        grad_output = grad_output.contiguous()
         grad_features = grad_weight = None
         if ctx.needs_input_grad[0]:
-            grad_features = _gather_matmul_scatter(grad_output, weight.transpose(1, 2), kernel_map.transposed).to(ctx.dtypes[0])
+            grad_features = _gather_matmul_scatter(grad_output, weight.transpose(1, 2), kernel_map.transposed)
         if ctx.needs_input_grad[1]:
             grad_weight = torch.zeros_like(weight)
             for k in range(weight.shape[0]):
@@ -80,7 +68,6 @@ class _KernelMapConvolution(torch.autograd.Function):
                     inputs = features.index_select(0, kernel_map.in_index[start:end])
                     grads = grad_output.index_select(0, kernel_map.out_index[start:end])
                     torch.mm(inputs.t(), grads, out=grad_weight[k])
-            grad_weight = grad_weight.to(ctx.dtypes[1])
         return grad_features, grad_weight, None
 
 
@@ -139,8 +126,6 @@ class _SubmanifoldConvolution(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, features: torch.Tensor, weight: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
-        ctx.dtypes = (features.dtype, weight.dtype)
-        features, weight = _autocast_pair(features, weight)
         ctx.save_for_backward(features, weight, table)
         return _table_product(features, table, weight.reshape(-1, weight.shape[2]))
 
@@ -148,17 +133,17 @@ class _SubmanifoldConvolution(torch.autograd.Function):
     @once_differentiable
     def backward(ctx, grad_output: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None, None]:
         features, weight, table = ctx.saved_tensors
-        grad_output = grad_output.contiguous().to(features.dtype)
+        grad_output = grad_output.contiguous()
         grad_features = grad_weight = None
         if ctx.needs_input_grad[0]:
             flipped = weight.flip(0).transpose(1, 2).reshape(-1, weight.shape[1])  # (27 C_out, C_in)
-            grad_features = _table_product(grad_output, table, flipped).to(ctx.dtypes[0])
+            grad_features = _table_product(grad_output, table, flipped)
         if ctx.needs_input_grad[1]:
             padded = _padded(features)
             grad_weight = features.new_zeros((weight.shape[0] * weight.shape[1], weight.shape[2]))
             for start, end in _row_chunks(table, features.shape[1]):
                 grad_weight.addmm_(_columns(padded, table[start:end]).t(), grad_output[start:end])
-            grad_weight = grad_weight.view_as(weight).to(ctx.dtypes[1])
+            grad_weight = grad_weight.view_as(weight)
         return grad_features, grad_weight, None
 
 

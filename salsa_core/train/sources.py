@@ -9,6 +9,7 @@ from salsa_core.config.odometry import OdometryConfig
 from salsa_core.config.train import DataSourceConfig, TrainConfig
 from salsa_core.train.bag_data import reference_bag_sequence, weak_label_bag_sequence, weak_label_triplets
 from salsa_core.train.datasets import KittiScanSequence, ScanSequence, TrainingSet
+from salsa_core.train.sim_data import simulated_sequence, simulation_for
 from salsa_core.train.trainer import TrainResult, train
 
 logger = logging.getLogger(__name__)
@@ -20,6 +21,10 @@ def load_source(source: DataSourceConfig, odometry: OdometryConfig) -> ScanSeque
         return KittiScanSequence(source.path, name=source.name, place=source.place)
     if source.kind == "bag":
         return reference_bag_sequence(source.path, source.reference, source.topic, source.name, source.place, source.max_points)
+    if source.kind == "sim":
+        config = simulation_for(source.preset, source.seed, source.sensor, source.overrides)
+        name = source.name or f"sim_{source.preset}_{source.sensor or 'preset'}_seed{source.seed}"
+        return simulated_sequence(config, name, source.place, source.step)
     return weak_label_bag_sequence(source.path, odometry, source.topic, source.name, source.max_points)
 
 
@@ -37,7 +42,7 @@ def build_training_set(config: TrainConfig, odometry: OdometryConfig | None = No
         ValueError: ``config.data`` is empty.
     """
     if not config.data:
-        raise ValueError("the training config lists no data; add entries under 'data:' (kind kitti, bag or bag_weak)")
+        raise ValueError("the training config lists no data; add entries under 'data:' (kind kitti, bag, bag_weak or sim)")
     odometry = odometry or OdometryConfig()
     sequences = [load_source(source, odometry) for source in config.data]
     for sequence in sequences:
