@@ -61,3 +61,24 @@ def test_weak_sources_switch_the_triplet_rules():
 def test_empty_recipe_is_refused():
     with pytest.raises(ValueError, match="lists no data"):
         build_training_set(TrainConfig())
+
+
+def test_simulated_source_renders_every_step_th_sweep_of_its_world():
+    config = TrainConfig.model_validate(
+        {"data": [{"kind": "sim", "preset": "demo", "seed": 7, "sensor": "hdl32", "step": 3, "overrides": {"max_scans": 7, "sensor": {"columns": 256}}}]}
+    )
+    (sequence,) = build_training_set(config).sequences
+    assert len(sequence) == 3 and sequence.name == "sim_demo_hdl32_seed7" and sequence.place == "sim_city_world7"
+    np.testing.assert_allclose(np.diff(sequence.stamps), 0.3, atol=1e-5)  # 10 Hz sweeps, every third
+    from salsa_core.train.sim_data import simulation_for
+
+    simulation = simulation_for("demo", 7, "hdl32", {"max_scans": 7, "sensor": {"columns": 256}})
+    assert simulation.sensor.beams == 32 and simulation.sensor.columns == 256 and simulation.world_seed == simulation.noise_seed == 7
+    assert sequence.load(1).shape[1] == 3 and len(sequence.load(1)) > 1000
+
+
+def test_simulated_source_takes_no_path_and_others_need_one():
+    with pytest.raises(ValueError, match="takes no path"):
+        TrainConfig.model_validate({"data": [{"kind": "sim", "path": "x"}]})
+    with pytest.raises(ValueError, match="give the path"):
+        TrainConfig.model_validate({"data": [{"kind": "kitti"}]})

@@ -270,9 +270,31 @@ def run_fit_pca(
             raise CommandError("--bag needs --config (the bags are added to that config's data recipe)")
         config = TrainConfig.model_validate(load_train_state(checkpoint).train_config)
         logger.info("data recipe from the checkpoint's own training config")
-    fit = fit_pca(checkpoint, build_training_set(config), out, max_frames=max_frames, batch_size=batch_size, device=device or config.device)
+    argv = ["salsa", "fit-pca", checkpoint, "--out", out] + (["--config", config_path] if config_path else [])
+    argv += [part for bag in bags for part in ("--bag", bag)] + [part for ref in references for part in ("--reference", ref)]
+    argv += ["--max-frames", max_frames] if max_frames else []
+    fit = fit_pca(
+        checkpoint, build_training_set(config), out, max_frames=max_frames, batch_size=batch_size, device=device or config.device,
+        command=_command_line(*argv),
+    )
     typer.echo(f"PCA {fit.in_dim} -> {fit.out_dim} fitted on {fit.num_descriptors} descriptors; wrote {fit.checkpoint}")
     return fit
+
+
+def run_export_weights(train_state: Path, out: Path, evaluations: Sequence[Path]):
+    """Write the float16 model checkpoint of a PCA-fitted training state (the shipped weights' format)."""
+    from salsa_core.descriptor.checkpoint import load_checkpoint
+    from salsa_core.train.export import export_weights
+
+    if not Path(train_state).is_file():
+        raise FileNotFoundError(f"training state {train_state} not found")
+    argv = ["salsa", "export-weights", train_state, "--out", out] + [part for path in evaluations for part in ("--evaluation", path)]
+    written = export_weights(train_state, out, evaluations, command=_command_line(*argv))
+    loaded = load_checkpoint(written)
+    size_mb = Path(written).stat().st_size / 1e6
+    typer.echo(f"wrote {written} ({size_mb:.1f} MB, {len(loaded.metadata.evaluation)} evaluation figures)")
+    typer.echo(f"  trained on {loaded.metadata.trained_on}")
+    return written
 
 
 # --- evaluate ----------------------------------------------------------------------------------

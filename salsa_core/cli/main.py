@@ -151,6 +151,18 @@ def fit_pca(
     _guard(lambda: run_fit_pca(checkpoint, config, out, bags or [], references or [], topic, max_frames, batch_size, device))
 
 
+@app.command("export-weights")
+def export_weights(
+    train_state: Path = typer.Argument(..., help="PCA-fitted training state (salsa fit-pca output)"),
+    out: Path = typer.Option(..., "--out", help="model checkpoint to write (salsa_core/weights/salsa.pt is the one the package loads by default)"),
+    evaluations: Optional[List[Path]] = typer.Option(None, "--evaluation", help="retrieval.json of a salsa evaluate run, stored in the metadata (repeatable)"),
+) -> None:
+    """Write a trained model as the compact float16 checkpoint the pipeline and node load."""
+    from salsa_core.cli.commands import run_export_weights
+
+    _guard(lambda: run_export_weights(train_state, out, evaluations or []))
+
+
 @app.command(
     context_settings={"allow_extra_args": True, "ignore_unknown_options": True},
     options_metavar="BAG [OPTIONS] [--ros-args ...]",

@@ -10,8 +10,12 @@ from salsa_core.config.base import Section
 class SalsaConfig(Section):
     checkpoint: str | None = Field(None, description="checkpoint file; None loads the weights shipped in the package (random weights, with a warning, until trained ones ship)")
     device: str = Field("cpu", pattern=r"^(cpu|cuda(:\d+)?)$", description="torch device")
+    preprocess_from_checkpoint: bool = Field(
+        True, description="use the ground height, crop radius and voxel cap the weights were trained with, when the checkpoint records them, instead of the three fields below"
+    )
     ground_height_m: float = Field(-1.5, ge=-10.0, le=10.0, description="points with z below this (sensor frame) are removed (m)")
-    voxel_size_m: float = Field(0.5, gt=0.01, le=5.0, description="input voxel size (m)")
+    crop_radius_m: float | None = Field(None, gt=1.0, le=1000.0, description="points farther than this from the sensor are removed (m); None = no crop")
     max_voxels: int | None = Field(None, ge=100, description="cap on input voxels (uniform subsample); None = no cap")
+    voxel_size_m: float = Field(0.5, gt=0.01, le=5.0, description="input voxel size (m)")
     num_threads: int | None = Field(None, ge=1, le=256, description="torch CPU threads; None = torch default")
     seed: int = Field(0, ge=0, description="seed of the random weights used when no checkpoint exists, and of the max_voxels subsample")

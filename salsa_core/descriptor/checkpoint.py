@@ -39,6 +39,8 @@ class CheckpointMetadata:
         command: the command that produced the weights.
         evaluation: named evaluation figures (e.g. ``"kitti00_recall@1": 0.97``).
         pca_fitted: True when the PCA whitening was fitted on descriptors of this model.
+        preprocess: how the training clouds were prepared (``ground_height_m``,
+            ``crop_radius_m``, ``max_voxels``, ``voxel_size_m``); empty when unknown.
         source: provenance, e.g. a converted upstream file or a training run folder.
         created: ISO 8601 UTC time the file was written.
         extra: any other keys found in the file's metadata.
@@ -48,6 +50,7 @@ class CheckpointMetadata:
     command: str = ""
     evaluation: dict[str, float] = field(default_factory=dict)
     pca_fitted: bool = False
+    preprocess: dict[str, Any] = field(default_factory=dict)
     source: str = ""
     created: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
@@ -141,6 +144,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         raise CheckpointError(f"{path} is not a SALSA checkpoint (a {type(payload).__name__}, not a dict)")
     if payload.get("format") == _TRAIN_STATE_FORMAT:
         state_dict, config_data, metadata_data = payload["model_state"], payload["model_config"], payload.get("metadata", {})
+        metadata_data = {"preprocess": dict(payload.get("train_config", {}).get("preprocess", {})), **metadata_data}
     elif payload.get("format") == CHECKPOINT_FORMAT:
         if payload.get("version") != CHECKPOINT_VERSION:
             raise CheckpointError(f"{path} has checkpoint version {payload.get('version')}; this code reads {CHECKPOINT_VERSION}")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,21 @@ logger = logging.getLogger(__name__)
 
 SHIPPED_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "salsa.pt"
 """Trained weights shipped with the package (absent until a trained model is released)."""
+
+
+@dataclass(frozen=True)
+class SalsaPreprocessing:
+    """What :meth:`DescriptorExtractor.preprocess` removes before voxelizing.
+
+    Attributes:
+        ground_height_m: points with z below this (m, sensor frame) go; None keeps all heights.
+        crop_radius_m: points farther than this from the sensor (m) go; None keeps all ranges.
+        max_voxels: uniform random cap on the voxels; None = no cap.
+    """
+
+    ground_height_m: float | None
+    crop_radius_m: float | None
+    max_voxels: int | None
 
 
 class DescriptorExtractor:
@@ -77,14 +93,25 @@ class DescriptorExtractor:
         model = build_model(SalsaModelConfig(voxel_size_m=config.voxel_size_m), seed=config.seed)
         return model.to(self.device).eval(), CheckpointMetadata()
 
+    @property
+    def preprocessing(self) -> SalsaPreprocessing:
+        """The ground height, crop radius and voxel cap in use: the checkpoint's training values
+        when ``config.preprocess_from_checkpoint`` is set and the checkpoint records them, else
+        the config's."""
+        recorded = self.metadata.preprocess if self.config.preprocess_from_checkpoint else {}
+        source = recorded or self.config.model_dump()
+        return SalsaPreprocessing(**{name: source.get(name) for name in ("ground_height_m", "crop_radius_m", "max_voxels")})
+
     def preprocess(self, points: np.ndarray) -> VoxelizedCloud:
-        """(N, 3+) float points (m, sensor frame) -> one point per voxel, as configured."""
+        """(N, 3+) float points (m, sensor frame) -> one point per voxel (see :attr:`preprocessing`)."""
+        used = self.preprocessing
         return voxelize(
             points,
             voxel_size_m=self.config.voxel_size_m,
-            ground_height_m=self.config.ground_height_m,
-            max_voxels=self.config.max_voxels,
+            ground_height_m=used.ground_height_m,
+            max_voxels=used.max_voxels,
             seed=self.config.seed,
+            crop_radius_m=used.crop_radius_m,
         )
 
     def describe(self, clouds: Sequence[VoxelizedCloud]) -> SalsaOutput:
@@ -118,7 +145,7 @@ class DescriptorExtractor:
         if empty:
             raise EmptyCloudError(
                 f"scans {empty} have no point left for SALSA after removing zero, non-finite and ground points "
-                f"(z < {self.config.ground_height_m} m); check the sensor frame and salsa.ground_height_m"
+                f"(z < {self.preprocessing.ground_height_m} m); check the sensor frame and salsa.ground_height_m"
             )
         output = self.describe(clouds)
         global_descriptors = output.global_descriptor.float().cpu().numpy()

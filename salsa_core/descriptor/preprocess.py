@@ -84,8 +84,9 @@ def voxelize(
     ground_height_m: float | None = -1.5,
     max_voxels: int | None = None,
     seed: int = 0,
+    crop_radius_m: float | None = None,
 ) -> VoxelizedCloud:
-    """Remove zero, non-finite and ground points, then keep one point per voxel.
+    """Remove zero, non-finite, ground and far points, then keep one point per voxel.
 
     Args:
         points: (N, 3) or (N, >3) float x, y, z (extra columns such as intensity are ignored),
@@ -96,6 +97,8 @@ def voxelize(
         max_voxels: when more voxels than this remain, a uniform random subset of this size is
             kept (seeded by ``seed``, so the choice is reproducible); None keeps all.
         seed: seed of the voxel subsampling.
+        crop_radius_m: points farther than this from the sensor (metres) are removed; None
+            keeps every range.
 
     Returns:
         The voxelized cloud; it has 0 voxels when no point survives the filters.
@@ -108,6 +111,8 @@ def voxelize(
     keep = torch.isfinite(xyz).all(dim=1) & (xyz != 0).any(dim=1)
     if ground_height_m is not None:
         keep &= xyz[:, 2] >= ground_height_m
+    if crop_radius_m is not None:
+        keep &= xyz.norm(dim=1) <= crop_radius_m
     xyz = xyz[keep]
     if xyz.shape[0] == 0:
         empty = torch.zeros((0, 3))

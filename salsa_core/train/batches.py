@@ -25,22 +25,20 @@ _SEED_LIMIT = 2**31 - 1
 
 
 def prepare_cloud(points: np.ndarray, preprocess: TrainPreprocessConfig, seed: int = 0) -> VoxelizedCloud:
-    """Crop (when configured), remove the ground and voxelize one scan.
+    """Crop (when configured), remove the ground and voxelize one scan, as the training config says.
 
     Args:
         points: (N, 3) float x, y, z in metres, sensor frame.
         preprocess: voxel size, ground height, crop radius and voxel cap.
         seed: seed of the voxel-cap subsample.
     """
-    points = np.asarray(points)[:, :3]
-    if preprocess.crop_radius_m is not None:
-        points = points[np.linalg.norm(points, axis=1) <= preprocess.crop_radius_m]
     return voxelize(
         points,
         voxel_size_m=preprocess.voxel_size_m,
         ground_height_m=preprocess.ground_height_m,
         max_voxels=preprocess.max_voxels,
         seed=seed,
+        crop_radius_m=preprocess.crop_radius_m,
     )
 
 

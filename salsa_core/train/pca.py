@@ -78,11 +78,12 @@ def fit_pca(
     max_frames: int | None = None,
     batch_size: int = 16,
     device: str = "cpu",
+    command: str = "",
 ) -> PcaFit:
     """Load a training checkpoint, fit its model's PCA on ``training_set``, write the result to ``out``.
 
     The written file is a training state like the input with the fitted PCA in its model
-    weights and ``metadata["pca"]`` describing the fit.
+    weights and ``metadata["pca"]`` describing the fit (frames, data and ``command``).
 
     Raises:
         CheckpointError: ``checkpoint`` is not a training state of a SALSA model.
@@ -91,6 +92,6 @@ def fit_pca(
     model, state = load_trained_model(checkpoint)
     preprocess = TrainConfig.model_validate(state.train_config).preprocess
     fit = fit_model_pca(model, training_set, preprocess, max_frames, batch_size, device)
-    metadata = {**state.metadata, "pca": {"num_descriptors": fit.num_descriptors, "data": training_set.describe()}}
+    metadata = {**state.metadata, "pca": {"num_descriptors": fit.num_descriptors, "data": training_set.describe(), "command": command}}
     written = save_train_state(out, replace(state, model_state={k: v.cpu() for k, v in model.state_dict().items()}, metadata=metadata))
     return replace(fit, checkpoint=written)

@@ -1,0 +1,92 @@
+"""A trained (PCA-fitted) training state -> the compact model checkpoint the pipeline loads.
+
+The written file is a ``salsa-model`` checkpoint (see ``salsa_core.descriptor.checkpoint``)
+whose floating-point weights are stored in float16 (half the size; they are widened to float32
+when loaded) and whose metadata carries the data recipe, the training seed, the preprocessing,
+the commands that made it and the evaluation figures of ``salsa evaluate`` runs.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from salsa_core.descriptor.checkpoint import CheckpointMetadata, save_checkpoint
+from salsa_core.train.checkpoint import CheckpointError, load_trained_model
+
+logger = logging.getLogger(__name__)
+
+_FIGURES = ("recall@1_5m", "recall@5_5m", "recall@1_20m", "recall@5_20m", "mrr", "f1max")
+
+
+def evaluation_figures(results: Path) -> dict[str, float]:
+    """``{sequence/descriptor/figure: value}`` from a ``retrieval.json`` written by ``salsa evaluate``.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: the file is not a retrieval result.
+    """
+    results = Path(results)
+    if not results.is_file():
+        raise FileNotFoundError(f"evaluation results {results} not found; write them with salsa evaluate --out DIR")
+    data = json.loads(results.read_text())
+    if "rows" not in data or "sequence" not in data:
+        raise ValueError(f"{results} is not a retrieval.json of salsa evaluate (no 'sequence' and 'rows')")
+    figures = {}
+    for row in data["rows"]:
+        for name in _FIGURES:
+            if name in row:
+                figures[f"{data['sequence']}/{row['descriptor']}/{name}"] = float(row[name])
+    return figures
+
+
+def _describe_recipe(train_config: dict, data: Sequence[dict]) -> str:
+    sources = ", ".join(f"{entry['name']} ({entry['scans']} scans)" for entry in data)
+    preprocess = train_config.get("preprocess", {})
+    optim = train_config.get("optim", {})
+    return (
+        f"{sources}; preprocess {json.dumps(preprocess, sort_keys=True)}; "
+        f"{optim.get('epochs')} epoch(s), batch {optim.get('batch_size')} triplets, seed {train_config.get('seed')}"
+    )
+
+
+def export_weights(train_state: str | Path, out: str | Path, evaluations: Sequence[Path] = (), command: str = "") -> Path:
+    """Write the model of ``train_state`` as a float16 model checkpoint at ``out``.
+
+    Args:
+        train_state: a training state whose PCA was fitted (``salsa fit-pca`` output).
+        out: the checkpoint to write (the shipped one is ``salsa_core/weights/salsa.pt``).
+        evaluations: ``retrieval.json`` files whose figures go into the metadata.
+        command: the export command line, appended to the training and PCA commands.
+
+    Raises:
+        CheckpointError: ``train_state`` is not a SALSA training state, or its PCA was never fitted.
+    """
+    model, state = load_trained_model(train_state)
+    pca = state.metadata.get("pca")
+    if not pca:
+        raise CheckpointError(f"{train_state} has no fitted PCA; run salsa fit-pca on it first")
+    figures: dict[str, float] = {}
+    for path in evaluations:
+        figures.update(evaluation_figures(path))
+    commands = [state.metadata.get("command", ""), pca.get("command", ""), command]
+    metadata = CheckpointMetadata(
+        trained_on=_describe_recipe(state.train_config, state.metadata.get("data", [])),
+        command=" && ".join(c for c in commands if c),
+        evaluation=figures,
+        pca_fitted=True,
+        preprocess=dict(state.train_config.get("preprocess", {})),
+        source=str(train_state),
+        extra={
+            "train_config": state.train_config,
+            "trained_steps": state.metadata.get("trained_steps"),
+            "total_steps": state.metadata.get("total_steps"),
+            "pca": pca,
+            "weights_dtype": "float16",
+        },
+    )
+    return save_checkpoint(out, model.half(), metadata)

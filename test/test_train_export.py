@@ -1,0 +1,80 @@
+"""Exporting a PCA-fitted training state as the float16 model checkpoint the pipeline loads."""
+
+import json
+
+import numpy as np
+import pytest
+
+from salsa_core.config.salsa import SalsaConfig
+from salsa_core.config.train import TrainConfig
+from salsa_core.descriptor.checkpoint import load_checkpoint
+from salsa_core.descriptor.extractor import DescriptorExtractor
+from salsa_core.train.checkpoint import CheckpointError, TrainProgress, TrainState, model_config_of, save_train_state
+from salsa_core.train.datasets import TrainingSet
+from salsa_core.train.export import evaluation_figures, export_weights
+from salsa_core.train.pca import fit_pca
+from salsa_core.train.toy import toy_sequence
+from salsa_core.train.trainer import build_training_model
+
+TINY = {"channels": [16, 16], "head_dim": 8, "block_reps": 1, "num_tokens": 16, "fuser_depth": 1, "mixer_tokens": 8, "mixer_channels": 4, "local_dim": 8, "pca_dim": 6}
+PREPROCESS = {"ground_height_m": None, "crop_radius_m": 12.0, "max_voxels": 300}
+
+
+@pytest.fixture
+def fitted(tmp_path):
+    config = TrainConfig.model_validate({"model": TINY, "preprocess": PREPROCESS, "seed": 3})
+    model = build_training_model(config)
+    metadata = {"command": "salsa train --config x.yaml --out run", "data": [{"name": "toy0", "place": "toy0", "scans": 8}]}
+    state = TrainState(model.state_dict(), model_config_of(model), {}, {}, TrainProgress(), config.model_dump(mode="json"), metadata)
+    trained = save_train_state(tmp_path / "trained.pt", state)
+    training_set = TrainingSet([toy_sequence(0, scans=8), toy_sequence(1, scans=8)])
+    return fit_pca(trained, training_set, tmp_path / "pca.pt", batch_size=8, command="salsa fit-pca trained.pt --out pca.pt").checkpoint, trained
+
+
+def _retrieval_json(path, value):
+    rows = [{"sequence": "held_out", "descriptor": "salsa", "recall@1_5m": value, "mrr": value + 1.0, "queries": 10}]
+    path.write_text(json.dumps({"sequence": "held_out", "rows": rows}))
+    return path
+
+
+def test_export_writes_half_precision_weights_with_the_recipe_and_figures(fitted, tmp_path):
+    pca_state, _ = fitted
+    out = export_weights(pca_state, tmp_path / "salsa.pt", [_retrieval_json(tmp_path / "r.json", 91.5)], command="salsa export-weights")
+    loaded = load_checkpoint(out)
+    meta = loaded.metadata
+    assert meta.pca_fitted and meta.evaluation == {"held_out/salsa/recall@1_5m": 91.5, "held_out/salsa/mrr": 92.5}
+    assert "toy0 (8 scans)" in meta.trained_on and "seed 3" in meta.trained_on
+    assert meta.command == "salsa train --config x.yaml --out run && salsa fit-pca trained.pt --out pca.pt && salsa export-weights"
+    assert meta.preprocess["crop_radius_m"] == 12.0 and meta.preprocess["max_voxels"] == 300
+    assert meta.extra["weights_dtype"] == "float16"
+    import torch
+
+    stored = torch.load(out, weights_only=True)["state_dict"]
+    assert {value.dtype for value in stored.values() if value.is_floating_point()} == {torch.float16}
+
+
+def test_exported_weights_give_nearly_the_float32_descriptors_with_the_training_preprocessing(fitted, tmp_path):
+    pca_state, _ = fitted
+    out = export_weights(pca_state, tmp_path / "salsa.pt")
+    full, half = DescriptorExtractor(SalsaConfig(checkpoint=str(pca_state))), DescriptorExtractor(SalsaConfig(checkpoint=str(out)))
+    assert half.preprocessing.crop_radius_m == 12.0 and half.preprocessing.max_voxels == 300 and half.preprocessing.ground_height_m is None
+    points = toy_sequence(2, scans=4).load(0)
+    a, b = full.compute(points), half.compute(points)
+    assert len(a.keypoints) <= 300 and np.linalg.norm(a.keypoints, axis=1).max() <= 12.0
+    assert float(a.global_descriptor @ b.global_descriptor) > 0.99
+    own = DescriptorExtractor(SalsaConfig(checkpoint=str(out), preprocess_from_checkpoint=False))
+    assert own.preprocessing.crop_radius_m is None and own.preprocessing.max_voxels is None
+
+
+def test_export_refuses_a_state_without_a_fitted_pca(fitted, tmp_path):
+    _, trained = fitted
+    with pytest.raises(CheckpointError, match="fit-pca"):
+        export_weights(trained, tmp_path / "salsa.pt")
+
+
+def test_evaluation_figures_refuse_other_json(tmp_path):
+    (tmp_path / "x.json").write_text("{}")
+    with pytest.raises(ValueError, match="not a retrieval.json"):
+        evaluation_figures(tmp_path / "x.json")
+    with pytest.raises(FileNotFoundError):
+        evaluation_figures(tmp_path / "missing.json")
