@@ -76,9 +76,9 @@ def trained(tmp_path_factory, toy_kitti):
 def test_help_lists_every_command():
     result = salsa("--help")
     assert result.exit_code == 0
-    for command in ("simulate", "replay", "demo", "evaluate", "train", "fit-pca", "play"):
+    for command in ("simulate", "replay", "demo", "evaluate", "train", "fit-pca", "export-weights", "play"):
         assert command in result.output
-    for command in ("simulate", "replay", "demo", "evaluate", "train", "fit-pca"):
+    for command in ("simulate", "replay", "demo", "evaluate", "train", "fit-pca", "export-weights"):
         assert salsa(command, "--help").exit_code == 0
 
 
@@ -117,6 +117,30 @@ def test_train_fit_pca_and_evaluate_the_checkpoint(trained, toy_kitti, tmp_path)
     assert result.exit_code == 0, result.output
     assert "| salsa |" in result.output and "| salsa+sgv |" in result.output and str(trained["pca"]) in result.output
     assert [r["descriptor"] for r in json.loads((tmp_path / "retrieval.json").read_text())["rows"]] == ["salsa", "salsa+sgv"]
+
+
+def test_evaluate_a_held_out_sensor_every_other_sweep(tmp_path):
+    result = salsa(
+        "evaluate", "--sim-preset", "corridor", *TINY_SIM, "--sensor", "hdl32", "--set", "sensor.columns=256", "--set", "sensor.rate_hz=1",
+        "--step", 2, "--descriptor", "scan_context", "--map-duration", 50, "--out", tmp_path,
+    )
+    assert result.exit_code == 0, result.output
+    written = json.loads((tmp_path / "retrieval.json").read_text())
+    assert written["sequence"] == "sim_corridor_hdl32" and written["scans"] == 68  # 136 sweeps, every other one
+
+
+def test_export_weights_of_the_fitted_checkpoint(trained, toy_kitti, tmp_path):
+    evaluated = salsa("evaluate", toy_kitti, "--descriptor", "salsa", "--checkpoint", trained["pca"], "--map-duration", 50, "--out", tmp_path)
+    assert evaluated.exit_code == 0, evaluated.output
+    result = salsa("export-weights", trained["pca"], "--out", tmp_path / "salsa.pt", "--evaluation", tmp_path / "retrieval.json")
+    assert result.exit_code == 0, result.output
+    assert "6 evaluation figures" in result.output
+    from salsa_core.descriptor.checkpoint import load_checkpoint
+
+    metadata = load_checkpoint(tmp_path / "salsa.pt").metadata
+    assert metadata.command.startswith("salsa train --config") and " && salsa fit-pca " in metadata.command and "salsa export-weights" in metadata.command
+    refused = salsa("export-weights", trained["checkpoint"], "--out", tmp_path / "x.pt")
+    assert refused.exit_code == 2 and "fit-pca" in refused.output
 
 
 def test_train_refuses_to_overwrite_a_run_without_resume(trained):
@@ -172,6 +196,8 @@ def test_evaluate_says_when_salsa_has_random_weights(toy_kitti):
         (["replay", "no_such_bag", "--out", "x"], "no_such_bag not found"),
         (["evaluate", "--sim-preset", "corridor", "--descriptor", "sift"], "'sift' is not one of"),
         (["evaluate", "--sim-preset", "nowhere"], "unknown simulation preset 'nowhere'"),
+        (["evaluate", "--sim-preset", "demo", "--sensor", "hdl999"], "unknown sensor preset 'hdl999'"),
+        (["evaluate", "toy_dir", "--step", "2"], "apply to --sim-preset only"),
         (["evaluate"], "give exactly one input"),
         (["simulate", "--out", "x", "--set", "sensor.bogus=1"], "bogus: unknown key"),
         (["simulate", "--out", "x", "--set", "sensor.rate_hz"], "not KEY=VALUE"),

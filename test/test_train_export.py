@@ -32,7 +32,7 @@ def fitted(tmp_path):
 
 
 def _retrieval_json(path, value):
-    rows = [{"sequence": "held_out", "descriptor": "salsa", "recall@1_5m": value, "mrr": value + 1.0, "queries": 10}]
+    rows = [{"sequence": "held_out", "descriptor": "salsa", "R@1_5m": value, "MRR": value + 1.0, "queries": 10}]
     path.write_text(json.dumps({"sequence": "held_out", "rows": rows}))
     return path
 
@@ -42,7 +42,7 @@ def test_export_writes_half_precision_weights_with_the_recipe_and_figures(fitted
     out = export_weights(pca_state, tmp_path / "salsa.pt", [_retrieval_json(tmp_path / "r.json", 91.5)], command="salsa export-weights")
     loaded = load_checkpoint(out)
     meta = loaded.metadata
-    assert meta.pca_fitted and meta.evaluation == {"held_out/salsa/recall@1_5m": 91.5, "held_out/salsa/mrr": 92.5}
+    assert meta.pca_fitted and meta.evaluation == {"held_out/salsa/R@1_5m": 91.5, "held_out/salsa/MRR": 92.5}
     assert "toy0 (8 scans)" in meta.trained_on and "seed 3" in meta.trained_on
     assert meta.command == "salsa train --config x.yaml --out run && salsa fit-pca trained.pt --out pca.pt && salsa export-weights"
     assert meta.preprocess["crop_radius_m"] == 12.0 and meta.preprocess["max_voxels"] == 300

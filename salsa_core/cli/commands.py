@@ -134,16 +134,17 @@ def print_summary(summary: dict, out: Path) -> None:
     typer.echo(f"  results in {out}/ (summary.json, trajectory.png, loops.csv, result_bag/)")
 
 
-def simulation_config(preset: str, seed: int | None, overrides: dict[str, Any] | None = None):
-    """The preset's SimulationConfig with ``seed`` (world and route) and ``overrides`` applied."""
-    from salsa_core.sim import SIMULATION_PRESETS, simulation_preset
+def simulation_config(preset: str, seed: int | None, overrides: dict[str, Any] | None = None, sensor: str | None = None):
+    """The preset's SimulationConfig with ``seed`` (world, route and noise), the sensor preset
+    ``sensor`` and ``overrides`` applied."""
+    from salsa_core.sim import SENSOR_PRESETS, SIMULATION_PRESETS
+    from salsa_core.train.sim_data import simulation_for
 
     if preset not in SIMULATION_PRESETS:
         raise CommandError(f"unknown simulation preset {preset!r}; choose one of {', '.join(sorted(SIMULATION_PRESETS))}")
-    merged = dict(overrides or {})
-    if seed is not None:
-        merged.update(world_seed=seed, route_seed=seed)
-    return simulation_preset(preset, merged or None)
+    if sensor is not None and sensor not in SENSOR_PRESETS:
+        raise CommandError(f"unknown sensor preset {sensor!r}; choose one of {', '.join(sorted(SENSOR_PRESETS))}")
+    return simulation_for(preset, seed, sensor, overrides)
 
 
 def run_simulate(out: Path, preset: str, seed: int | None, storage: str, overrides: dict[str, Any] | None = None):
@@ -311,9 +312,11 @@ def evaluation_sequence(
     sim_preset: str | None,
     seed: int | None,
     sim_overrides: dict[str, Any] | None,
+    sensor: str | None = None,
+    step: int = 1,
 ):
     """The sequence with poses to evaluate on: a bag + TUM reference, a KITTI-format folder, or
-    a simulated drive (rendered into memory)."""
+    a simulated drive (every ``step``-th sweep rendered into memory)."""
     from salsa_core.train.bag_data import reference_bag_sequence
     from salsa_core.train.datasets import ArraySequence, KittiScanSequence
 
@@ -322,14 +325,12 @@ def evaluation_sequence(
     if sim_preset is not None:
         if reference is not None:
             raise CommandError("--reference is for bags; a simulated drive has its own ground truth")
-        from salsa_core.sim import simulate_sequence
+        from salsa_core.train.sim_data import simulated_sequence
 
-        simulated = simulate_sequence(simulation_config(sim_preset, seed, sim_overrides))
-        logger.info("rendering %d simulated scans", len(simulated))
-        name = f"sim_{sim_preset}" + (f"_seed{seed}" if seed is not None else "")
-        return ArraySequence(name, name, [cloud.points for cloud in simulated.clouds()], simulated.poses, simulated.stamps)
-    if seed is not None or sim_overrides:
-        raise CommandError("--seed and --set apply to --sim-preset only")
+        name = f"sim_{sim_preset}" + (f"_{sensor}" if sensor else "") + (f"_seed{seed}" if seed is not None else "")
+        return simulated_sequence(simulation_config(sim_preset, seed, sim_overrides, sensor), name, name, step)
+    if seed is not None or sim_overrides or sensor is not None or step != 1:
+        raise CommandError("--seed, --sensor, --step and --set apply to --sim-preset only")
     source = Path(source)
     if not source.exists():
         raise FileNotFoundError(f"{source} not found; give a ROS 2 bag (folder, .mcap or .db3) or a KITTI-format folder")

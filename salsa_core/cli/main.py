@@ -99,6 +99,8 @@ def evaluate(
     sim_preset: Optional[str] = typer.Option(None, help="evaluate on a simulated drive instead: demo, corridor"),
     seed: Optional[int] = typer.Option(None, help="world and route seed of --sim-preset"),
     overrides: Optional[List[str]] = typer.Option(None, "--set", metavar="KEY=VALUE", help="SimulationConfig override for --sim-preset (repeatable)"),
+    sensor: Optional[str] = typer.Option(None, help="sensor preset of --sim-preset (vlp16, hdl32, hdl64, os1_64, os1_128, livox_avia); default the preset's"),
+    step: int = typer.Option(1, min=1, help="--sim-preset: render every step-th sweep"),
     descriptors: Optional[List[Descriptor]] = typer.Option(None, "--descriptor", help="descriptor to evaluate (repeatable; default both)"),
     config: Optional[Path] = typer.Option(None, help="pipeline YAML: descriptor settings (salsa.checkpoint, scan_context.*, spectral_gv.*)"),
     checkpoint: Optional[Path] = typer.Option(None, help="SALSA checkpoint (overrides salsa.checkpoint); without one SALSA has random weights unless trained ones ship"),
@@ -111,7 +113,7 @@ def evaluate(
     from salsa_core.cli.commands import evaluation_sequence, parse_overrides, run_evaluate
 
     names = [d.value for d in descriptors] if descriptors else [d.value for d in Descriptor]
-    sequence = _guard(lambda: evaluation_sequence(source, reference, topic, sim_preset, seed, parse_overrides(overrides)))
+    sequence = _guard(lambda: evaluation_sequence(source, reference, topic, sim_preset, seed, parse_overrides(overrides), sensor, step))
     _guard(lambda: run_evaluate(sequence, list(dict.fromkeys(names)), config, checkpoint, rerank, map_duration, exclusion, out))
 
 

@@ -20,7 +20,7 @@ from salsa_core.train.checkpoint import CheckpointError, load_trained_model
 
 logger = logging.getLogger(__name__)
 
-_FIGURES = ("recall@1_5m", "recall@5_5m", "recall@1_20m", "recall@5_20m", "mrr", "f1max")
+_FIGURES = ("R@1_5m", "R@5_5m", "R@1_20m", "R@5_20m", "MRR", "F1max")
 
 
 def evaluation_figures(results: Path) -> dict[str, float]:

@@ -17,14 +17,14 @@ from salsa_core.train.datasets import ArraySequence
 logger = logging.getLogger(__name__)
 
 
-def simulation_for(preset: str, seed: int, sensor: str | None = None, overrides: dict[str, Any] | None = None) -> SimulationConfig:
-    """``preset`` with world, route and noise seed ``seed``, the sensor preset ``sensor`` (None:
-    the preset's own) and then ``overrides``.
+def simulation_for(preset: str, seed: int | None, sensor: str | None = None, overrides: dict[str, Any] | None = None) -> SimulationConfig:
+    """``preset`` with world, route and noise seed ``seed`` (None: the preset's), the sensor
+    preset ``sensor`` (None: the preset's own) and then ``overrides``.
 
     Raises:
         KeyError: unknown preset or sensor (the message lists the known ones).
     """
-    merged: dict[str, Any] = {"world_seed": seed, "route_seed": seed, "noise_seed": seed}
+    merged: dict[str, Any] = {} if seed is None else {"world_seed": seed, "route_seed": seed, "noise_seed": seed}
     if sensor is not None:
         merged["sensor"] = sensor_preset(sensor).model_dump()
     return simulation_preset(preset, _deep_merge(merged, overrides or {}))
