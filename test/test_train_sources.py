@@ -82,3 +82,29 @@ def test_simulated_source_takes_no_path_and_others_need_one():
         TrainConfig.model_validate({"data": [{"kind": "sim", "path": "x"}]})
     with pytest.raises(ValueError, match="give the path"):
         TrainConfig.model_validate({"data": [{"kind": "kitti"}]})
+
+
+def _keyframe_folder(root, drive, poses_name="optimized_poses.txt"):
+    from salsa_core.io.pcd import write_pcd
+    from salsa_core.io.trajectory import write_kitti_poses
+
+    for i in range(len(drive)):
+        write_pcd(root / "Scans" / f"{i:06d}.pcd", PointCloud(points=drive.load(i).astype(np.float64), stamp=float(drive.stamps[i])))
+    write_kitti_poses(root / poses_name, drive.poses)
+    (root / "times.txt").write_text("".join(f"{t:.6f}\n" for t in drive.stamps))
+    return root
+
+
+def test_keyframe_folder_reads_scans_poses_and_times(tmp_path):
+    from salsa_core.train.datasets import PcdFolderSequence
+
+    drive = toy_sequence(0, scans=5)
+    folder = _keyframe_folder(tmp_path / "hku", drive)
+    assert PcdFolderSequence.is_folder(folder) and not PcdFolderSequence.is_folder(tmp_path)
+    sequence = PcdFolderSequence(folder)
+    assert len(sequence) == len(drive) >= 4 and sequence.name == "hku"
+    np.testing.assert_allclose(sequence.poses, drive.poses, atol=1e-6)
+    np.testing.assert_allclose(sequence.load(3), drive.load(3), atol=1e-6)
+    (folder / "times.txt").write_text("0.0\n1.0\n")
+    with pytest.raises(ValueError, match=f"{len(drive)} scans, {len(drive)} poses in optimized_poses.txt and 2 times"):
+        PcdFolderSequence(folder)

@@ -318,7 +318,7 @@ def evaluation_sequence(
     """The sequence with poses to evaluate on: a bag + TUM reference, a KITTI-format folder, or
     a simulated drive (every ``step``-th sweep rendered into memory)."""
     from salsa_core.train.bag_data import reference_bag_sequence
-    from salsa_core.train.datasets import ArraySequence, KittiScanSequence
+    from salsa_core.train.datasets import KittiScanSequence, PcdFolderSequence
 
     if (source is None) == (sim_preset is None):
         raise CommandError("give exactly one input: a bag (with --reference), a KITTI-format folder, or --sim-preset NAME")
@@ -338,6 +338,10 @@ def evaluation_sequence(
         if reference is not None:
             raise CommandError(f"{source} is a KITTI-format folder with its own poses.txt; drop --reference")
         return KittiScanSequence(source)
+    if PcdFolderSequence.is_folder(source):
+        if reference is not None:
+            raise CommandError(f"{source} is a keyframe folder with its own optimized_poses.txt; drop --reference")
+        return PcdFolderSequence(source)
     if reference is None:
         raise CommandError(f"evaluating the bag {source} needs --reference ref.tum (T_world_sensor of the clouds' frame over the bag's time)")
     return reference_bag_sequence(source, reference, topic)

@@ -93,7 +93,7 @@ class Descriptor(str, enum.Enum):
 
 @app.command()
 def evaluate(
-    source: Optional[Path] = typer.Argument(None, metavar="BAG|KITTI_DIR", help="ROS 2 bag (with --reference) or KITTI-format folder (velodyne/, poses.txt, calib.txt); omit with --sim-preset"),
+    source: Optional[Path] = typer.Argument(None, metavar="BAG|FOLDER", help="ROS 2 bag (with --reference), KITTI-format folder (velodyne/, poses.txt, calib.txt) or keyframe folder (Scans/*.pcd, optimized_poses.txt, times.txt); omit with --sim-preset"),
     reference: Optional[Path] = typer.Option(None, help="TUM trajectory of the bag's cloud frame (bags only)"),
     topic: str = typer.Option("/points", help="PointCloud2 topic (bags)"),
     sim_preset: Optional[str] = typer.Option(None, help="evaluate on a simulated drive instead: demo, corridor"),

@@ -18,6 +18,8 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from salsa_core.geometry import as_transform
 from salsa_core.io.kitti import KittiSequence, read_kitti_bin
+from salsa_core.io.pcd import read_pcd
+from salsa_core.io.trajectory import read_kitti_poses, read_times
 from salsa_core.types import PointCloud
 
 logger = logging.getLogger(__name__)
@@ -110,6 +112,44 @@ class KittiScanSequence(ScanSequence):
 
     def load(self, index: int) -> np.ndarray:
         return read_kitti_bin(self._paths[index]).points.astype(np.float32)
+
+
+class PcdFolderSequence(ScanSequence):
+    """A keyframe folder: ``Scans/*.pcd`` (sensor frame), a KITTI-format pose file (one 3x4
+    ``T_world_sensor`` line per scan, in file-name order) and ``times.txt`` (one stamp per scan),
+    as SLAM tools such as FAST-LIO + Scan Context save them (../shared/data/hku2).
+
+    Args:
+        root: the folder.
+        poses: pose file name inside ``root``.
+        name: sequence name; default the folder name.
+        place: default the sequence name.
+
+    Raises:
+        DatasetError: no scans, or the pose or time counts differ from the scan count.
+        FileNotFoundError: the pose or time file is missing.
+    """
+
+    def __init__(self, root: str | Path, poses: str = "optimized_poses.txt", name: str | None = None, place: str | None = None):
+        root = Path(root)
+        self._paths = sorted((root / "Scans").glob("*.pcd"))
+        if not self._paths:
+            raise DatasetError(f"{root}/Scans holds no .pcd file")
+        pose_array = read_kitti_poses(root / poses)
+        stamps = read_times(root / "times.txt")
+        if not len(pose_array) == len(stamps) == len(self._paths):
+            raise DatasetError(f"{root}: {len(self._paths)} scans, {len(pose_array)} poses in {poses} and {len(stamps)} times; give one of each per scan")
+        name = name or root.name
+        super().__init__(name, place or name, stamps, pose_array)
+
+    @staticmethod
+    def is_folder(path: str | Path) -> bool:
+        """True when ``path`` looks like a keyframe folder (a Scans/ directory and times.txt)."""
+        path = Path(path)
+        return (path / "Scans").is_dir() and (path / "times.txt").is_file()
+
+    def load(self, index: int) -> np.ndarray:
+        return read_pcd(self._paths[index]).points[:, :3].astype(np.float32)
 
 
 def interpolate_poses(reference_stamps: np.ndarray, reference_poses: np.ndarray, stamps: np.ndarray) -> np.ndarray:
