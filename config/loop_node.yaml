@@ -20,6 +20,7 @@
     descriptor: scan_context
     worker: process
     queue_size: 4
+    worker_niceness: 10
     queue_full: drop
     stamp_reference: sweep_end
     odometry:
@@ -52,9 +53,11 @@
     salsa:
       checkpoint: ''
       device: cpu
+      preprocess_from_checkpoint: true
       ground_height_m: -1.5
-      voxel_size_m: 0.5
+      crop_radius_m: 0.0
       max_voxels: 0
+      voxel_size_m: 0.5
       num_threads: 0
       seed: 0
     database:

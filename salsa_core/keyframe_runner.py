@@ -22,6 +22,7 @@ import itertools
 import logging
 import logging.handlers
 import multiprocessing
+import os
 import queue
 import signal
 import threading
@@ -137,6 +138,8 @@ def _worker_main(config: PipelineConfig, extractor, verifier, commands, results,
     exception, summary)``, ``("log", LogRecord)``, ``("closed",)``.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent closes us in order
+    if config.worker_niceness:
+        os.nice(config.worker_niceness)  # keyframes can wait; the odometry of the next scan cannot
     root = logging.getLogger()
     root.handlers[:] = [_ResultLogHandler(results)]
     root.setLevel(log_level)

@@ -205,3 +205,15 @@ def test_a_killed_worker_process_is_a_clear_error(short_drive):
         t0 = time.monotonic()
         pipeline.close()
         assert time.monotonic() - t0 < 10.0
+
+
+def test_the_worker_process_runs_at_lower_priority_than_odometry():
+    """Keyframe work yields the cores to odometry: the worker's niceness is raised by worker_niceness."""
+    own = os.getpriority(os.PRIO_PROCESS, 0)
+    for niceness in (0, 7):
+        pipeline = LoopClosurePipeline(_config(worker="process", worker_niceness=niceness))
+        try:
+            pipeline.flush()  # the worker has started and answered
+            assert os.getpriority(os.PRIO_PROCESS, pipeline._runner.pid) == min(19, own + niceness)
+        finally:
+            pipeline.close()

@@ -30,6 +30,9 @@ class PipelineConfig(Section):
         "on a worker thread (shares the GIL with odometry) or in a worker process (spawned, its own GIL) behind a queue of queue_size",
     )
     queue_size: int = Field(4, ge=1, le=1000, description="keyframes waiting for the worker thread or process at most (count)")
+    worker_niceness: int = Field(
+        10, ge=0, le=19, description="worker process only: added to its scheduling niceness, so that odometry gets the CPU first when cores are short (0 = same priority)"
+    )
     queue_full: Literal["drop", "wait"] = Field(
         "drop", description="when the worker queue is full: drop the keyframe with a warning (live) or wait for room (offline replay)"
     )
