@@ -4,7 +4,9 @@ Prints, per torch thread count, the median wall milliseconds per scan of preproc
 (zero/ground removal + voxelization), backbone (sparse U-Net + SphereFormer), aggregator
 (pooling, mixer, PCA) and their sum, plus the CPU time the process spent (less sensitive to other
 processes on shared cores); the process's peak resident memory; and training forward+backward
-per cloud. Weights are random (the cost does not depend on their values). On shared cores, two
+per cloud. Each dataset is timed on the whole cloud and, when trained weights ship, on the input
+those weights were trained with (their crop radius and voxel cap, from the checkpoint). Weights
+are random here (the cost does not depend on their values). On shared cores, two
 torch threads can be many times slower than one: compare with the load average printed.
 
 OMP_WAIT_POLICY defaults to PASSIVE here (set before torch is imported): with OpenMP's default
@@ -17,6 +19,7 @@ Run:  .venv/bin/python bench/bench_descriptor.py [--threads 2 1] [--repeats 5]
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads its OpenMP runtime
@@ -30,6 +33,7 @@ import numpy as np
 import torch
 
 from salsa_core.config.salsa import SalsaConfig
+from salsa_core.descriptor.extractor import SHIPPED_WEIGHTS, DescriptorExtractor, SalsaPreprocessing
 from salsa_core.descriptor.model import VoxelBatch, build_model
 from salsa_core.descriptor.preprocess import voxelize
 from salsa_core.descriptor.sparse_tensor import SparseLevel
@@ -70,7 +74,7 @@ def _ms(start: float) -> float:
     return (time.perf_counter() - start) * 1e3
 
 
-def time_inference(model, scans: list[np.ndarray], config: SalsaConfig, repeats: int) -> dict[str, float]:
+def time_inference(model, scans: list[np.ndarray], preprocessing: SalsaPreprocessing, repeats: int) -> dict[str, float]:
     """Median ms per scan of each stage (first pass per scan discarded as warm-up)."""
     stages: dict[str, list[float]] = {"preprocess": [], "backbone": [], "aggregator": [], "total": [], "cpu": []}
     voxels = []
@@ -79,7 +83,9 @@ def time_inference(model, scans: list[np.ndarray], config: SalsaConfig, repeats:
             for repeat in range(repeats + 1):
                 cpu_start = time.process_time()
                 start = time.perf_counter()
-                cloud = voxelize(points, config.voxel_size_m, config.ground_height_m, config.max_voxels)
+                cloud = voxelize(
+                    points, model.config.voxel_size_m, preprocessing.ground_height_m, preprocessing.max_voxels, crop_radius_m=preprocessing.crop_radius_m
+                )
                 t_pre = _ms(start)
                 start = time.perf_counter()
                 batch = VoxelBatch.from_clouds([cloud])
@@ -127,6 +133,10 @@ def main(argv: list[str] | None = None) -> None:
     config = SalsaConfig()
     datasets = {"kitti00 (real, HDL-64E)": kitti_scans(), "simulated HDL-64E city": simulated_scans()}
     model = build_model(seed=0).eval()
+    variants = {"whole cloud": SalsaPreprocessing(config.ground_height_m, None, None)}
+    shipped = DescriptorExtractor().preprocessing if SHIPPED_WEIGHTS.is_file() else None
+    if shipped is not None and (shipped.crop_radius_m, shipped.max_voxels) != (None, None):
+        variants[f"shipped weights' input (crop {shipped.crop_radius_m} m, at most {shipped.max_voxels} voxels)"] = shipped
     baseline = peak_rss_mb()
     print(
         f"cpu: {os.cpu_count()} logical cores, load average {os.getloadavg()[0]:.2f} (other processes share the cores), "
@@ -134,13 +144,13 @@ def main(argv: list[str] | None = None) -> None:
     )
     for threads in args.threads:
         torch.set_num_threads(threads)
-        for name, scans in datasets.items():
+        for (name, scans), (variant, preprocessing) in itertools.product(datasets.items(), variants.items()):
             if not scans:
                 continue
-            result = time_inference(model, scans, config, args.repeats)
+            result = time_inference(model, scans, preprocessing, args.repeats)
             points = statistics.median(len(s) for s in scans)
             print(
-                f"[{threads} thread{'s' if threads > 1 else ''}] {name}: {len(scans)} scans, {points:.0f} points, {result['voxels']:.0f} voxels | "
+                f"[{threads} thread{'s' if threads > 1 else ''}] {name}, {variant}: {len(scans)} scans, {points:.0f} points, {result['voxels']:.0f} voxels | "
                 f"median ms/scan: preprocess {result['preprocess']:.1f}, backbone {result['backbone']:.1f}, "
                 f"aggregator {result['aggregator']:.1f}, total {result['total']:.1f} (CPU time of all threads {result['cpu']:.1f})"
             )
