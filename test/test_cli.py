@@ -183,7 +183,10 @@ def test_overrides_parse_dotted_keys_and_yaml_values():
         parse_overrides(["rate_hz"])
 
 
-def test_evaluate_says_when_salsa_has_random_weights(toy_kitti):
+def test_evaluate_says_when_salsa_has_random_weights(toy_kitti, monkeypatch, tmp_path):
+    from salsa_core.descriptor import extractor
+
+    monkeypatch.setattr(extractor, "SHIPPED_WEIGHTS", tmp_path / "none.pt")  # as before trained weights shipped
     result = salsa("evaluate", toy_kitti, "--map-duration", 50)
     assert result.exit_code == 0, result.output
     assert "| scan_context |" in result.output and "| salsa |" in result.output and "RANDOM weights" in result.output

@@ -8,6 +8,7 @@ import torch
 
 from salsa_core.config.salsa import SalsaConfig
 from salsa_core.descriptor.checkpoint import CheckpointMetadata, save_checkpoint
+from salsa_core.descriptor import extractor as extractor_module
 from salsa_core.descriptor.extractor import DescriptorExtractor
 from salsa_core.descriptor.model import SalsaModelConfig, VoxelBatch, build_model, count_parameters
 from salsa_core.descriptor.preprocess import EmptyCloudError, voxelize
@@ -111,13 +112,14 @@ def test_200k_point_scan():
     radius = rng.uniform(2.0, 80.0, 200_000)
     azimuth = rng.uniform(-np.pi, np.pi, 200_000)
     points = np.stack([radius * np.cos(azimuth), radius * np.sin(azimuth), rng.uniform(-1.5, 8.0, 200_000)], 1).astype(np.float32)
-    descriptor = DescriptorExtractor(SalsaConfig(seed=0)).compute(points)
+    descriptor = DescriptorExtractor(SalsaConfig(seed=0, preprocess_from_checkpoint=False)).compute(points)  # no voxel cap
     assert descriptor.global_descriptor.shape == (256,)
     assert descriptor.local_features.shape == (len(descriptor.keypoints), 16)
     assert len(descriptor.keypoints) > 50_000
 
 
-def test_random_weights_are_deterministic_and_announced(caplog):
+def test_random_weights_are_deterministic_and_announced(caplog, monkeypatch, tmp_path):
+    monkeypatch.setattr(extractor_module, "SHIPPED_WEIGHTS", tmp_path / "none.pt")  # as before trained weights shipped
     scan = street_scan(8)
     with caplog.at_level(logging.WARNING, logger="salsa_core.descriptor.extractor"):
         first = DescriptorExtractor(SalsaConfig(seed=3)).compute(scan)
