@@ -5,7 +5,7 @@ PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 PYTEST_ENV := ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-77}
 
-.PHONY: setup demo test test-all bench clean
+.PHONY: setup demo test test-all bench weights evaluate-weights clean
 
 $(STAMP): requirements.txt constraints.txt setup.py
 	python3 -m venv $(VENV)
@@ -24,6 +24,26 @@ test: setup
 
 test-all: setup
 	$(PYTEST_ENV) $(PY) -m pytest test
+
+# The shipped SALSA weights: train (about 75 min on 2 CPU cores), fit the PCA, evaluate on the
+# held-out sets, export salsa_core/weights/salsa.pt with the figures in its metadata.
+TRAIN_RUN ?= runs/train_salsa
+CHECKPOINT ?= $(TRAIN_RUN)/salsa_pca.pt
+EVAL_OUT ?= runs/eval
+HELD_OUT_SIM := --sim-preset demo --step 4 --set route.duration_s=360 --map-duration 180
+EVAL_SETS := world101_vlp16 world102_hdl64 world0_demo hku2_livox
+
+weights: setup
+	$(VENV)/bin/salsa train --config config/train_salsa.yaml --out $(TRAIN_RUN)
+	$(VENV)/bin/salsa fit-pca $(TRAIN_RUN)/checkpoints/final.pt --out $(CHECKPOINT) --max-frames 1000
+	$(MAKE) evaluate-weights CHECKPOINT=$(CHECKPOINT)
+	$(VENV)/bin/salsa export-weights $(CHECKPOINT) --out salsa_core/weights/salsa.pt $(foreach set,$(EVAL_SETS),--evaluation $(EVAL_OUT)/$(set)/retrieval.json)
+
+evaluate-weights: setup
+	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 101 --sensor vlp16 --rerank --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/world101_vlp16
+	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 102 --sensor hdl64 --rerank --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/world102_hdl64
+	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --rerank --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/world0_demo
+	$(VENV)/bin/salsa evaluate ../shared/data/hku2 --map-duration 86.9 --rerank --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/hku2_livox
 
 bench: setup
 	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done

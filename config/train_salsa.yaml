@@ -1,7 +1,9 @@
 # The recipe of the shipped SALSA weights (salsa_core/weights/salsa.pt), sized for 2 CPU cores.
-# Reproduce:  .venv/bin/salsa train --config config/train_salsa.yaml --out runs/train_salsa
+# Reproduce:  make weights   (train, fit the PCA, evaluate on the held-out sets, export), i.e.
+#             .venv/bin/salsa train --config config/train_salsa.yaml --out runs/train_salsa
 #             .venv/bin/salsa fit-pca runs/train_salsa/checkpoints/final.pt --out runs/train_salsa/salsa_pca.pt --max-frames 1000
-#             .venv/bin/salsa export-weights runs/train_salsa/salsa_pca.pt --out salsa_core/weights/salsa.pt
+#             make evaluate-weights
+#             .venv/bin/salsa export-weights runs/train_salsa/salsa_pca.pt --out salsa_core/weights/salsa.pt --evaluation runs/eval/SET/retrieval.json ...
 # Training worlds are city seeds 11-16 with 16-, 32- and 64-beam sensors. Held out for
 # evaluation: every other world seed (the demo's world 0, 101, 102), the hdl64 and os1_128
 # sensors, and the real Livox sequence in ../shared/data/hku2.
