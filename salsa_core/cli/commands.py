@@ -350,15 +350,21 @@ def evaluation_sequence(
 def _descriptors(sequence, extractor, salsa: bool, keep_local: bool) -> list:
     """Per scan: a PlaceDescriptor, or for SALSA without ``keep_local`` only its global vector
     (local features of a whole sequence take a lot of memory; only re-ranking needs them)."""
+    from tqdm import tqdm
+
     count = len(sequence)
-    if not salsa:
-        return [extractor.compute(sequence.load(i)) for i in range(count)]
-    described = []
-    for start in range(0, count, DESCRIPTOR_BATCH):
-        batch = extractor.compute_batch([sequence.load(i) for i in range(start, min(count, start + DESCRIPTOR_BATCH))])
-        described += batch if keep_local else [d.global_descriptor for d in batch]
-        logger.debug("SALSA descriptors: %d/%d scans", len(described), count)
-    return described
+    with tqdm(total=count, desc="salsa" if salsa else "scan context", unit="scan", leave=False) as bar:
+        described = []
+        if not salsa:
+            for index in range(count):
+                described.append(extractor.compute(sequence.load(index)))
+                bar.update(1)
+            return described
+        for start in range(0, count, DESCRIPTOR_BATCH):
+            batch = extractor.compute_batch([sequence.load(i) for i in range(start, min(count, start + DESCRIPTOR_BATCH))])
+            described += batch if keep_local else [d.global_descriptor for d in batch]
+            bar.update(len(batch))
+        return described
 
 
 def salsa_weights_note(extractor) -> str:

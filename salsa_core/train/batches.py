@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from torch import nn
+from tqdm import tqdm
 
 from salsa_core.config.train import AugmentConfig, TrainPreprocessConfig
 from salsa_core.descriptor.model import SalsaOutput, VoxelBatch
@@ -115,11 +116,13 @@ def describe_frames(
     batch_size: int,
     device: torch.device | str = "cpu",
     whitened: bool = False,
+    progress: str | None = None,
 ) -> np.ndarray:
     """Global descriptors of ``frames``, without augmentation, in eval mode.
 
     ``whitened`` False gives the raw (pre-PCA) descriptors mining and PCA fitting use; True the
-    PCA-whitened descriptors the pipeline retrieves with.
+    PCA-whitened descriptors the pipeline retrieves with. ``progress``, when given, is the label
+    of a progress bar over the frames.
 
     Frames whose cloud has no voxel get a zero descriptor (squared distance 1 to every unit
     descriptor) and a warning.
@@ -137,6 +140,7 @@ def describe_frames(
     blocks: list[torch.Tensor] = []
     was_training = model.training
     model.eval()
+    bar = tqdm(total=len(frames), desc=progress, unit="scan", leave=False, disable=progress is None)
     try:
         for start in range(0, len(frames), batch_size):
             clouds = [prepare_cloud(training_set.load(int(f)), preprocess) for f in frames[start : start + batch_size]]
@@ -145,7 +149,9 @@ def describe_frames(
                 output = forward_clouds(model, [clouds[i] for i in present], device)
                 blocks.append((output.global_descriptor if whitened else output.raw_global).float().cpu())
                 rows.extend(start + i for i in present)
+            bar.update(len(clouds))
     finally:
+        bar.close()
         model.train(was_training)
     if not rows:
         raise ValueError(f"none of {len(frames)} frames has a voxel after preprocessing; check ground_height_m and crop_radius_m")

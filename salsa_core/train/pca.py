@@ -65,7 +65,7 @@ def fit_model_pca(
     if len(frames) <= out_dim:
         raise ValueError(f"a {out_dim}-d PCA needs more than {out_dim} frames, got {len(frames)}; add training data")
     model.to(device)
-    descriptors = describe_frames(model, training_set, frames, preprocess, batch_size, device)
+    descriptors = describe_frames(model, training_set, frames, preprocess, batch_size, device, progress="PCA descriptors")
     model.pca.fit(descriptors)
     logger.info("PCA %d -> %d fitted on %d descriptors", in_dim, out_dim, len(frames))
     return PcaFit(num_descriptors=len(frames), in_dim=in_dim, out_dim=out_dim)

@@ -167,7 +167,8 @@ def _mine(
     """Describe the subset's frames (a shard per process, gathered) and mine its triplets."""
     plan = plan_subset(index, subset, config.triplets.negatives_per_subset, rng)
     frames = plan.frames
-    local = describe_frames(model, training_set, shard(frames, context), config.preprocess, config.triplets.mining_batch_size, context.device)
+    label = "mine" if config.progress and context.is_main else None
+    local = describe_frames(model, training_set, shard(frames, context), config.preprocess, config.triplets.mining_batch_size, context.device, progress=label)
     descriptors = gather_rows(local, len(frames), context)
     return mine_triplets(plan, index, descriptors, frames, config.triplets.mining_margin)
 
