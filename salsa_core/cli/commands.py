@@ -52,8 +52,8 @@ def parse_overrides(items: Sequence[str] | None) -> dict[str, Any]:
 
 def _pipeline_config(config_path: Path | None, descriptor: str | None, stamp_reference: str | None = None) -> PipelineConfig:
     """The file's config (or the defaults) with the command-line overrides; offline replays run the
-    keyframe stages on a worker thread, but never drop a keyframe."""
-    overrides: dict = {"worker": "thread", "queue_full": "wait"}
+    keyframe stages in a worker process, as the node does, but never drop a keyframe."""
+    overrides: dict = {"worker": "process", "queue_full": "wait"}
     if descriptor:
         overrides["descriptor"] = descriptor
     if stamp_reference:
