@@ -6,13 +6,14 @@ candidate, with the point counts used.
 
 Metric localisation (simulated revisits, salsa_core.sim ``demo`` city and route): revisit pairs
 (a later scan and its closest earlier scan within 5 m, at least 30 s apart) rendered from the
-ground-truth poses (static sweeps: as if perfectly deskewed); keypoints = 0.5 m voxels above the
-ground cut, local features = hand-crafted FPFH (no trained SALSA weights are used). Success
+ground-truth poses (static sweeps: as if perfectly deskewed); keypoints and local features are
+either 0.5 m voxels above the ground cut with hand-crafted FPFH (``--features fpfh``, the default)
+or the SALSA network's keypoints and 16-d features (``--features salsa``, shipped weights). Success
 within 2 m and 5 deg, mean RTE (m) and RRE (deg) over successes, as in the SALSA paper's 6-DoF
 evaluation, for the RANSAC pose (the paper's protocol) and after ICP; plus how many pairs the
 SALSA verifier's default gates accept.
 
-Run:  .venv/bin/python bench/bench_verification.py [--repeats 15] [--pairs 60] [--threads N] [--skip-localisation]
+Run:  .venv/bin/python bench/bench_verification.py [--repeats 15] [--pairs 60] [--threads N] [--skip-localisation] [--features salsa]
 
 Targets (2 CPU cores): SpectralGV over the top 20 <= 50 ms, RANSAC <= 30 ms and ICP <= 30 ms per
 candidate. The load average is printed: other processes on the same cores inflate wall time.
@@ -38,7 +39,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from salsa_core.cli.commands import salsa_weights_note
 from salsa_core.config.verification import IcpConfig, IcpGatesConfig, RansacConfig, SpectralGVConfig
+from salsa_core.descriptor.extractor import DescriptorExtractor
 from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
 from salsa_core.eval.localization import evaluate_localization
 from salsa_core.geometry import invert_transform, make_transform, transform_points, voxel_downsample, yaw_matrix
@@ -179,18 +182,29 @@ def _fpfh_keyframe(index: int, points: np.ndarray, T_world_sensor: np.ndarray, g
     return Keyframe(index, float(index), T_world_sensor, voxels.astype(np.float32), descriptor)
 
 
-def localisation(pairs: int, ground_z_m: float, radius_m: float) -> None:
+def _salsa_keyframe(index: int, points: np.ndarray, T_world_sensor: np.ndarray, extractor: DescriptorExtractor) -> Keyframe:
+    return Keyframe(index, float(index), T_world_sensor, voxel_downsample(points, 0.5).astype(np.float32), extractor.compute(points))
+
+
+def localisation(pairs: int, ground_z_m: float, radius_m: float, features: str) -> None:
     sequence = simulate_sequence(simulation_preset("demo"))
     world, sensor, noise, poses, revisits = sequence.world, sequence.sensor, sequence.config.noise, sequence.poses, sequence.revisits
     first = np.concatenate([[True], revisits.query[1:] != revisits.query[:-1]])  # closest match per query
     queries, matches = revisits.query[first], revisits.match[first]
     chosen = np.linspace(0, len(queries) - 1, min(pairs, len(queries))).round().astype(int)
     verifier = SalsaVerifier()
+    extractor = DescriptorExtractor() if features == "salsa" else None
+
+    def keyframe(index: int) -> Keyframe:
+        points = _render(world, sensor, noise, poses[index], index)
+        if extractor is not None:
+            return _salsa_keyframe(index, points, poses[index], extractor)
+        return _fpfh_keyframe(index, points, poses[index], ground_z_m, radius_m)
+
     truths, ransac_poses, refined_poses, accepted, times, rejections = [], [], [], 0, [], Counter()
     for k in chosen:
         q, m = int(queries[k]), int(matches[k])
-        query = _fpfh_keyframe(q, _render(world, sensor, noise, poses[q], q), poses[q], ground_z_m, radius_m)
-        match = _fpfh_keyframe(m, _render(world, sensor, noise, poses[m], m), poses[m], ground_z_m, radius_m)
+        query, match = keyframe(q), keyframe(m)
         truths.append(invert_transform(poses[m]) @ poses[q])
         ransac = match_keypoints(query.descriptor, match.descriptor, verifier.ransac)
         ransac_poses.append(ransac.T_target_source)
@@ -208,8 +222,10 @@ def localisation(pairs: int, ground_z_m: float, radius_m: float) -> None:
         if not decision.accepted:
             rejections[decision.failure.gate] += 1
     heading = revisits.heading_diff_deg[first][chosen]
+    source = (f"SALSA local features ({salsa_weights_note(extractor)})" if extractor is not None
+              else f"FPFH features (radius {radius_m} m), keypoints above z = {ground_z_m} m")
     print(f"metric localisation: {len(chosen)} revisit pairs of the 'demo' route ({len(queries)} revisiting scans; "
-          f"{int((heading > 135).sum())} opposite-direction), FPFH features (radius {radius_m} m), keypoints above z = {ground_z_m} m")
+          f"{int((heading > 135).sum())} opposite-direction), {source}")
     for name, estimates in (("RANSAC (paper protocol)", ransac_poses), ("RANSAC + ICP", refined_poses)):
         result = evaluate_localization(estimates, truths)
         print(f"  {name}: success {100 * result.success_rate:.1f}% (2 m, 5 deg), mean RTE {result.mean_rte_m:.3f} m, "
@@ -217,8 +233,7 @@ def localisation(pairs: int, ground_z_m: float, radius_m: float) -> None:
     rejected = ", ".join(f"{gate} {count}" for gate, count in rejections.most_common()) or "none"
     print(f"  accepted by the default SALSA gates: {accepted}/{len(chosen)} (rejected by: {rejected}); verify() median "
           f"{statistics.median(times):.0f} ms per pair (SpectralGV + RANSAC + ICP, one candidate)")
-    print("  paper (learned SALSA features, KITTI easy, RANSAC): 99.1% success, RTE 0.13 m, RRE 0.25 deg; the figures above use "
-          "FPFH stand-in features on simulated scans (no trained SALSA weights)")
+    print("  paper (learned SALSA features, KITTI easy, RANSAC): 99.1% success, RTE 0.13 m, RRE 0.25 deg")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -234,6 +249,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sgv-candidate-points", type=int, default=None, help="SpectralGV candidate points searched (default: config)")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's choice, one per core)")
     parser.add_argument("--skip-localisation", action="store_true", help="latency only")
+    parser.add_argument("--features", choices=("fpfh", "salsa"), default="fpfh", help="local features for localisation: FPFH stand-ins or the SALSA network (shipped weights)")
     args = parser.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -241,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
     sgv_config = SpectralGVConfig(**{k: v for k, v in (("num_points", args.sgv_points), ("candidate_points", args.sgv_candidate_points)) if v})
     latency(args.repeats, args.top_k, args.keypoints, args.scan_points, sgv_config)
     if not args.skip_localisation:
-        localisation(args.pairs, args.ground_z, args.fpfh_radius)
+        localisation(args.pairs, args.ground_z, args.fpfh_radius, args.features)
     return 0
 
 
