@@ -143,6 +143,17 @@ def test_export_weights_of_the_fitted_checkpoint(trained, toy_kitti, tmp_path):
     assert refused.exit_code == 2 and "fit-pca" in refused.output
 
 
+def test_fine_tune_from_exported_weights(trained, tmp_path):
+    exported = tmp_path / "salsa.pt"
+    assert salsa("export-weights", trained["pca"], "--out", exported).exit_code == 0
+    result = salsa("train", "--config", trained["config"], "--out", tmp_path / "run", "--init-weights", exported)
+    assert result.exit_code == 0, result.output
+    state = load_train_state(tmp_path / "run" / "checkpoints" / "final.pt")
+    assert state.train_config["init_weights"] == str(exported) and state.metadata["command"].endswith(f"--init-weights {exported}")
+    missing = salsa("train", "--config", trained["config"], "--out", tmp_path / "run2", "--init-weights", tmp_path / "none.pt")
+    assert missing.exit_code == 2 and "none.pt not found" in missing.output
+
+
 def test_train_refuses_to_overwrite_a_run_without_resume(trained):
     result = salsa("train", "--config", trained["config"], "--out", trained["run"])
     assert result.exit_code == 2 and "--resume" in result.output

@@ -2,14 +2,16 @@
 
 import json
 
+import torch
+
 import numpy as np
 import pytest
 
 from salsa_core.config.salsa import SalsaConfig
 from salsa_core.config.train import TrainConfig
-from salsa_core.descriptor.checkpoint import load_checkpoint
+from salsa_core.descriptor.checkpoint import CheckpointError, load_checkpoint
 from salsa_core.descriptor.extractor import DescriptorExtractor
-from salsa_core.train.checkpoint import CheckpointError, TrainProgress, TrainState, model_config_of, save_train_state
+from salsa_core.train.checkpoint import TrainProgress, TrainState, TrainStateError, model_config_of, save_train_state
 from salsa_core.train.datasets import TrainingSet
 from salsa_core.train.export import evaluation_figures, export_weights
 from salsa_core.train.pca import fit_pca
@@ -47,7 +49,7 @@ def test_export_writes_half_precision_weights_with_the_recipe_and_figures(fitted
     assert meta.command == "salsa train --config x.yaml --out run && salsa fit-pca trained.pt --out pca.pt && salsa export-weights"
     assert meta.preprocess["crop_radius_m"] == 12.0 and meta.preprocess["max_voxels"] == 300
     assert meta.extra["weights_dtype"] == "float16"
-    import torch
+
 
     stored = torch.load(out, weights_only=True)["state_dict"]
     assert {value.dtype for value in stored.values() if value.is_floating_point()} == {torch.float16}
@@ -68,7 +70,7 @@ def test_exported_weights_give_nearly_the_float32_descriptors_with_the_training_
 
 def test_export_refuses_a_state_without_a_fitted_pca(fitted, tmp_path):
     _, trained = fitted
-    with pytest.raises(CheckpointError, match="fit-pca"):
+    with pytest.raises(TrainStateError, match="fit-pca"):
         export_weights(trained, tmp_path / "salsa.pt")
 
 
@@ -78,3 +80,16 @@ def test_evaluation_figures_refuse_other_json(tmp_path):
         evaluation_figures(tmp_path / "x.json")
     with pytest.raises(FileNotFoundError):
         evaluation_figures(tmp_path / "missing.json")
+
+
+def test_training_can_start_from_exported_weights(fitted, tmp_path):
+    """Fine-tuning: init_weights loads a model checkpoint (float16 widened) into the new run's model;
+    another architecture is refused with the mismatched keys named."""
+    pca_state, _ = fitted
+    exported = export_weights(pca_state, tmp_path / "salsa.pt")
+    start = build_training_model(TrainConfig.model_validate({"model": TINY, "init_weights": str(exported), "seed": 9}))
+    reference = load_checkpoint(exported).model.state_dict()
+    for key, value in start.state_dict().items():
+        assert torch.equal(value, reference[key]), key
+    with pytest.raises(CheckpointError, match="shape mismatches"):
+        build_training_model(TrainConfig.model_validate({"model": {**TINY, "local_dim": 4}, "init_weights": str(exported)}))

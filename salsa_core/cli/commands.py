@@ -222,13 +222,20 @@ def _command_line(*parts: object) -> str:
     return shlex.join(str(p) for p in parts if p is not None)
 
 
-def run_train(config_path: Path, out: Path, resume: bool, bags: Sequence[Path], references: Sequence[Path], topic: str):
-    """Train SALSA on the recipe of ``config_path`` (+ ``bags``) into ``out``."""
+def run_train(
+    config_path: Path, out: Path, resume: bool, bags: Sequence[Path], references: Sequence[Path], topic: str, init_weights: Path | None = None
+):
+    """Train SALSA on the recipe of ``config_path`` (+ ``bags``) into ``out``, from random weights
+    or from ``init_weights`` (fine-tuning)."""
     from salsa_core.train.checkpoint import periodic_checkpoints
     from salsa_core.train.sources import run_training
     from salsa_core.train.trainer import FINAL_CHECKPOINT
 
     config = training_config(config_path, bags, references, topic)
+    if init_weights is not None:
+        if not Path(init_weights).is_file():
+            raise FileNotFoundError(f"--init-weights {init_weights} not found")
+        config = config.model_copy(update={"init_weights": str(init_weights)})
     checkpoints = Path(out) / "checkpoints"
     if not resume and (periodic_checkpoints(checkpoints) or (checkpoints / FINAL_CHECKPOINT).is_file()):
         raise CommandError(f"{out} already holds a training run; pass --resume to continue it, or choose another --out")
@@ -237,6 +244,7 @@ def run_train(config_path: Path, out: Path, resume: bool, bags: Sequence[Path], 
     for index, bag in enumerate(bags):
         argv += ["--bag", bag] + (["--reference", references[index]] if references else [])
     argv += ["--topic", topic] if bags else []
+    argv += ["--init-weights", init_weights] if init_weights is not None else []
     result = run_training(config, out, resume=resume, command=_command_line(*argv))
     loss = f"{result.final_loss:.4f}" if result.final_loss is not None else "n/a (no step trained)"
     typer.echo(f"trained {result.trained_steps}/{result.steps} steps, last-epoch mean loss {loss}")

@@ -128,11 +128,14 @@ def train(
     bags: Optional[List[Path]] = typer.Option(None, "--bag", help=_BAG_HELP),
     references: Optional[List[Path]] = typer.Option(None, "--reference", help="TUM reference of each --bag, in order (kind bag instead of bag_weak)"),
     topic: str = typer.Option("/points", help="PointCloud2 topic of the --bag sources"),
+    init_weights: Optional[Path] = typer.Option(
+        None, "--init-weights", help="start from these weights (e.g. salsa_core/weights/salsa.pt) to fine-tune on your own data; overrides init_weights in --config"
+    ),
 ) -> None:
     """Train the SALSA network on the config's data recipe (progress bar, CSV log, checkpoints)."""
     from salsa_core.cli.commands import run_train
 
-    _guard(lambda: run_train(config, out, resume, bags or [], references or [], topic))
+    _guard(lambda: run_train(config, out, resume, bags or [], references or [], topic, init_weights))
 
 
 @app.command("fit-pca")

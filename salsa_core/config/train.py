@@ -135,6 +135,9 @@ class TrainConfig(Section):
         default_factory=dict,
         description="overrides of SalsaModelConfig fields (e.g. channels, num_tokens); unknown keys are refused when the model is built",
     )
+    init_weights: str | None = Field(
+        None, description="start from the weights of this model checkpoint or training state (fine-tuning, e.g. salsa_core/weights/salsa.pt) instead of random ones; its architecture must be config.model's"
+    )
     data: list[DataSourceConfig] = Field(default_factory=list, description="training sequences used by run_training (the data recipe)")
     weak_positive_window_s: float = Field(10.0, gt=0.0, le=1e5, description="with any bag_weak source: positives come from within this time of the query, where odometry drift is small (s)")
     weak_negative_window_s: float = Field(60.0, gt=0.0, le=1e5, description="with any bag_weak source: negatives come from within this time of the query, so a drifted revisit is never a negative (s)")

@@ -24,7 +24,7 @@ TRAIN_STATE_VERSION = 1
 _PERIODIC_PREFIX = "step_"
 
 
-class CheckpointError(ValueError):
+class TrainStateError(ValueError):
     """A training-state file is missing keys, of another format or of an unknown version."""
 
 
@@ -98,16 +98,16 @@ def load_train_state(path: str | Path, map_location: str | torch.device = "cpu")
 
     Raises:
         FileNotFoundError: no such file.
-        CheckpointError: not a training state, or of an unknown version.
+        TrainStateError: not a training state, or of an unknown version.
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"training state {path} not found")
     payload = torch.load(path, map_location=map_location, weights_only=True)
     if not isinstance(payload, dict) or payload.get("format") != TRAIN_STATE_FORMAT:
-        raise CheckpointError(f"{path} is not a SALSA training state (format {TRAIN_STATE_FORMAT!r}); pass a file from <out>/checkpoints/")
+        raise TrainStateError(f"{path} is not a SALSA training state (format {TRAIN_STATE_FORMAT!r}); pass a file from <out>/checkpoints/")
     if payload.get("version") != TRAIN_STATE_VERSION:
-        raise CheckpointError(f"{path} has training-state version {payload.get('version')}, this code reads {TRAIN_STATE_VERSION}")
+        raise TrainStateError(f"{path} has training-state version {payload.get('version')}, this code reads {TRAIN_STATE_VERSION}")
     return TrainState(
         model_state=payload["model_state"],
         model_config=payload["model_config"],
@@ -143,11 +143,11 @@ def load_trained_model(checkpoint: str | Path, map_location: str | torch.device 
     """The SALSA model of a training state, with its weights, in eval mode.
 
     Raises:
-        CheckpointError: not a training state, or it holds no SALSA model config (a stand-in model).
+        TrainStateError: not a training state, or it holds no SALSA model config (a stand-in model).
     """
     state = load_train_state(checkpoint, map_location)
     if not state.model_config:
-        raise CheckpointError(f"{checkpoint} holds no SALSA model config; it was trained with another model class")
+        raise TrainStateError(f"{checkpoint} holds no SALSA model config; it was trained with another model class")
     model = SalsaModel(SalsaModelConfig.from_dict(state.model_config)).to(map_location)
     model.load_state_dict(state.model_state)
     return model.eval(), state

@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from salsa_core.descriptor.checkpoint import CheckpointMetadata, save_checkpoint
-from salsa_core.train.checkpoint import CheckpointError, load_trained_model
+from salsa_core.train.checkpoint import TrainStateError, load_trained_model
 
 logger = logging.getLogger(__name__)
 
@@ -64,12 +64,12 @@ def export_weights(train_state: str | Path, out: str | Path, evaluations: Sequen
         command: the export command line, appended to the training and PCA commands.
 
     Raises:
-        CheckpointError: ``train_state`` is not a SALSA training state, or its PCA was never fitted.
+        TrainStateError: ``train_state`` is not a SALSA training state, or its PCA was never fitted.
     """
     model, state = load_trained_model(train_state)
     pca = state.metadata.get("pca")
     if not pca:
-        raise CheckpointError(f"{train_state} has no fitted PCA; run salsa fit-pca on it first")
+        raise TrainStateError(f"{train_state} has no fitted PCA; run salsa fit-pca on it first")
     figures: dict[str, float] = {}
     for path in evaluations:
         figures.update(evaluation_figures(path))

@@ -86,7 +86,7 @@ def fit_pca(
     weights and ``metadata["pca"]`` describing the fit (frames, data and ``command``).
 
     Raises:
-        CheckpointError: ``checkpoint`` is not a training state of a SALSA model.
+        TrainStateError: ``checkpoint`` is not a training state of a SALSA model.
         ValueError: too few frames.
     """
     model, state = load_trained_model(checkpoint)

@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from salsa_core.config.io import dump_config
 from salsa_core.config.train import TrainConfig
+from salsa_core.descriptor.checkpoint import load_checkpoint, load_weights
 from salsa_core.descriptor.model import SalsaModelConfig, build_model
 from salsa_core.train.batches import TripletBatch, build_triplet_batch, describe_frames
 from salsa_core.train.checkpoint import (
@@ -129,8 +130,19 @@ def make_optimizer(model: nn.Module, config: TrainConfig, total_steps: int) -> t
 
 
 def build_training_model(config: TrainConfig) -> nn.Module:
-    """The SALSA model of ``config.model`` overrides, initialised from ``config.seed``."""
-    return build_model(SalsaModelConfig.from_dict(dict(config.model)), seed=config.seed)
+    """The SALSA model of ``config.model`` overrides, initialised from ``config.seed``, or with the
+    weights of ``config.init_weights``.
+
+    Raises:
+        FileNotFoundError / CheckpointError: ``init_weights`` is missing, unreadable, or holds
+            weights of another architecture (the mismatched keys are named).
+    """
+    model = build_model(SalsaModelConfig.from_dict(dict(config.model)), seed=config.seed)
+    if config.init_weights is not None:
+        loaded = load_checkpoint(config.init_weights)
+        load_weights(model, loaded.model.state_dict(), config.init_weights)
+        logger.info("training starts from the weights of %s (%s)", config.init_weights, loaded.metadata.trained_on)
+    return model
 
 
 def batch_losses(model: nn.Module, batch: TripletBatch, config: TrainConfig, generator: torch.Generator) -> tuple[torch.Tensor, StepLosses]:

@@ -1,0 +1,48 @@
+"""The SALSA weights that ship in the package: what their metadata promises, and that they
+recognise places of a world they were never trained on (the demo's city, world seed 0)."""
+
+import numpy as np
+import pytest
+import torch
+
+from salsa_core.descriptor.checkpoint import load_checkpoint
+from salsa_core.descriptor.extractor import SHIPPED_WEIGHTS, DescriptorExtractor
+from salsa_core.sim import simulate_sequence, simulation_preset
+
+pytestmark = pytest.mark.skipif(not SHIPPED_WEIGHTS.is_file(), reason=f"no shipped weights at {SHIPPED_WEIGHTS} (make weights)")
+
+QUERIES = (620, 700, 900, 1000, 1100, 1140)  # revisits of the demo route: opposite direction (620, 700), same direction
+MAP_STEP = 5  # the map: every 5th scan of the first 60 s (0.5 s, about 4 m apart)
+MAP_END = 600
+
+
+def test_the_shipped_file_is_small_half_precision_and_documents_itself():
+    assert SHIPPED_WEIGHTS.stat().st_size < 20e6
+    stored = torch.load(SHIPPED_WEIGHTS, weights_only=True)
+    assert {value.dtype for value in stored["state_dict"].values() if value.is_floating_point()} == {torch.float16}
+    metadata = load_checkpoint(SHIPPED_WEIGHTS).metadata
+    assert metadata.pca_fitted
+    assert "salsa train --config config/train_salsa.yaml" in metadata.command and "salsa export-weights" in metadata.command
+    assert metadata.preprocess["max_voxels"] and metadata.preprocess["crop_radius_m"]
+    assert "seed" in metadata.trained_on and metadata.extra["train_config"]["data"]
+    trained_worlds = {source["seed"] for source in metadata.extra["train_config"]["data"]}
+    assert 0 not in trained_worlds  # the demo world below is held out
+    assert any(key.endswith("/salsa/R@1_5m") for key in metadata.evaluation)
+
+
+def test_the_shipped_weights_retrieve_revisits_of_an_unseen_world():
+    """Top-1 among a map of 120 scans of the route's first minute: a random network would pick a
+    map scan within 5 m about once in 40 tries; the trained one must find most revisits."""
+    drive = simulate_sequence(simulation_preset("demo"))
+    extractor = DescriptorExtractor()
+    map_indices = np.arange(0, MAP_END, MAP_STEP)
+    map_descriptors = np.stack([d.global_descriptor for d in extractor.compute_batch([drive.scan(int(i)).points for i in map_indices])])
+    positions = drive.poses[:, :3, 3]
+    hits = 0
+    for query in QUERIES:
+        nearest_map = map_indices[np.argmin(np.linalg.norm(positions[map_indices] - positions[query], axis=1))]
+        assert np.linalg.norm(positions[nearest_map] - positions[query]) < 5.0  # the query does revisit the map
+        descriptor = extractor.compute(drive.scan(query).points).global_descriptor
+        best = map_indices[int(np.argmax(map_descriptors @ descriptor))]
+        hits += np.linalg.norm(positions[best] - positions[query]) < 5.0
+    assert hits >= 4, f"{hits}/{len(QUERIES)} revisits found"
