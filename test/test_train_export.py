@@ -60,6 +60,7 @@ def test_exported_weights_give_nearly_the_float32_descriptors_with_the_training_
     out = export_weights(pca_state, tmp_path / "salsa.pt")
     full, half = DescriptorExtractor(SalsaConfig(checkpoint=str(pca_state))), DescriptorExtractor(SalsaConfig(checkpoint=str(out)))
     assert half.preprocessing.crop_radius_m == 12.0 and half.preprocessing.max_voxels == 300 and half.preprocessing.ground_height_m is None
+    assert full.metadata.pca_fitted and "toy0 (8 scans)" in full.metadata.trained_on  # a training state read directly
     points = toy_sequence(2, scans=4).load(0)
     a, b = full.compute(points), half.compute(points)
     assert len(a.keypoints) <= 300 and np.linalg.norm(a.keypoints, axis=1).max() <= 12.0

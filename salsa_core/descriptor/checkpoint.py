@@ -144,7 +144,13 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         raise CheckpointError(f"{path} is not a SALSA checkpoint (a {type(payload).__name__}, not a dict)")
     if payload.get("format") == _TRAIN_STATE_FORMAT:
         state_dict, config_data, metadata_data = payload["model_state"], payload["model_config"], payload.get("metadata", {})
-        metadata_data = {"preprocess": dict(payload.get("train_config", {}).get("preprocess", {})), **metadata_data}
+        sequences = ", ".join(f"{entry.get('name')} ({entry.get('scans')} scans)" for entry in metadata_data.get("data", []))
+        metadata_data = {
+            "preprocess": dict(payload.get("train_config", {}).get("preprocess", {})),
+            "trained_on": f"training run: {sequences or 'unknown data'}",
+            "pca_fitted": bool(metadata_data.get("pca")),
+            **metadata_data,
+        }
     elif payload.get("format") == CHECKPOINT_FORMAT:
         if payload.get("version") != CHECKPOINT_VERSION:
             raise CheckpointError(f"{path} has checkpoint version {payload.get('version')}; this code reads {CHECKPOINT_VERSION}")
