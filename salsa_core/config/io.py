@@ -38,11 +38,12 @@ def validate_config(data: dict[str, Any] | None, model: type[M] = PipelineConfig
         raise ConfigError(_describe(error, source)) from None
 
 
-def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+def deep_merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``override`` applied key by key, nested dicts merged rather than replaced."""
     merged = dict(base)
     for key, value in override.items():
         if isinstance(value, dict) and isinstance(merged.get(key), dict):
-            merged[key] = _merge(merged[key], value)
+            merged[key] = deep_merge(merged[key], value)
         else:
             merged[key] = value
     return merged
@@ -74,7 +75,7 @@ def load_config(
         data = loaded or {}
         source = str(path)
     if overrides:
-        data = _merge(data, overrides)
+        data = deep_merge(data, overrides)
         source += " + overrides"
     return validate_config(data, model, source)
 

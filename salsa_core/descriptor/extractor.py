@@ -71,6 +71,12 @@ class DescriptorExtractor:
         if config.num_threads is not None:
             torch.set_num_threads(config.num_threads)
         self.model, self.metadata = self._load(config)
+        recorded = self.metadata.preprocess if config.preprocess_from_checkpoint else {}
+        source = recorded or config.model_dump()
+        self.preprocessing = SalsaPreprocessing(**{name: source.get(name) for name in ("ground_height_m", "crop_radius_m", "max_voxels")})
+        """The ground height, crop radius and voxel cap in use: the checkpoint's training values
+        when ``config.preprocess_from_checkpoint`` is set and the checkpoint records them, else
+        the config's."""
         model_voxel = self.model.config.voxel_size_m
         if abs(model_voxel - config.voxel_size_m) > 1e-9:
             raise ValueError(
@@ -93,17 +99,8 @@ class DescriptorExtractor:
         model = build_model(SalsaModelConfig(voxel_size_m=config.voxel_size_m), seed=config.seed)
         return model.to(self.device).eval(), CheckpointMetadata()
 
-    @property
-    def preprocessing(self) -> SalsaPreprocessing:
-        """The ground height, crop radius and voxel cap in use: the checkpoint's training values
-        when ``config.preprocess_from_checkpoint`` is set and the checkpoint records them, else
-        the config's."""
-        recorded = self.metadata.preprocess if self.config.preprocess_from_checkpoint else {}
-        source = recorded or self.config.model_dump()
-        return SalsaPreprocessing(**{name: source.get(name) for name in ("ground_height_m", "crop_radius_m", "max_voxels")})
-
     def preprocess(self, points: np.ndarray) -> VoxelizedCloud:
-        """(N, 3+) float points (m, sensor frame) -> one point per voxel (see :attr:`preprocessing`)."""
+        """(N, 3+) float points (m, sensor frame) -> one point per voxel (see ``preprocessing``)."""
         used = self.preprocessing
         return voxelize(
             points,

@@ -11,7 +11,7 @@ from typing import Annotated, Literal
 from pydantic import Field, model_validator
 
 from salsa_core.config.base import Section
-from salsa_core.config.io import _merge, validate_config
+from salsa_core.config.io import deep_merge, validate_config
 
 
 def _check_range(low: float, high: float, name: str) -> None:
@@ -293,5 +293,5 @@ def simulation_preset(name: str, overrides: dict | None = None) -> SimulationCon
     if overrides:
         if "sensor" in overrides and overrides["sensor"].get("model", data["sensor"]["model"]) != data["sensor"]["model"]:
             data = {**data, "sensor": {}}
-        data = _merge(data, overrides)
+        data = deep_merge(data, overrides)
     return validate_config(data, SimulationConfig, source=f"simulation preset {name!r}")

@@ -11,6 +11,7 @@ from typing import Any
 
 from tqdm import tqdm
 
+from salsa_core.config.io import deep_merge
 from salsa_core.sim import SimulationConfig, sensor_preset, simulate_sequence, simulation_preset
 from salsa_core.train.datasets import ArraySequence
 
@@ -27,14 +28,7 @@ def simulation_for(preset: str, seed: int | None, sensor: str | None = None, ove
     merged: dict[str, Any] = {} if seed is None else {"world_seed": seed, "route_seed": seed, "noise_seed": seed}
     if sensor is not None:
         merged["sensor"] = sensor_preset(sensor).model_dump()
-    return simulation_preset(preset, _deep_merge(merged, overrides or {}))
-
-
-def _deep_merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
-    merged = dict(base)
-    for key, value in update.items():
-        merged[key] = _deep_merge(merged[key], value) if isinstance(value, dict) and isinstance(merged.get(key), dict) else value
-    return merged
+    return simulation_preset(preset, deep_merge(merged, overrides or {}))
 
 
 def simulated_sequence(config: SimulationConfig, name: str, place: str | None = None, step: int = 1, progress: bool = True) -> ArraySequence:
