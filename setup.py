@@ -10,7 +10,7 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(include=["salsa_core", "salsa_core.*", "salsa_ros", "salsa_ros.*"]),
-    package_data={"salsa_core": ["weights/*.pt"]},
+    package_data={"salsa_core": ["weights/*.pt"], "salsa_ros": ["*.xml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),

@@ -27,6 +27,7 @@ from sensor_msgs.msg import PointCloud2
 
 from salsa_core.io import bag_messages
 from salsa_core.io.rosbag import BagError, bag_topics
+from salsa_ros.dds_profile import use_large_data_profile
 
 PLAYER_NODE_NAME = "salsa_player"
 PUBLISH_QOS_DEPTH = 10
@@ -200,6 +201,7 @@ def play_bag(settings: PlaySettings, ros_args: Sequence[str] | None = None) -> P
         TimeoutError: subscribers did not match in time.
     """
     stop = threading.Event()
+    use_large_data_profile()
     rclpy.init(args=list(ros_args) if ros_args else None, signal_handler_options=SignalHandlerOptions.NO)
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     node = Node(PLAYER_NODE_NAME)

@@ -40,6 +40,7 @@ from salsa_core.keyframe_runner import KeyframeWorkerError
 from salsa_core.odometry import OdometryError
 from salsa_core.pipeline import LoopClosurePipeline, PipelineStats
 from salsa_core.types import LoopDecision, ScanResult
+from salsa_ros.dds_profile import use_large_data_profile
 from salsa_ros.diagnostics import DiagnosticsReporter, LatencyWindow
 from salsa_ros.input_gate import Admitted, InputGate, Skipped, SkipReason
 from salsa_ros.messages import LoopEdge, loop_line_markers, marker_array_msg, odometry_msg, path_msg, time_msg, transform_stamped
@@ -345,7 +346,10 @@ def run(node_factory: Callable[[], LoopNode], stop: threading.Event, log_handler
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``loop_node`` console script; ``argv`` as ``sys.argv`` (ROS args after ``--ros-args``)."""
+    profile = use_large_data_profile()
     rclpy.init(args=list(argv) if argv is not None else None, signal_handler_options=SignalHandlerOptions.NO)
+    if profile is not None:
+        rclpy.logging.get_logger(NODE_NAME).info(f"Fast DDS profile {profile} (clouds through shared memory); set FASTRTPS_DEFAULT_PROFILES_FILE to use your own")
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())

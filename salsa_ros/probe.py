@@ -29,6 +29,7 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from salsa_core.io.stamps import RosTime
+from salsa_ros.dds_profile import use_large_data_profile
 
 POLL_S = 0.02
 
@@ -84,6 +85,7 @@ class NodeProbe:
     """
 
     def __init__(self, domain_id: int, node_name: str = "loop_node", input_topic: str = "/points", depth: int = 100):
+        use_large_data_profile()
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=domain_id)
         self.node = Node("salsa_probe", context=self.context)

@@ -5,7 +5,7 @@ import torch
 import torch.nn.functional as F
 
 from salsa_core.descriptor import sparse_tensor
-from salsa_core.descriptor.sparse_conv import SparseConv3d, SparseInverseConv3d, SubMConv3d, sparse_convolution, submanifold_convolution
+from salsa_core.descriptor.sparse_conv import SparseConv3d, SparseInverseConv3d, SubMConv3d, sparse_convolution
 from salsa_core.descriptor.sparse_tensor import SparseLevel
 
 GRID = 8
@@ -83,28 +83,42 @@ def test_strided_and_inverse_conv_equal_conv3d_and_conv_transpose3d(cloud):
 def test_gradcheck_of_the_submanifold_and_kernel_map_convolutions(cloud):
     _, level, features = cloud
     weight = SubMConv3d(4, 2).double().weight.detach().clone().requires_grad_()
-    assert torch.autograd.gradcheck(lambda x, w: submanifold_convolution(x, w, level.submanifold_table), (features, weight))
+    assert torch.autograd.gradcheck(lambda x, w: sparse_convolution(x, w, level.submanifold_map), (features, weight))
     strided = SparseConv3d(4, 3).double().weight.detach().clone().requires_grad_()
     assert torch.autograd.gradcheck(lambda x, w: sparse_convolution(x, w, level.downsample_map), (features, strided))
 
 
-def test_submanifold_table_is_symmetric(cloud):
-    _, level, _ = cloud
-    table = level.submanifold_table
-    n = len(level)
-    out, offset = (table < n).nonzero(as_tuple=True)
-    assert torch.equal(table[table[out, offset], 26 - offset], out)
-    assert torch.equal(table[:, 13], torch.arange(n))
+def _pairs(kernel_map) -> set[tuple[int, int, int]]:
+    """{(input, output, offset)} of a kernel map, the identity offset's pairs included."""
+    pairs = set()
+    for k in range(kernel_map.kernel_volume):
+        start, end = kernel_map.bounds[k], kernel_map.bounds[k + 1]
+        pairs |= {(i, o, k) for i, o in zip(kernel_map.in_index[start:end].tolist(), kernel_map.out_index[start:end].tolist())}
+    if kernel_map.identity_offset is not None:
+        pairs |= {(i, i, kernel_map.identity_offset) for i in range(kernel_map.num_in)}
+    return pairs
+
+
+def test_submanifold_map_is_symmetric_and_lists_each_neighbour_once(cloud):
+    coords, level, _ = cloud
+    kernel_map = level.submanifold_map
+    pairs = _pairs(kernel_map)
+    assert len(pairs) == kernel_map.in_index.numel() + len(level)  # no pair listed twice, the centre not listed
+    assert {(o, i, 26 - k) for i, o, k in pairs} == pairs
+    cells = {tuple(c): n for n, c in enumerate(coords.tolist())}
+    for i, o, k in pairs:
+        delta = (k // 9 - 1, k // 3 % 3 - 1, k % 3 - 1)
+        assert cells.get(tuple(a + d for a, d in zip(coords[o].tolist(), delta))) == i
 
 
 def test_dense_grid_and_binary_search_neighbours_agree(cloud, monkeypatch):
     coords, _, _ = cloud
     batch = torch.zeros(len(coords), dtype=torch.int64)
-    dense_table = SparseLevel(coords, batch, coords.float(), 1).submanifold_table
+    dense_map = SparseLevel(coords, batch, coords.float(), 1).submanifold_map
     monkeypatch.setattr(sparse_tensor, "DENSE_LOOKUP_MAX_CELLS", 0)
-    searched_table = SparseLevel(coords, batch, coords.float(), 1).submanifold_table
-    assert torch.equal(dense_table, searched_table)
-    assert int((dense_table < len(coords)).sum()) > len(coords)  # neighbours were found, not just the centre
+    searched_map = SparseLevel(coords, batch, coords.float(), 1).submanifold_map
+    assert _pairs(dense_map) == _pairs(searched_map)
+    assert dense_map.in_index.numel() > len(coords)  # neighbours were found, not just the centre
 
 
 def test_clouds_of_a_batch_do_not_mix():

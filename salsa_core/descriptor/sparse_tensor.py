@@ -36,6 +36,9 @@ class KernelMap:
         bounds: (K + 1,) python ints, start of each offset's pairs, then P.
         num_in: number of input voxels.
         num_out: number of output voxels.
+        identity_offset: an offset whose pairs are ``i -> i`` for every voxel (the centre of a
+            submanifold kernel, ``num_in == num_out``); applied as one dense product and not
+            listed in the pairs (its bounds are empty). None for strided maps.
     """
 
     in_index: torch.Tensor
@@ -43,6 +46,7 @@ class KernelMap:
     bounds: tuple[int, ...]
     num_in: int
     num_out: int
+    identity_offset: int | None = None
 
     @property
     def kernel_volume(self) -> int:
@@ -51,7 +55,7 @@ class KernelMap:
     @cached_property
     def transposed(self) -> KernelMap:
         """The same pairs with inputs and outputs swapped (inverse convolution, backward pass)."""
-        return KernelMap(self.out_index, self.in_index, self.bounds, self.num_out, self.num_in)
+        return KernelMap(self.out_index, self.in_index, self.bounds, self.num_out, self.num_in, self.identity_offset)
 
 
 def _group_by_offset(offset: torch.Tensor, in_index: torch.Tensor, out_index: torch.Tensor, volume: int, num_in: int, num_out: int) -> KernelMap:
@@ -132,18 +136,22 @@ class SparseLevel:
         return torch.where(sorted_keys[position] == query, order[position], -1)
 
     @cached_property
-    def submanifold_table(self) -> torch.Tensor:
-        """(N, 27) int64: column k holds the voxel at offset k of the 3x3x3 kernel (x-major, see
-        :class:`KernelMap`) of each voxel, itself in column 13, and N where there is none.
+    def submanifold_map(self) -> KernelMap:
+        """Pairs of the 3x3x3 submanifold convolution (27 offsets, x-major, see :class:`KernelMap`):
+        output voxel ``o`` receives offset ``k`` from the active voxel at ``coords[o] + delta_k``.
+        The centre (offset 13, every voxel onto itself) is the map's identity offset, so only
+        neighbour pairs are listed: about 5-8 per voxel on LiDAR scans, of 26 possible.
 
-        N indexes the zero row that the submanifold convolution appends to its input. The table
-        is symmetric: ``table[o, k] == i`` exactly when ``table[i, 26 - k] == o``.
+        The pair set is symmetric: ``i -> o`` at offset ``k`` exactly when ``o -> i`` at ``26 - k``.
         """
         n = len(self)
-        neighbours = self._neighbours()
-        centre = torch.arange(n, device=self.coords.device).unsqueeze(0)
-        table = torch.cat([neighbours[:13], centre, neighbours[13:]]).t()
-        return torch.where(table < 0, n, table).contiguous()
+        neighbours = self._neighbours()  # (26, N): offsets 0..12 and 14..26
+        active = neighbours >= 0
+        outputs = torch.arange(n, device=self.coords.device).expand_as(neighbours)
+        counts = active.sum(dim=1).tolist()
+        counts = counts[:13] + [0] + counts[13:]
+        bounds = (0, *itertools.accumulate(counts))
+        return KernelMap(neighbours[active], outputs[active], bounds, n, n, identity_offset=13)
 
     @cached_property
     def _downsampled(self) -> tuple[SparseLevel, KernelMap]:
