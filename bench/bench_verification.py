@@ -13,7 +13,7 @@ within 2 m and 5 deg, mean RTE (m) and RRE (deg) over successes, as in the SALSA
 evaluation, for the RANSAC pose (the paper's protocol) and after ICP; plus how many pairs the
 SALSA verifier's default gates accept.
 
-Run:  .venv/bin/python bench/bench_verification.py [--repeats 15] [--pairs 60] [--threads N] [--skip-localisation] [--features salsa]
+Run:  .venv/bin/python bench/bench_verification.py [--repeats 15] [--pairs 60] [--threads 1] [--skip-localisation] [--features salsa]
 
 Targets (2 CPU cores): SpectralGV over the top 20 <= 50 ms, RANSAC <= 30 ms and ICP <= 30 ms per
 candidate. The load average is printed: other processes on the same cores inflate wall time.
@@ -40,6 +40,7 @@ import numpy as np
 import torch
 
 from salsa_core.cli.commands import salsa_weights_note
+from salsa_core.config.salsa import SalsaConfig
 from salsa_core.config.verification import IcpConfig, IcpGatesConfig, RansacConfig, SpectralGVConfig
 from salsa_core.descriptor.extractor import DescriptorExtractor
 from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
@@ -240,14 +241,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=15, help="timed runs per latency figure")
     parser.add_argument("--top-k", type=int, default=20, help="candidates scored by SpectralGV")
-    parser.add_argument("--keypoints", type=int, default=5000, help="SALSA-like keypoints per cloud")
+    parser.add_argument("--keypoints", type=int, default=2500, help="SALSA-like keypoints per cloud (default: the shipped weights' voxel cap, one keypoint per voxel)")
     parser.add_argument("--scan-points", type=int, default=20000, help="keyframe points (0.5 m voxels) per cloud")
     parser.add_argument("--pairs", type=int, default=60, help="revisit pairs for metric localisation")
     parser.add_argument("--ground-z", type=float, default=-1.5, help="keypoints below this sensor-frame height are dropped (m)")
     parser.add_argument("--fpfh-radius", type=float, default=2.5, help="FPFH support radius (m)")
     parser.add_argument("--sgv-points", type=int, default=None, help="SpectralGV query points N (default: the config default)")
     parser.add_argument("--sgv-candidate-points", type=int, default=None, help="SpectralGV candidate points searched (default: config)")
-    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's choice, one per core)")
+    parser.add_argument("--threads", type=int, default=SalsaConfig().num_threads, help="torch intra-op threads (default: salsa.num_threads, the pipeline's)")
     parser.add_argument("--skip-localisation", action="store_true", help="latency only")
     parser.add_argument("--features", choices=("fpfh", "salsa"), default="fpfh", help="local features for localisation: FPFH stand-ins or the SALSA network (shipped weights)")
     args = parser.parse_args(argv)

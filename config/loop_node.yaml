@@ -58,7 +58,7 @@
       crop_radius_m: 0.0
       max_voxels: 0
       voxel_size_m: 0.5
-      num_threads: 0
+      num_threads: 1
       seed: 0
     database:
       top_k: 5
@@ -92,7 +92,7 @@
       max_predicted_distance_m: 25.0
     spectral_gv:
       distance_m: 0.4
-      num_points: 1000
+      num_points: 500
       candidate_points: 3000
       power_iterations: 5
       batch_size: 1

@@ -17,5 +17,9 @@ class SalsaConfig(Section):
     crop_radius_m: float | None = Field(None, gt=1.0, le=1000.0, description="points farther than this from the sensor are removed (m); None = no crop")
     max_voxels: int | None = Field(None, ge=100, description="cap on input voxels (uniform subsample); None = no cap")
     voxel_size_m: float = Field(0.5, gt=0.01, le=5.0, description="input voxel size (m)")
-    num_threads: int | None = Field(None, ge=1, le=256, description="torch CPU threads; None = torch default")
+    num_threads: int | None = Field(
+        1, ge=1, le=256,
+        description="torch CPU threads of the whole process (descriptor and SpectralGV/RANSAC verification); "
+        "1 measured fastest on 2 cores shared with odometry; None = torch default (one per core)",
+    )
     seed: int = Field(0, ge=0, description="seed of the random weights used when no checkpoint exists, and of the max_voxels subsample")

@@ -52,7 +52,7 @@ class IcpGatesConfig(Section):
 
 class SpectralGVConfig(Section):
     distance_m: float = Field(0.4, gt=0.0, le=10.0, description="pairwise length compatibility scale d (m)")
-    num_points: int = Field(1000, ge=10, le=20000, description="query keypoints subsampled uniformly (N correspondences per candidate)")
+    num_points: int = Field(500, ge=10, le=20000, description="query keypoints subsampled uniformly (N correspondences per candidate; cost ~N^2)")
     candidate_points: int = Field(3000, ge=10, le=100_000, description="candidate keypoints subsampled uniformly, searched for each query point's feature neighbour")
     power_iterations: int = Field(5, ge=1, le=100, description="power iterations for the leading eigenvector")
     batch_size: int = Field(1, ge=1, le=100, description="candidates whose (N, N) compatibility matrices are held at once: memory batch_size * N^2 * 4 bytes")

@@ -10,11 +10,14 @@ Bounded cost: the query is subsampled uniformly (seeded, whatever the input orde
 N = ``num_points`` keypoints and each candidate to ``candidate_points``; the query's (N, N)
 distances are computed once for all candidates, and the candidates' compatibility matrices are
 built ``batch_size`` at a time, as one (B, N, N) float32 batch. Peak memory is therefore
-(batch_size + 1) * N^2 * 4 bytes plus 1 MiB of blocks: 8 MB for the defaults (N = 1000,
-batch_size = 1), 84 MB for all top-20 candidates at once (batch_size = 20), whatever the
+(batch_size + 1) * N^2 * 4 bytes plus 1 MiB of blocks: 2 MB for the defaults (N = 500,
+batch_size = 1), 21 MB for all top-20 candidates at once (batch_size = 20), whatever the
 keypoint counts. Each batch is built in row blocks of about 1 MiB that stay in cache, and the
 first power iteration (M 1 = the row sums) is taken from those blocks while they are there.
-One candidate per batch was measured fastest on 2 CPU cores (its 4 MB matrix stays in cache).
+One candidate per batch was measured fastest on 2 CPU cores (its matrix stays in cache).
+N = 500 costs a quarter of N = 1000's compatibility work and re-ranks almost as well with the
+shipped weights (SALSA + SGV Recall@1 at 5 m, measured 2026-12-15: held-out world 101, vlp16,
+159 queries, 91.2% against 92.5%; real Livox hku2, 31 queries, 77.4% for both).
 """
 
 from __future__ import annotations
