@@ -1,8 +1,9 @@
 """`loop_node`: PointCloud2 in; odometry, corrected odometry, path, loop markers, TF and diagnostics out.
 
-A thin adapter around ``salsa_core.pipeline.LoopClosurePipeline``: the scan callback decodes the
-cloud and runs odometry (the pipeline's keyframe work runs on its worker, parameter ``worker``), then publishes
-odometry and TF. Services ``~/save_session`` and ``~/reset`` (std_srvs/Trigger), the diagnostics
+A thin adapter around ``salsa_core.pipeline.LoopClosurePipeline``: the scan callback hands each
+cloud to the odometry thread (``salsa_ros.scan_worker``; at most ``qos_depth`` scans wait, the oldest
+is dropped and counted beyond that), which decodes it, runs odometry (the pipeline's keyframe work
+runs on its worker, parameter ``worker``) and publishes odometry and TF. Services ``~/save_session`` and ``~/reset`` (std_srvs/Trigger), the diagnostics
 timer and the map timer (``~/path`` and ``~/loop_closures`` once the worker has optimised a new
 keyframe or decided a loop) run in their own callback group, so they answer while a scan is being
 processed.
@@ -47,6 +48,7 @@ from salsa_ros.messages import LoopEdge, loop_line_markers, marker_array_msg, od
 from salsa_ros.node_config import NodeConfig
 from salsa_ros.node_parameters import NodeParameters
 from salsa_ros.ros_logging import RosLogHandler, forward_python_logging, uninstall
+from salsa_ros.scan_worker import ScanWorker
 from salsa_ros.tf_output import TfOutput
 from salsa_ros.throttle import Throttle
 
@@ -107,7 +109,7 @@ class LoopNode(Node):
         self._pipeline = pipeline_factory(self._config.pipeline, settings.map_file or None)
         self._gate = InputGate(settings.max_points)
         self._warnings = Throttle(settings.warn_throttle_s)
-        self._counters = {name: 0 for name in ("scans_received", "scans_published", "scans_clipped")}
+        self._counters = {name: 0 for name in ("scans_received", "scans_published", "scans_clipped", "scans_dropped")}
         self._counters.update({f"skipped_{reason.value}": 0 for reason in SkipReason})
         self._callback_ms = LatencyWindow()
         self._loop_ms = LatencyWindow()
@@ -134,6 +136,8 @@ class LoopNode(Node):
         self.create_service(Trigger, "~/save_session", self._on_save, callback_group=service_group)
         self.create_service(Trigger, "~/reset", self._on_reset, callback_group=service_group)
         self.create_timer(settings.diagnostics_period_s, self._publish_diagnostics, callback_group=service_group)
+        self._scan_capacity = settings.qos_depth
+        self._scan_worker = ScanWorker(self._handle_scan, self._scan_capacity)
         self.create_subscription(PointCloud2, settings.input_topic, self._on_cloud, cloud_qos, callback_group=scan_group)
         self.get_logger().info(
             f"listening on {self.resolve_topic_name(settings.input_topic)} ({settings.qos_reliability}, depth "
@@ -149,8 +153,21 @@ class LoopNode(Node):
     # --- scans ----------------------------------------------------------------------------
 
     def _on_cloud(self, msg: PointCloud2) -> None:
-        t0 = time.perf_counter()
+        """The subscription callback: hand the scan to the odometry thread, with its arrival time."""
         self._counters["scans_received"] += 1
+        dropped = self._scan_worker.submit((msg, time.perf_counter()))
+        if dropped is not None:
+            self._counters["scans_dropped"] += 1
+            held = self._warnings.allow("scans_dropped")
+            if held is not None:
+                self.get_logger().warning(
+                    f"odometry is behind: dropped the oldest waiting scan (qos_depth={self._scan_capacity} scans wait at most)"
+                    + (f" ({held} more since the last warning)" if held else "")
+                )
+
+    def _handle_scan(self, item: tuple[PointCloud2, float]) -> None:
+        """The odometry thread's work on one scan (arrival time ``t0``, perf_counter seconds)."""
+        msg, t0 = item
         try:
             self._process(msg, t0)
         except Exception as error:  # the node outlives any single bad scan; the traceback is logged
@@ -308,7 +325,9 @@ class LoopNode(Node):
     # --- lifecycle ------------------------------------------------------------------------
 
     def close(self) -> None:
-        """Finish queued keyframes, save the session when ``save_on_shutdown``, stop the worker."""
+        """Finish the waiting scans and queued keyframes, save the session when
+        ``save_on_shutdown``, stop the workers."""
+        self._scan_worker.close()
         with self._pipeline_lock:
             if self._config.node.save_on_shutdown:
                 try:

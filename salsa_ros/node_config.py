@@ -18,7 +18,7 @@ class NodeConfig(Section):
     qos_reliability: Literal["best_effort", "reliable"] = Field(
         "best_effort", description="reliability of the cloud subscription: best_effort (sensor data) or reliable"
     )
-    qos_depth: int = Field(5, ge=1, le=1000, description="clouds kept in the subscription queue (KEEP_LAST depth)")
+    qos_depth: int = Field(5, ge=1, le=1000, description="clouds kept in the subscription queue (KEEP_LAST depth), and clouds waiting for the odometry thread at most (the oldest is dropped and counted beyond)")
     map_frame: str = Field("map", min_length=1, description="frame of the corrected odometry and the path (REP-105 map)")
     odom_frame: str = Field("odom", min_length=1, description="frame of the KISS-ICP odometry (REP-105 odom)")
     sensor_frame: str = Field("", description="child frame of the odometry and TF; empty = the clouds' header.frame_id")
