@@ -3,7 +3,7 @@ played at 10 Hz into the node running in its own process (loopback, private ROS 
 scan-in -> odometry-out latency (median, p95), scans dropped, and keyframe -> loop latency.
 
 Rerun: .venv/bin/python bench/bench_node.py [--scans 1000] [--columns 1024] [--rate-hz 10] [--descriptor scan_context]
-       [--worker inline|thread|process]
+       [--worker inline|thread|process] [--param NAME=VALUE ...]
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from salsa_core.io.stamps import RosTime
 from salsa_core.sim import simulate_sequence
@@ -43,7 +44,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--descriptor", default="scan_context", choices=("scan_context", "salsa"))
     parser.add_argument("--worker", default=None, choices=("inline", "thread", "process"),
                         help="the node's keyframe worker (default: the node's default)")
+    parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                        help="extra loop_node parameter, e.g. odometry.max_num_threads=1 (repeatable; VALUE is read as YAML)")
     args = parser.parse_args(argv)
+    extra = {}
+    for item in args.param:
+        name, sep, value = item.partition("=")
+        if not sep:
+            parser.error(f"--param {item!r}: expected NAME=VALUE")
+        extra[name] = yaml.safe_load(value)
 
     t0 = time.perf_counter()
     sensor = sensor_preset("hdl64", columns=args.columns)
@@ -59,6 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         parameters = {"qos_reliability": "reliable", "qos_depth": 100, "descriptor": args.descriptor, "diagnostics_period_s": 1.0}
         if args.worker:
             parameters["worker"] = args.worker
+        parameters.update(extra)
         node = spawn_loop_node(
             parameters,
             DOMAIN_ID,
@@ -100,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"rerun: {sys.executable} bench/bench_node.py --scans {args.scans} --columns {args.columns} "
         f"--rate-hz {args.rate_hz} --descriptor {args.descriptor}" + (f" --worker {args.worker}" if args.worker else "")
+        + "".join(f" --param {item}" for item in args.param)
     )
     return 0
 
