@@ -94,3 +94,28 @@ def test_training_can_start_from_exported_weights(fitted, tmp_path):
         assert torch.equal(value, reference[key]), key
     with pytest.raises(CheckpointError, match="shape mismatches"):
         build_training_model(TrainConfig.model_validate({"model": {**TINY, "local_dim": 4}, "init_weights": str(exported)}))
+
+
+def _fine_tuned_state(tmp_path, start):
+    """A PCA-fitted state of a run whose config starts from ``start`` (its weights are not trained further here)."""
+    config = TrainConfig.model_validate({"model": TINY, "preprocess": PREPROCESS, "seed": 4, "init_weights": str(start)})
+    model = build_training_model(config)
+    metadata = {"command": "salsa train --config stage2.yaml --out run2", "data": [{"name": "toy1", "place": "toy1", "scans": 8}]}
+    state = TrainState(model.state_dict(), model_config_of(model), {}, {}, TrainProgress(), config.model_dump(mode="json"), metadata)
+    trained = save_train_state(tmp_path / "stage2.pt", state)
+    training_set = TrainingSet([toy_sequence(1, scans=8), toy_sequence(2, scans=8)])
+    return fit_pca(trained, training_set, tmp_path / "stage2_pca.pt", batch_size=8, command="salsa fit-pca stage2.pt --out stage2_pca.pt").checkpoint
+
+
+def test_export_of_a_fine_tuned_run_records_the_weights_it_started_from(fitted, tmp_path):
+    _, stage1 = fitted
+    stage2 = _fine_tuned_state(tmp_path, stage1)
+    meta = load_checkpoint(export_weights(stage2, tmp_path / "salsa.pt", command="salsa export-weights")).metadata
+    assert "toy1 (8 scans)" in meta.trained_on and f"starting from {stage1}" in meta.trained_on and "toy0 (8 scans)" in meta.trained_on
+    assert meta.command == (
+        "salsa train --config x.yaml --out run && salsa train --config stage2.yaml --out run2 && "
+        "salsa fit-pca stage2.pt --out stage2_pca.pt && salsa export-weights"
+    )
+    stage1.unlink()
+    with pytest.raises(TrainStateError, match="starting from"):
+        export_weights(stage2, tmp_path / "again.pt")

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from salsa_core.descriptor.checkpoint import CheckpointMetadata, save_checkpoint
+from salsa_core.descriptor.checkpoint import CheckpointError, CheckpointMetadata, load_checkpoint, save_checkpoint
 from salsa_core.train.checkpoint import TrainStateError, load_trained_model
 
 logger = logging.getLogger(__name__)
@@ -54,6 +54,18 @@ def _describe_recipe(train_config: dict, data: Sequence[dict]) -> str:
     )
 
 
+def _starting_weights(path: str, train_state: str | Path) -> CheckpointMetadata:
+    """The metadata of the weights a fine-tuning run started from (its recipe and commands become
+    the first part of the exported lineage)."""
+    try:
+        return load_checkpoint(path).metadata
+    except (FileNotFoundError, CheckpointError) as error:
+        raise TrainStateError(
+            f"{train_state} was trained starting from {path}, which is needed to record where its weights come from: {error}; "
+            "restore that file (or export from a run without init_weights)"
+        ) from error
+
+
 def export_weights(train_state: str | Path, out: str | Path, evaluations: Sequence[Path] = (), command: str = "") -> Path:
     """Write the model of ``train_state`` as a float16 model checkpoint at ``out``.
 
@@ -73,9 +85,15 @@ def export_weights(train_state: str | Path, out: str | Path, evaluations: Sequen
     figures: dict[str, float] = {}
     for path in evaluations:
         figures.update(evaluation_figures(path))
+    trained_on = _describe_recipe(state.train_config, state.metadata.get("data", []))
     commands = [state.metadata.get("command", ""), pca.get("command", ""), command]
+    start = state.train_config.get("init_weights")
+    if start:
+        earlier = _starting_weights(start, train_state)
+        trained_on = f"{trained_on}; starting from {start} ({earlier.trained_on})"
+        commands.insert(0, earlier.command)
     metadata = CheckpointMetadata(
-        trained_on=_describe_recipe(state.train_config, state.metadata.get("data", [])),
+        trained_on=trained_on,
         command=" && ".join(c for c in commands if c),
         evaluation=figures,
         pca_fitted=True,
