@@ -158,12 +158,7 @@ class LoopNode(Node):
         dropped = self._scan_worker.submit((msg, time.perf_counter()))
         if dropped is not None:
             self._counters["scans_dropped"] += 1
-            held = self._warnings.allow("scans_dropped")
-            if held is not None:
-                self.get_logger().warning(
-                    f"odometry is behind: dropped the oldest waiting scan (qos_depth={self._scan_capacity} scans wait at most)"
-                    + (f" ({held} more since the last warning)" if held else "")
-                )
+            self._warn_throttled("scans_dropped", f"odometry is behind: dropped the oldest waiting scan (qos_depth={self._scan_capacity} scans wait at most)")
 
     def _handle_scan(self, item: tuple[PointCloud2, float]) -> None:
         """The odometry thread's work on one scan (arrival time ``t0``, perf_counter seconds)."""
@@ -220,12 +215,13 @@ class LoopNode(Node):
         if admitted.clipped_from is None:
             return
         self._counters["scans_clipped"] += 1
-        held = self._warnings.allow("clipped")
+        self._warn_throttled("clipped", f"cloud of {admitted.clipped_from} points subsampled to max_points={self._gate.max_points}")
+
+    def _warn_throttled(self, key: str, message: str) -> None:
+        """Log ``message`` as a warning at most once per ``warn_throttle_s`` for ``key``, saying how many were held back."""
+        held = self._warnings.allow(key)
         if held is not None:
-            self.get_logger().warning(
-                f"cloud of {admitted.clipped_from} points subsampled to max_points={self._gate.max_points}"
-                + (f" ({held} more since the last warning)" if held else "")
-            )
+            self.get_logger().warning(message + (f" ({held} more since the last warning)" if held else ""))
 
     def _skip(self, skipped: Skipped) -> None:
         self._counters[f"skipped_{skipped.reason.value}"] += 1
