@@ -20,7 +20,7 @@
     descriptor: scan_context
     worker: process
     queue_size: 4
-    worker_niceness: 10
+    worker_niceness: 19
     queue_full: drop
     stamp_reference: sweep_end
     odometry:
