@@ -63,3 +63,15 @@ def test_dump_round_trip(tmp_path):
     config = load_config(overrides={"keyframes": {"min_distance_m": 3.5}, "descriptor": "salsa"})
     path = dump_config(config, tmp_path / "effective.yaml")
     assert load_config(path) == config
+
+
+def test_the_training_recipes_in_config_are_valid():
+    import yaml
+
+    from salsa_core.config.train import TrainConfig
+
+    recipes = sorted((ROOT / "config").glob("train_*.yaml"))
+    assert len(recipes) >= 2
+    for recipe in recipes:
+        config = TrainConfig.model_validate(yaml.safe_load(recipe.read_text()))
+        assert config.data, recipe
