@@ -3,7 +3,8 @@
 The subscription callback only hands each message over (microseconds), so the executor never
 holds a scan back behind a busy callback group: measured with the callback running KISS-ICP
 itself (which holds the GIL), scans waited in the DDS reader for a median of 0.4 s and up to
-3 s at 10 Hz on 2 cores (bench/bench_node.py). At most ``capacity`` scans wait; a new scan
+3.7 s at 10 Hz on 2 cores (bench/bench_node.py, 300 scans; with this thread, scan-in to
+odometry-out took 41.5 ms median). At most ``capacity`` scans wait; a new scan
 arriving at a full queue pushes out the oldest waiting one, which the caller counts and reports.
 """
 
