@@ -136,8 +136,7 @@ class LoopNode(Node):
         self.create_service(Trigger, "~/save_session", self._on_save, callback_group=service_group)
         self.create_service(Trigger, "~/reset", self._on_reset, callback_group=service_group)
         self.create_timer(settings.diagnostics_period_s, self._publish_diagnostics, callback_group=service_group)
-        self._scan_capacity = settings.qos_depth
-        self._scan_worker = ScanWorker(self._handle_scan, self._scan_capacity)
+        self._scan_worker = ScanWorker(self._handle_scan, settings.qos_depth)
         self.create_subscription(PointCloud2, settings.input_topic, self._on_cloud, cloud_qos, callback_group=scan_group)
         self.get_logger().info(
             f"listening on {self.resolve_topic_name(settings.input_topic)} ({settings.qos_reliability}, depth "
@@ -158,7 +157,7 @@ class LoopNode(Node):
         dropped = self._scan_worker.submit((msg, time.perf_counter()))
         if dropped is not None:
             self._counters["scans_dropped"] += 1
-            self._warn_throttled("scans_dropped", f"odometry is behind: dropped the oldest waiting scan (qos_depth={self._scan_capacity} scans wait at most)")
+            self._warn_throttled("scans_dropped", f"odometry is behind: dropped the oldest waiting scan (qos_depth={self._config.node.qos_depth} scans wait at most)")
 
     def _handle_scan(self, item: tuple[PointCloud2, float]) -> None:
         """The odometry thread's work on one scan (arrival time ``t0``, perf_counter seconds)."""

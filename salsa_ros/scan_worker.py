@@ -35,7 +35,6 @@ class ScanWorker(Generic[Item]):
         self._items: deque[Item] = deque()
         self._cond = threading.Condition()
         self._closed = False
-        self._busy = False
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
@@ -53,17 +52,6 @@ class ScanWorker(Generic[Item]):
             self._cond.notify_all()
         return dropped
 
-    @property
-    def depth(self) -> int:
-        """Items waiting or being handled."""
-        with self._cond:
-            return len(self._items) + int(self._busy)
-
-    def wait_idle(self, timeout_s: float | None = None) -> bool:
-        """Block until every submitted item has been handled; False on timeout."""
-        with self._cond:
-            return self._cond.wait_for(lambda: not self._items and not self._busy, timeout_s)
-
     def _run(self) -> None:
         while True:
             with self._cond:
@@ -71,13 +59,7 @@ class ScanWorker(Generic[Item]):
                 if not self._items:
                     return
                 item = self._items.popleft()
-                self._busy = True
-            try:
-                self._handle(item)
-            finally:
-                with self._cond:
-                    self._busy = False
-                    self._cond.notify_all()
+            self._handle(item)
 
     def close(self) -> None:
         """Handle the items still waiting, then stop the thread (idempotent)."""

@@ -17,7 +17,6 @@ def test_items_are_handled_in_order_on_another_thread():
     worker = ScanWorker(handle, capacity=100)
     for k in range(50):
         assert worker.submit(k) is None
-    assert worker.wait_idle(10.0)
     worker.close()
     assert seen == list(range(50))
     assert threads == {"odometry"}
@@ -35,7 +34,6 @@ def test_a_full_queue_drops_the_oldest_waiting_item_and_says_which():
     worker = ScanWorker(handle, capacity=2)
     worker.submit("busy")
     assert started.wait(10.0)  # taken by the thread: the queue is empty again
-    assert worker.depth == 1
     assert worker.submit("a") is None
     assert worker.submit("b") is None
     assert worker.submit("c") == "a"
