@@ -1,6 +1,7 @@
 """The `salsa` command line: every command is listed, runs on tiny inputs, and refuses bad inputs
 with exit code 2 and a message naming the problem."""
 
+import csv
 import json
 import sys
 
@@ -96,6 +97,14 @@ def test_evaluate_a_simulated_drive_with_scan_context(tmp_path):
     (row,) = written["rows"]
     assert row["descriptor"] == "scan_context" and row["queries"] > 50 and row["R@5_20m"] > 0.5
     assert (tmp_path / "retrieval.csv").read_text().startswith("sequence,descriptor,queries,R@1_5m")
+    with (tmp_path / "queries.csv").open() as handle:
+        queries = list(csv.DictReader(handle))
+    assert len(queries) == row["queries"]
+    found = [int(q["rank_5m"]) == 0 for q in queries]
+    assert np.mean(found) == pytest.approx(row["R@1_5m"])
+    assert all((float(q["top1_distance_m"]) <= 5.0) == hit for q, hit in zip(queries, found))
+    assert all(int(q["query_scan"]) > int(q["top1_scan"]) >= 0 for q in queries)  # map = the first 50 s
+    assert (tmp_path / "recall_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_evaluate_a_bag_with_its_reference_matches_the_simulation(sim_dir, tmp_path):

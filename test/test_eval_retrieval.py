@@ -64,6 +64,18 @@ def test_shuffled_ranks_give_the_computed_recall_and_mrr():
         result.recall_at(25, 5.0)
 
 
+def test_recall_curve_and_top1_entries_follow_the_ranks():
+    map_d, map_p, query_d, query_p, true_rank = one_hot_ranking_case()
+    result = evaluate_map_query(map_d, map_p, query_d, query_p, top=20)
+    curve = result.recall_curve(5.0)
+    assert curve.shape == (20,) and np.all(np.diff(curve) >= 0)
+    assert curve.tolist()[:7] == pytest.approx([2 / 7, 3 / 7, 4 / 7, 4 / 7, 5 / 7, 6 / 7, 6 / 7])
+    assert curve[-1] == pytest.approx(6 / 7)  # the rank-25 query is never found in the top 20
+    # rank 0: the top-1 entry is the true place (2.2 m away); otherwise another place >= 97 m away
+    assert result.top1_indices[0] == 3 and result.top1_distance_m[0] == pytest.approx(np.hypot(2.0, 1.0))
+    assert np.all(result.top1_distance_m[2:] > 90.0)
+
+
 def test_rerank_hook_changes_the_order():
     map_d, map_p, query_d, query_p, _ = one_hot_ranking_case()
     calls = []

@@ -399,7 +399,8 @@ def run_evaluate(
     out: Path | None,
 ) -> dict:
     """Recall@1/5 at 5 and 20 m, MRR and F1max of each descriptor on ``sequence``; prints the
-    table and writes ``out/retrieval.json`` and ``out/retrieval.csv`` when ``out`` is given."""
+    table and, when ``out`` is given, writes ``out/retrieval.json``, ``out/retrieval.csv``,
+    ``out/queries.csv`` (one row per query and descriptor) and ``out/recall_curve.png``."""
     import numpy as np
 
     from salsa_core.factories import make_extractor
@@ -446,19 +447,32 @@ def run_evaluate(
         "notes": notes,
     }
     if out is not None:
-        _write_results(Path(out), results)
-        typer.echo(f"results in {out}/ (retrieval.json, retrieval.csv)")
+        _write_results(Path(out), results, evaluations, sequence, map_duration_s)
+        typer.echo(f"results in {out}/ (retrieval.json, retrieval.csv, queries.csv, recall_curve.png)")
     return results
 
 
-def _write_results(out: Path, results: dict) -> None:
-    import csv
+def _write_results(out: Path, results: dict, evaluations: Sequence, sequence, map_duration_s: float) -> None:
     import json
+
+    from salsa_core.eval.retrieval import split_by_time
+    from salsa_core.eval.retrieval_report import QUERY_FIELDS, plot_recall_curves, query_rows
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "retrieval.json").write_text(json.dumps(results, indent=2) + "\n")
     rows = results["rows"]
-    with (out / "retrieval.csv").open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["sequence", "descriptor"])
+    _write_csv(out / "retrieval.csv", rows, list(rows[0]) if rows else ["sequence", "descriptor"])
+    split = split_by_time(sequence.stamps, map_duration_s)
+    queries = [row for e in evaluations for row in query_rows(e.descriptor, e.retrieval, split, sequence.stamps)]
+    _write_csv(out / "queries.csv", queries, list(QUERY_FIELDS))
+    title = f"{sequence.name}: {evaluations[0].retrieval.num_queries if evaluations else 0} queries"
+    plot_recall_curves([(e.descriptor, e.retrieval.recall_curve(5.0)) for e in evaluations], title, out / "recall_curve.png")
+
+
+def _write_csv(path: Path, rows: list[dict], fields: list[str]) -> None:
+    import csv
+
+    with path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=fields)
         writer.writeheader()
         writer.writerows(rows)

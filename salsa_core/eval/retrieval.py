@@ -91,6 +91,10 @@ class RetrievalResult:
         first_correct_rank: {radius (m): (num_queries,) int64 0-based rank of the first
             retrieved entry within that radius, -1 when none of the top ``top`` is}.
         mrr: mean of 1 / (rank + 1) of the first entry within ``true_radius_m`` (0 when none).
+        top1_indices: (num_queries,) int64 map index of each query's first retrieved entry, -1
+            when nothing was retrieved.
+        top1_distance_m: (num_queries,) float64 distance from the query to that entry (m), inf
+            when nothing was retrieved.
     """
 
     num_queries: int
@@ -100,6 +104,20 @@ class RetrievalResult:
     query_indices: np.ndarray
     first_correct_rank: dict[float, np.ndarray]
     mrr: float
+    top1_indices: np.ndarray
+    top1_distance_m: np.ndarray
+
+    def recall_curve(self, radius_m: float) -> np.ndarray:
+        """(top,) float64 Recall@N for N = 1 .. top at ``radius_m`` (fractions).
+
+        Raises:
+            KeyError: ``radius_m`` was not evaluated.
+        """
+        ranks = self.first_correct_rank[float(radius_m)]
+        if not ranks.size:
+            return np.zeros(self.top)
+        found = ranks[ranks >= 0]
+        return np.cumsum(np.bincount(found, minlength=self.top)[: self.top]) / ranks.size
 
     def recall_at(self, k: int, radius_m: float) -> float:
         """Fraction of queries with an entry within ``radius_m`` among their top ``k``.
@@ -109,8 +127,7 @@ class RetrievalResult:
         """
         if k > self.top:
             raise ValueError(f"recall@{k} needs at least {k} retrieved entries; evaluated only top {self.top}")
-        ranks = self.first_correct_rank[float(radius_m)]
-        return float(np.mean((ranks >= 0) & (ranks < k))) if ranks.size else 0.0
+        return float(self.recall_curve(radius_m)[k - 1])
 
     @property
     def recall_at_1_5m(self) -> float:
@@ -187,10 +204,13 @@ def evaluate_map_query(
 
     radii = sorted({float(r) for r in recall_radii_m} | {float(true_radius_m)})
     ranks = {r: np.full(evaluated.size, -1, dtype=np.int64) for r in radii}
+    top1_indices = np.full(evaluated.size, -1, dtype=np.int64)
+    top1_distance_m = np.full(evaluated.size, np.inf)
     for row, (q, candidates) in enumerate(zip(evaluated, lists)):
         if not candidates:
             continue
         distances_m = np.linalg.norm(map_positions[candidates] - query_positions[q], axis=1)
+        top1_indices[row], top1_distance_m[row] = candidates[0], distances_m[0]
         for r in radii:
             hits = np.flatnonzero(distances_m <= r)
             if hits.size:
@@ -205,6 +225,8 @@ def evaluate_map_query(
         query_indices=evaluated,
         first_correct_rank=ranks,
         mrr=float(reciprocal.mean()) if evaluated.size else 0.0,
+        top1_indices=top1_indices,
+        top1_distance_m=top1_distance_m,
     )
     logger.info("retrieval: %d queries (%d dropped), MRR %.3f", result.num_queries, result.num_dropped, result.mrr)
     return result

@@ -1,0 +1,36 @@
+# A third training stage: one more epoch from the second stage's weights
+# (config/train_salsa_stage2.yaml, runs/train_salsa_stage2/checkpoints/final.pt) on six new city
+# worlds (seeds 23-28; two of them with the 70-degree Livox-like sensor) at a lower learning rate.
+# Held-out sensors (hdl64, os1_128) and world seeds (0, 101-104) stay out of training.
+# Reproduce:  .venv/bin/salsa train --config config/train_salsa.yaml --out runs/train_salsa
+#             .venv/bin/salsa train --config config/train_salsa_stage2.yaml --out runs/train_salsa_stage2
+#             .venv/bin/salsa train --config config/train_salsa_stage3.yaml --out runs/train_salsa_stage3
+#             .venv/bin/salsa fit-pca runs/train_salsa_stage3/checkpoints/final.pt --out runs/train_salsa_stage3/salsa_pca.pt --max-frames 1000
+seed: 2
+num_threads: 1
+checkpoint_every_subsets: 1
+init_weights: runs/train_salsa_stage2/checkpoints/final.pt
+data:
+  - {kind: sim, preset: demo, seed: 23, sensor: vlp16, step: 6}
+  - {kind: sim, preset: demo, seed: 24, sensor: hdl32, step: 6}
+  - {kind: sim, preset: demo, seed: 25, sensor: os1_64, step: 6}
+  - {kind: sim, preset: demo, seed: 26, sensor: livox_avia, step: 6}
+  - {kind: sim, preset: demo, seed: 27, sensor: livox_avia, step: 6}
+  - {kind: sim, preset: demo, seed: 28, sensor: os1_64, step: 6}
+preprocess:
+  voxel_size_m: 0.5
+  ground_height_m: -1.5
+  crop_radius_m: 50.0
+  max_voxels: 2500
+triplets:
+  positive_radius_m: 4.0
+  negative_radius_m: 15.0
+  queries_per_subset: 400
+  negatives_per_subset: 800
+  self_positive: true
+optim:
+  epochs: 1
+  batch_size: 8
+  lr: 2.0e-4
+  max_lr: 1.0e-3
+  pct_start: 0.2

@@ -1,0 +1,82 @@
+"""Per-query rows and the Recall@N figure of map/query retrieval results (``salsa evaluate``).
+
+The table of ``salsa evaluate`` gives the averages; these say which queries failed and how far
+off their first match was, and draw the Recall@N curves the place-recognition papers show.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from salsa_core.eval.retrieval import MapQuerySplit, RetrievalResult
+
+QUERY_FIELDS = ("descriptor", "query_scan", "stamp_s", "rank_5m", "rank_20m", "top1_scan", "top1_distance_m")
+
+
+def query_rows(descriptor: str, result: RetrievalResult, split: MapQuerySplit, stamps: np.ndarray) -> list[dict]:
+    """One row per evaluated query of ``result``.
+
+    Args:
+        descriptor: name written in each row.
+        result: from ``evaluate_retrieval`` on a sequence split as ``split``.
+        split: the sequence's map/query split (``split_by_time``).
+        stamps: (N,) the sequence's stamps (s).
+
+    Returns:
+        Rows keyed by QUERY_FIELDS: scan indices of the query and of its top-1 entry (-1 when
+        nothing was retrieved), the 0-based rank of the first entry within 5 m and 20 m (-1 when
+        none in the top list) and the top-1 entry's distance from the query (m).
+    """
+    scans = split.query_indices[result.query_indices]
+    rows = []
+    for row, scan in enumerate(scans):
+        top1 = int(result.top1_indices[row])
+        rows.append(
+            {
+                "descriptor": descriptor,
+                "query_scan": int(scan),
+                "stamp_s": round(float(stamps[scan]), 6),
+                "rank_5m": int(result.first_correct_rank[5.0][row]),
+                "rank_20m": int(result.first_correct_rank[20.0][row]),
+                "top1_scan": int(split.map_indices[top1]) if top1 >= 0 else -1,
+                "top1_distance_m": round(float(result.top1_distance_m[row]), 3),
+            }
+        )
+    return rows
+
+
+def plot_recall_curves(curves: Sequence[tuple[str, np.ndarray]], title: str, png_path: str | Path) -> Path:
+    """Recall@N (N = 1 .. len(curve)) at 5 m, one line per descriptor.
+
+    Args:
+        curves: (name, (top,) recall fractions) per descriptor.
+        title: figure title (the sequence and its query count).
+        png_path: output PNG, parent folders created.
+
+    Returns:
+        The PNG path.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    figure, axis = plt.subplots(figsize=(6, 4.5))
+    for name, curve in curves:
+        top = np.arange(1, len(curve) + 1)
+        axis.plot(top, 100.0 * np.asarray(curve), marker="o", markersize=3, label=name)
+    axis.set_xlabel("N (top-N candidates)")
+    axis.set_ylabel("Recall@N at 5 m (%)")
+    axis.set_ylim(0, 101)
+    axis.grid(alpha=0.3)
+    axis.set_title(title)
+    axis.legend(loc="lower right")
+    figure.tight_layout()
+    png_path = Path(png_path)
+    png_path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(png_path, dpi=100)
+    plt.close(figure)
+    return png_path
