@@ -5,7 +5,7 @@ PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 PYTEST_ENV := ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-77}
 
-.PHONY: setup demo test test-all bench weights evaluate-weights clean
+.PHONY: setup demo test test-all bench weights evaluate-weights evaluate-validation clean
 
 $(STAMP): requirements.txt constraints.txt setup.py
 	python3 -m venv $(VENV)
@@ -44,6 +44,13 @@ evaluate-weights: setup
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 102 --sensor hdl64 --rerank --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/world102_hdl64
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --rerank --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/world0_demo
 	$(VENV)/bin/salsa evaluate ../shared/data/hku2 --map-duration 86.9 --rerank --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/hku2_livox
+
+# Validation sets for choosing between training runs and re-ranking settings: world seeds 103 and
+# 104 (never trained on, and not among the evaluation sets above), with the held-out os1_128
+# sensor and the Livox-like one. The evaluation sets are only reported, never chosen on.
+evaluate-validation: setup
+	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 103 --sensor os1_128 --rerank --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world103_os1_128
+	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 104 --sensor livox_avia --rerank --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world104_livox
 
 bench: setup
 	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
