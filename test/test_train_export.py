@@ -96,26 +96,49 @@ def test_training_can_start_from_exported_weights(fitted, tmp_path):
         build_training_model(TrainConfig.model_validate({"model": {**TINY, "local_dim": 4}, "init_weights": str(exported)}))
 
 
-def _fine_tuned_state(tmp_path, start):
-    """A PCA-fitted state of a run whose config starts from ``start`` (its weights are not trained further here)."""
+def _fine_tuned_state(tmp_path, start, stage="stage2", data="toy1"):
+    """A PCA-fitted state of a run whose config starts from ``start`` (its weights are not trained
+    further here); returns (the PCA-fitted state, the trained state before the PCA)."""
     config = TrainConfig.model_validate({"model": TINY, "preprocess": PREPROCESS, "seed": 4, "init_weights": str(start)})
     model = build_training_model(config)
-    metadata = {"command": "salsa train --config stage2.yaml --out run2", "data": [{"name": "toy1", "place": "toy1", "scans": 8}]}
+    metadata = {"command": f"salsa train --config {stage}.yaml --out {stage}", "data": [{"name": data, "place": data, "scans": 8}]}
     state = TrainState(model.state_dict(), model_config_of(model), {}, {}, TrainProgress(), config.model_dump(mode="json"), metadata)
-    trained = save_train_state(tmp_path / "stage2.pt", state)
+    trained = save_train_state(tmp_path / f"{stage}.pt", state)
     training_set = TrainingSet([toy_sequence(1, scans=8), toy_sequence(2, scans=8)])
-    return fit_pca(trained, training_set, tmp_path / "stage2_pca.pt", batch_size=8, command="salsa fit-pca stage2.pt --out stage2_pca.pt").checkpoint
+    pca = fit_pca(trained, training_set, tmp_path / f"{stage}_pca.pt", batch_size=8, command=f"salsa fit-pca {stage}.pt --out {stage}_pca.pt")
+    return pca.checkpoint, trained
 
 
 def test_export_of_a_fine_tuned_run_records_the_weights_it_started_from(fitted, tmp_path):
     _, stage1 = fitted
-    stage2 = _fine_tuned_state(tmp_path, stage1)
+    stage2, _ = _fine_tuned_state(tmp_path, stage1)
     meta = load_checkpoint(export_weights(stage2, tmp_path / "salsa.pt", command="salsa export-weights")).metadata
     assert "toy1 (8 scans)" in meta.trained_on and f"starting from {stage1}" in meta.trained_on and "toy0 (8 scans)" in meta.trained_on
     assert meta.command == (
-        "salsa train --config x.yaml --out run && salsa train --config stage2.yaml --out run2 && "
+        "salsa train --config x.yaml --out run && salsa train --config stage2.yaml --out stage2 && "
         "salsa fit-pca stage2.pt --out stage2_pca.pt && salsa export-weights"
     )
     stage1.unlink()
     with pytest.raises(TrainStateError, match="starting from"):
         export_weights(stage2, tmp_path / "again.pt")
+
+
+def test_export_follows_a_chain_of_fine_tuning_runs_to_the_first(fitted, tmp_path):
+    """Stage 3 from stage 2's trained state, itself from stage 1's: every recipe and command, in
+    order; a chain that starts from an exported checkpoint ends with that file's own lineage."""
+    _, stage1 = fitted
+    _, stage2 = _fine_tuned_state(tmp_path, stage1)
+    stage3, _ = _fine_tuned_state(tmp_path, stage2, stage="stage3", data="toy2")
+    meta = load_checkpoint(export_weights(stage3, tmp_path / "salsa.pt", command="salsa export-weights")).metadata
+    parts = meta.trained_on.split("; starting from ")
+    assert len(parts) == 3 and parts[0].startswith("toy2 (8 scans)")
+    assert parts[1].startswith(f"{stage2} (toy1 (8 scans)") and parts[2].startswith(f"{stage1} (toy0 (8 scans)")
+    assert meta.command == (
+        "salsa train --config x.yaml --out run && salsa train --config stage2.yaml --out stage2 && "
+        "salsa train --config stage3.yaml --out stage3 && salsa fit-pca stage3.pt --out stage3_pca.pt && salsa export-weights"
+    )
+    exported = tmp_path / "salsa.pt"
+    stage4, _ = _fine_tuned_state(tmp_path, exported, stage="stage4", data="toy3")
+    meta4 = load_checkpoint(export_weights(stage4, tmp_path / "salsa4.pt")).metadata
+    assert meta4.trained_on.startswith("toy3 (8 scans)") and f"starting from {exported} ({meta.trained_on})" in meta4.trained_on
+    assert meta4.command.startswith(meta.command + " && salsa train --config stage4.yaml")

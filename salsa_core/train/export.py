@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 from salsa_core.descriptor.checkpoint import CheckpointError, CheckpointMetadata, load_checkpoint, save_checkpoint
-from salsa_core.train.checkpoint import TrainStateError, load_trained_model
+from salsa_core.train.checkpoint import TrainStateError, load_train_state, load_trained_model
 
 logger = logging.getLogger(__name__)
 
@@ -54,16 +54,40 @@ def _describe_recipe(train_config: dict, data: Sequence[dict]) -> str:
     )
 
 
-def _starting_weights(path: str, train_state: str | Path) -> CheckpointMetadata:
-    """The metadata of the weights a fine-tuning run started from (its recipe and commands become
-    the first part of the exported lineage)."""
-    try:
-        return load_checkpoint(path).metadata
-    except (FileNotFoundError, CheckpointError) as error:
-        raise TrainStateError(
-            f"{train_state} was trained starting from {path}, which is needed to record where its weights come from: {error}; "
-            "restore that file (or export from a run without init_weights)"
-        ) from error
+def _lineage(start: str | None, train_state: str | Path) -> tuple[list[str], list[str]]:
+    """Where the weights a run started from come from, earliest last: one ``starting from PATH
+    (recipe)`` clause per earlier stage and their commands, earliest first.
+
+    A chain of fine-tuning runs is followed through each training state's ``init_weights``; a
+    model checkpoint (e.g. shipped weights) ends it with the lineage in its own metadata.
+
+    Raises:
+        TrainStateError: an earlier stage's file is missing or unreadable, or the chain loops.
+    """
+    clauses: list[str] = []
+    commands: list[str] = []
+    seen: set[str] = set()
+    while start:
+        if start in seen:
+            raise TrainStateError(f"{train_state}: the chain of init_weights loops back to {start}")
+        seen.add(start)
+        try:
+            try:
+                earlier = load_train_state(start)
+            except TrainStateError:
+                metadata = load_checkpoint(start).metadata
+                clauses.append(f"starting from {start} ({metadata.trained_on})")
+                commands.insert(0, metadata.command)
+                break
+        except (FileNotFoundError, CheckpointError) as error:
+            raise TrainStateError(
+                f"{train_state} was trained starting from {start}, which is needed to record where its weights come from: {error}; "
+                "restore that file (or export from a run without init_weights)"
+            ) from error
+        clauses.append(f"starting from {start} ({_describe_recipe(earlier.train_config, earlier.metadata.get('data', []))})")
+        commands.insert(0, earlier.metadata.get("command", ""))
+        start = earlier.train_config.get("init_weights")
+    return clauses, commands
 
 
 def export_weights(train_state: str | Path, out: str | Path, evaluations: Sequence[Path] = (), command: str = "") -> Path:
@@ -85,13 +109,9 @@ def export_weights(train_state: str | Path, out: str | Path, evaluations: Sequen
     figures: dict[str, float] = {}
     for path in evaluations:
         figures.update(evaluation_figures(path))
-    trained_on = _describe_recipe(state.train_config, state.metadata.get("data", []))
-    commands = [state.metadata.get("command", ""), pca.get("command", ""), command]
-    start = state.train_config.get("init_weights")
-    if start:
-        earlier = _starting_weights(start, train_state)
-        trained_on = f"{trained_on}; starting from {start} ({earlier.trained_on})"
-        commands.insert(0, earlier.command)
+    clauses, earlier_commands = _lineage(state.train_config.get("init_weights"), train_state)
+    trained_on = "; ".join([_describe_recipe(state.train_config, state.metadata.get("data", [])), *clauses])
+    commands = [*earlier_commands, state.metadata.get("command", ""), pca.get("command", ""), command]
     metadata = CheckpointMetadata(
         trained_on=trained_on,
         command=" && ".join(c for c in commands if c),
