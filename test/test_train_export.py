@@ -137,8 +137,11 @@ def test_export_follows_a_chain_of_fine_tuning_runs_to_the_first(fitted, tmp_pat
         "salsa train --config x.yaml --out run && salsa train --config stage2.yaml --out stage2 && "
         "salsa train --config stage3.yaml --out stage3 && salsa fit-pca stage3.pt --out stage3_pca.pt && salsa export-weights"
     )
+    assert [c["init_weights"] for c in meta.extra["earlier_train_configs"]] == [None, str(stage1)]
+    assert meta.extra["train_config"]["init_weights"] == str(stage2)
     exported = tmp_path / "salsa.pt"
     stage4, _ = _fine_tuned_state(tmp_path, exported, stage="stage4", data="toy3")
     meta4 = load_checkpoint(export_weights(stage4, tmp_path / "salsa4.pt")).metadata
     assert meta4.trained_on.startswith("toy3 (8 scans)") and f"starting from {exported} ({meta.trained_on})" in meta4.trained_on
     assert meta4.command.startswith(meta.command + " && salsa train --config stage4.yaml")
+    assert meta4.extra["earlier_train_configs"] == [*meta.extra["earlier_train_configs"], meta.extra["train_config"]]

@@ -3,7 +3,9 @@
 The written file is a ``salsa-model`` checkpoint (see ``salsa_core.descriptor.checkpoint``)
 whose floating-point weights are stored in float16 (half the size; they are widened to float32
 when loaded) and whose metadata carries the data recipe, the training seed, the preprocessing,
-the commands that made it and the evaluation figures of ``salsa evaluate`` runs.
+the commands that made it and the evaluation figures of ``salsa evaluate`` runs. Weights
+fine-tuned in stages (each run's ``init_weights`` the previous run's) carry every stage's recipe,
+command and training config.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -54,9 +57,23 @@ def _describe_recipe(train_config: dict, data: Sequence[dict]) -> str:
     )
 
 
-def _lineage(start: str | None, train_state: str | Path) -> tuple[list[str], list[str]]:
-    """Where the weights a run started from come from, earliest last: one ``starting from PATH
-    (recipe)`` clause per earlier stage and their commands, earliest first.
+@dataclass(frozen=True)
+class Lineage:
+    """Where the weights a run started from come from.
+
+    Attributes:
+        clauses: one ``starting from PATH (recipe)`` per earlier stage, latest first.
+        commands: their command lines, earliest first.
+        train_configs: their training configs (as stored), earliest first.
+    """
+
+    clauses: list[str] = field(default_factory=list)
+    commands: list[str] = field(default_factory=list)
+    train_configs: list[dict] = field(default_factory=list)
+
+
+def _lineage(start: str | None, train_state: str | Path) -> Lineage:
+    """The earlier stages of a run that started from ``start`` (its ``init_weights``).
 
     A chain of fine-tuning runs is followed through each training state's ``init_weights``; a
     model checkpoint (e.g. shipped weights) ends it with the lineage in its own metadata.
@@ -64,8 +81,7 @@ def _lineage(start: str | None, train_state: str | Path) -> tuple[list[str], lis
     Raises:
         TrainStateError: an earlier stage's file is missing or unreadable, or the chain loops.
     """
-    clauses: list[str] = []
-    commands: list[str] = []
+    lineage = Lineage()
     seen: set[str] = set()
     while start:
         if start in seen:
@@ -76,18 +92,21 @@ def _lineage(start: str | None, train_state: str | Path) -> tuple[list[str], lis
                 earlier = load_train_state(start)
             except TrainStateError:
                 metadata = load_checkpoint(start).metadata
-                clauses.append(f"starting from {start} ({metadata.trained_on})")
-                commands.insert(0, metadata.command)
+                lineage.clauses.append(f"starting from {start} ({metadata.trained_on})")
+                lineage.commands.insert(0, metadata.command)
+                own = [metadata.extra["train_config"]] if "train_config" in metadata.extra else []
+                lineage.train_configs[:0] = list(metadata.extra.get("earlier_train_configs", [])) + own
                 break
         except (FileNotFoundError, CheckpointError) as error:
             raise TrainStateError(
                 f"{train_state} was trained starting from {start}, which is needed to record where its weights come from: {error}; "
                 "restore that file (or export from a run without init_weights)"
             ) from error
-        clauses.append(f"starting from {start} ({_describe_recipe(earlier.train_config, earlier.metadata.get('data', []))})")
-        commands.insert(0, earlier.metadata.get("command", ""))
+        lineage.clauses.append(f"starting from {start} ({_describe_recipe(earlier.train_config, earlier.metadata.get('data', []))})")
+        lineage.commands.insert(0, earlier.metadata.get("command", ""))
+        lineage.train_configs.insert(0, earlier.train_config)
         start = earlier.train_config.get("init_weights")
-    return clauses, commands
+    return lineage
 
 
 def export_weights(train_state: str | Path, out: str | Path, evaluations: Sequence[Path] = (), command: str = "") -> Path:
@@ -109,9 +128,9 @@ def export_weights(train_state: str | Path, out: str | Path, evaluations: Sequen
     figures: dict[str, float] = {}
     for path in evaluations:
         figures.update(evaluation_figures(path))
-    clauses, earlier_commands = _lineage(state.train_config.get("init_weights"), train_state)
-    trained_on = "; ".join([_describe_recipe(state.train_config, state.metadata.get("data", [])), *clauses])
-    commands = [*earlier_commands, state.metadata.get("command", ""), pca.get("command", ""), command]
+    lineage = _lineage(state.train_config.get("init_weights"), train_state)
+    trained_on = "; ".join([_describe_recipe(state.train_config, state.metadata.get("data", [])), *lineage.clauses])
+    commands = [*lineage.commands, state.metadata.get("command", ""), pca.get("command", ""), command]
     metadata = CheckpointMetadata(
         trained_on=trained_on,
         command=" && ".join(c for c in commands if c),
@@ -121,6 +140,7 @@ def export_weights(train_state: str | Path, out: str | Path, evaluations: Sequen
         source=str(train_state),
         extra={
             "train_config": state.train_config,
+            "earlier_train_configs": lineage.train_configs,
             "trained_steps": state.metadata.get("trained_steps"),
             "total_steps": state.metadata.get("total_steps"),
             "pca": pca,
