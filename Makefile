@@ -25,18 +25,21 @@ test: setup
 test-all: setup
 	$(PYTEST_ENV) $(PY) -m pytest test
 
-# The shipped SALSA weights: train (about 75 min on 2 CPU cores), fit the PCA, evaluate on the
-# held-out sets, export salsa_core/weights/salsa.pt with the figures in its metadata.
-TRAIN_RUN ?= runs/train_salsa
+# The shipped SALSA weights: three training stages (about 90, 100 and 55 min on the 2 CPU cores;
+# each starts from the previous one's final.pt), fit the PCA, evaluate on the held-out and the
+# validation sets, export salsa_core/weights/salsa.pt with the figures in its metadata.
+TRAIN_RUN ?= runs/train_salsa_stage3
 CHECKPOINT ?= $(TRAIN_RUN)/salsa_pca.pt
 EVAL_OUT ?= runs/eval
 HELD_OUT_SIM := --sim-preset demo --step 4 --set route.duration_s=360 --map-duration 180
-EVAL_SETS := world101_vlp16 world102_hdl64 world0_demo hku2_livox
+EVAL_SETS := world101_vlp16 world102_hdl64 world0_demo hku2_livox validation_world103_os1_128 validation_world104_livox
 
 weights: setup
-	$(VENV)/bin/salsa train --config config/train_salsa.yaml --out $(TRAIN_RUN)
-	$(VENV)/bin/salsa fit-pca $(TRAIN_RUN)/checkpoints/final.pt --out $(CHECKPOINT) --max-frames 1000
-	$(MAKE) evaluate-weights CHECKPOINT=$(CHECKPOINT)
+	$(VENV)/bin/salsa train --config config/train_salsa.yaml --out runs/train_salsa
+	$(VENV)/bin/salsa train --config config/train_salsa_stage2.yaml --out runs/train_salsa_stage2
+	$(VENV)/bin/salsa train --config config/train_salsa_stage3.yaml --out runs/train_salsa_stage3
+	$(VENV)/bin/salsa fit-pca runs/train_salsa_stage3/checkpoints/final.pt --out $(CHECKPOINT) --max-frames 1000
+	$(MAKE) evaluate-weights evaluate-validation CHECKPOINT=$(CHECKPOINT)
 	$(VENV)/bin/salsa export-weights $(CHECKPOINT) --out salsa_core/weights/salsa.pt $(foreach set,$(EVAL_SETS),--evaluation $(EVAL_OUT)/$(set)/retrieval.json)
 
 evaluate-weights: setup

@@ -1,12 +1,10 @@
-# The recipe of the shipped SALSA weights (salsa_core/weights/salsa.pt), sized for 2 CPU cores.
-# Reproduce:  make weights   (train, fit the PCA, evaluate on the held-out sets, export), i.e.
-#             .venv/bin/salsa train --config config/train_salsa.yaml --out runs/train_salsa
-#             .venv/bin/salsa fit-pca runs/train_salsa/checkpoints/final.pt --out runs/train_salsa/salsa_pca.pt --max-frames 1000
-#             make evaluate-weights
-#             .venv/bin/salsa export-weights runs/train_salsa/salsa_pca.pt --out salsa_core/weights/salsa.pt --evaluation runs/eval/SET/retrieval.json ...
+# The first of the three training stages of the shipped SALSA weights (salsa_core/weights/salsa.pt),
+# sized for 2 CPU cores; config/train_salsa_stage2.yaml and then config/train_salsa_stage3.yaml
+# continue from its final.pt. Reproduce all three, the PCA, the evaluation and the export with
+# make weights.
 # Training worlds are city seeds 11-16 with 16-, 32- and 64-beam sensors. Held out for
-# evaluation: every other world seed (the demo's world 0, 101, 102), the hdl64 and os1_128
-# sensors, and the real Livox sequence in ../shared/data/hku2.
+# evaluation: every other world seed (the demo's world 0, 101, 102; 103 and 104 for validation),
+# the hdl64 and os1_128 sensors, and the real Livox sequence in ../shared/data/hku2.
 # Reduced for the CPU (stated in the checkpoint): at most 2500 voxels per cloud within 50 m,
 # every 4th sweep, one epoch, mining subsets of 400 queries and 800 negatives.
 seed: 0

@@ -1,14 +1,14 @@
-# A second training stage, tried on 2026-12-15 and NOT shipped: one more epoch from stage 1's
-# weights (config/train_salsa.yaml, runs/train_salsa/checkpoints/final.pt) on six new city worlds
-# (seeds 17-22, a 70-degree Livox-like sensor among them) at a lower learning rate.
-# Held-out figures (make evaluate-weights CHECKPOINT=runs/train_salsa_stage2/salsa_pca.pt
-# EVAL_OUT=runs/eval_stage2): raw SALSA Recall@1 at 5 m rose on worlds 101 (74.2 -> 77.4%) and 0
-# (83.6 -> 85.3%) and hdl64's F1max from 65.3 to 77.5%, but SALSA + SpectralGV fell on the real
-# Livox hku2 from 77.4 to 67.7% (3 of 31 queries), so salsa_core/weights/salsa.pt stays stage 1.
+# The second of the three training stages of the shipped weights (salsa_core/weights/salsa.pt;
+# `make weights` runs them all): one more epoch from stage 1's weights (config/train_salsa.yaml,
+# runs/train_salsa/checkpoints/final.pt) on six new city worlds (seeds 17-22, a 70-degree
+# Livox-like sensor among them) at a lower learning rate.
+# On its own (tried 2026-12-15, not shipped then) it raised raw SALSA Recall@1 at 5 m on worlds 101
+# (74.2 -> 77.4%) and 0 (83.6 -> 85.3%) and hdl64's F1max (65.3 -> 77.5%), but SALSA + SpectralGV
+# fell on the real Livox hku2 (77.4 -> 67.7%, 3 of 31 queries). Validation (make
+# evaluate-validation, 2026-12-15): SALSA + SGV Recall@1 at 5 m world 103 os1_128 96.4%
+# (stage 1: 95.5), world 104 Livox-like 57.9% (stage 1: 52.5).
 # Reproduce:  .venv/bin/salsa train --config config/train_salsa.yaml --out runs/train_salsa
 #             .venv/bin/salsa train --config config/train_salsa_stage2.yaml --out runs/train_salsa_stage2
-#             .venv/bin/salsa fit-pca runs/train_salsa_stage2/checkpoints/final.pt --out runs/train_salsa_stage2/salsa_pca.pt --max-frames 1000
-#             make evaluate-weights CHECKPOINT=runs/train_salsa_stage2/salsa_pca.pt EVAL_OUT=runs/eval_stage2
 seed: 1
 num_threads: 1
 checkpoint_every_subsets: 1

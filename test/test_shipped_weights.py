@@ -25,8 +25,9 @@ def test_the_shipped_file_is_small_half_precision_and_documents_itself():
     assert "salsa train --config config/train_salsa.yaml" in metadata.command and "salsa export-weights" in metadata.command
     assert metadata.preprocess["max_voxels"] and metadata.preprocess["crop_radius_m"]
     assert "seed" in metadata.trained_on and metadata.extra["train_config"]["data"]
-    trained_worlds = {source["seed"] for source in metadata.extra["train_config"]["data"]}
-    assert 0 not in trained_worlds  # the demo world below is held out
+    stages = [*metadata.extra.get("earlier_train_configs", []), metadata.extra["train_config"]]
+    trained_worlds = {source["seed"] for stage in stages for source in stage["data"]}
+    assert trained_worlds.isdisjoint({0, 101, 102, 103, 104})  # the demo world below, the evaluation and validation worlds
     assert any(key.endswith("/salsa/R@1_5m") for key in metadata.evaluation)
 
 

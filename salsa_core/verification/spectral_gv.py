@@ -16,7 +16,7 @@ keypoint counts. Each batch is built in row blocks of about 1 MiB that stay in c
 first power iteration (M 1 = the row sums) is taken from those blocks while they are there.
 One candidate per batch was measured fastest on 2 CPU cores (its matrix stays in cache).
 N = 500 costs a quarter of N = 1000's compatibility work and re-ranks almost as well with the
-shipped weights (SALSA + SGV Recall@1 at 5 m, measured 2026-12-15: held-out world 101, vlp16,
+first-stage weights shipped then (SALSA + SGV Recall@1 at 5 m, measured 2026-12-15: held-out world 101, vlp16,
 159 queries, 91.2% against 92.5%; real Livox hku2, 31 queries, 77.4% for both).
 """
 
