@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from salsa_core.config import PipelineConfig, dump_config
+from salsa_core.figures import pyplot, save_figure
 from salsa_core.geometry import rotation_angle
 from salsa_core.io.markers import LineMarker
 from salsa_core.io.rosbag import BagWriter
@@ -118,13 +119,8 @@ def write_result_bag(run: ReplayRun, path: Path, frames: Frames = Frames()) -> P
 def plot_trajectory(run: ReplayRun, path: Path, reference: np.ndarray | None = None) -> Path:
     """Top view: odometry, corrected trajectory, optional reference, and the accepted loop edges
     (rejected candidates are in loops.csv and the result bag; drawn here they hide the rest)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     corrected = run.corrected_trajectory()
-    fig, ax = plt.subplots(figsize=(8, 8))
+    fig, ax = pyplot().subplots(figsize=(8, 8))
     if reference is not None:
         ax.plot(reference[:, 0], reference[:, 1], color="0.6", lw=3, label="reference", zorder=1)
     ax.plot(run.T_odom_sensor[:, 0, 3], run.T_odom_sensor[:, 1, 3], color="tab:orange", lw=1.2, label="odometry (KISS-ICP)")
@@ -139,10 +135,7 @@ def plot_trajectory(run: ReplayRun, path: Path, reference: np.ndarray | None = N
     ax.set_title(f"Trajectory before and after loop closure ({rejected} rejected candidates not drawn)")
     ax.legend(loc="best", fontsize=8)
     ax.grid(True, alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)
 
 
 def write_report(

@@ -89,6 +89,14 @@ def test_simulate_writes_a_bag_and_ground_truth(sim_dir):
     assert yaml.safe_load((sim_dir / "simulation.yaml").read_text())["sensor"]["beams"] == 16
 
 
+def test_replay_writes_the_trajectories_and_the_trajectory_figure(sim_dir, tmp_path):
+    result = salsa("replay", sim_dir / "bag", "--reference", sim_dir / "ground_truth.tum", "--stamp-reference", "sweep_start", "--out", tmp_path)
+    assert result.exit_code == 0, result.output
+    assert len(read_tum(tmp_path / "corrected.tum")) == len(read_tum(tmp_path / "odometry.tum")) > 100
+    assert json.loads((tmp_path / "summary.json").read_text())["scans"] == 136
+    assert (tmp_path / "trajectory.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 def test_evaluate_a_simulated_drive_with_scan_context(tmp_path):
     result = salsa("evaluate", "--sim-preset", "corridor", *TINY_SIM, "--descriptor", "scan_context", "--map-duration", 50, "--out", tmp_path)
     assert result.exit_code == 0, result.output

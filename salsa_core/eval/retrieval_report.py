@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from salsa_core.eval.retrieval import MapQuerySplit, RetrievalResult
+from salsa_core.figures import pyplot, save_figure
 
 QUERY_FIELDS = ("descriptor", "query_scan", "stamp_s", "rank_5m", "rank_20m", "top1_scan", "top1_distance_m")
 
@@ -59,12 +60,7 @@ def plot_recall_curves(curves: Sequence[tuple[str, np.ndarray]], title: str, png
     Returns:
         The PNG path.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
-
-    figure, axis = plt.subplots(figsize=(6, 4.5))
+    figure, axis = pyplot().subplots(figsize=(6, 4.5))
     for name, curve in curves:
         top = np.arange(1, len(curve) + 1)
         axis.plot(top, 100.0 * np.asarray(curve), marker="o", markersize=3, label=name)
@@ -74,9 +70,4 @@ def plot_recall_curves(curves: Sequence[tuple[str, np.ndarray]], title: str, png
     axis.grid(alpha=0.3)
     axis.set_title(title)
     axis.legend(loc="lower right")
-    figure.tight_layout()
-    png_path = Path(png_path)
-    png_path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(png_path, dpi=100)
-    plt.close(figure)
-    return png_path
+    return save_figure(figure, png_path)

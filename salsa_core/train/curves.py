@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from salsa_core.figures import pyplot, save_figure
+
 
 @dataclass(frozen=True)
 class StepRecord:
@@ -76,13 +78,8 @@ def plot_curves(csv_path: str | Path, png_path: str | Path, smoothing_steps: int
     Returns:
         The PNG path (written even for an empty log, with a note).
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
-
     rows = read_log(csv_path)
-    figure, (loss_axis, lr_axis) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    figure, (loss_axis, lr_axis) = pyplot().subplots(2, 1, figsize=(8, 6), sharex=True)
     if rows:
         step = np.array([float(r["step"]) for r in rows])
         for name in ("loss", "triplet_loss", "local_loss"):
@@ -98,9 +95,4 @@ def plot_curves(csv_path: str | Path, png_path: str | Path, smoothing_steps: int
     loss_axis.set_ylabel("loss")
     lr_axis.set_ylabel("learning rate")
     lr_axis.set_xlabel("step")
-    figure.tight_layout()
-    png_path = Path(png_path)
-    png_path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(png_path, dpi=100)
-    plt.close(figure)
-    return png_path
+    return save_figure(figure, png_path)
