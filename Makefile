@@ -37,8 +37,8 @@ EVAL_SETS := world101_vlp16 world102_hdl64 world0_demo hku2_livox validation_wor
 weights: setup
 	$(VENV)/bin/salsa train --config config/train_salsa.yaml --out runs/train_salsa
 	$(VENV)/bin/salsa train --config config/train_salsa_stage2.yaml --out runs/train_salsa_stage2
-	$(VENV)/bin/salsa train --config config/train_salsa_stage3.yaml --out runs/train_salsa_stage3
-	$(VENV)/bin/salsa fit-pca runs/train_salsa_stage3/checkpoints/final.pt --out $(CHECKPOINT) --max-frames 1000
+	$(VENV)/bin/salsa train --config config/train_salsa_stage3.yaml --out $(TRAIN_RUN)
+	$(VENV)/bin/salsa fit-pca $(TRAIN_RUN)/checkpoints/final.pt --out $(CHECKPOINT) --max-frames 1000
 	$(MAKE) evaluate-weights evaluate-validation CHECKPOINT=$(CHECKPOINT)
 	$(VENV)/bin/salsa export-weights $(CHECKPOINT) --out salsa_core/weights/salsa.pt $(foreach set,$(EVAL_SETS),--evaluation $(EVAL_OUT)/$(set)/retrieval.json)
 

@@ -13,13 +13,13 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 from salsa_core.descriptor.checkpoint import CheckpointError, CheckpointMetadata, load_checkpoint, save_checkpoint
-from salsa_core.train.checkpoint import TrainStateError, load_train_state, load_trained_model
+from salsa_core.train.checkpoint import TrainState, TrainStateError, load_train_state, load_trained_model
 
 logger = logging.getLogger(__name__)
 
@@ -47,13 +47,14 @@ def evaluation_figures(results: Path) -> dict[str, float]:
     return figures
 
 
-def _describe_recipe(train_config: dict, data: Sequence[dict]) -> str:
-    sources = ", ".join(f"{entry['name']} ({entry['scans']} scans)" for entry in data)
-    preprocess = train_config.get("preprocess", {})
-    optim = train_config.get("optim", {})
+def _describe_recipe(state: TrainState) -> str:
+    """One training run's data, preprocessing, epochs, batch and seed, in words."""
+    sources = ", ".join(f"{entry['name']} ({entry['scans']} scans)" for entry in state.metadata.get("data", []))
+    preprocess = state.train_config.get("preprocess", {})
+    optim = state.train_config.get("optim", {})
     return (
         f"{sources}; preprocess {json.dumps(preprocess, sort_keys=True)}; "
-        f"{optim.get('epochs')} epoch(s), batch {optim.get('batch_size')} triplets, seed {train_config.get('seed')}"
+        f"{optim.get('epochs')} epoch(s), batch {optim.get('batch_size')} triplets, seed {state.train_config.get('seed')}"
     )
 
 
@@ -67,9 +68,27 @@ class Lineage:
         train_configs: their training configs (as stored), earliest first.
     """
 
-    clauses: list[str] = field(default_factory=list)
-    commands: list[str] = field(default_factory=list)
-    train_configs: list[dict] = field(default_factory=list)
+    clauses: list[str]
+    commands: list[str]
+    train_configs: list[dict]
+
+
+def _load_stage(start: str, train_state: str | Path) -> TrainState | CheckpointMetadata:
+    """The training state at ``start``, or the metadata of the model checkpoint there.
+
+    Raises:
+        TrainStateError: the file is missing, or neither a training state nor a model checkpoint.
+    """
+    try:
+        try:
+            return load_train_state(start)
+        except TrainStateError:
+            return load_checkpoint(start).metadata
+    except (FileNotFoundError, CheckpointError) as error:
+        raise TrainStateError(
+            f"{train_state} was trained starting from {start}, which is needed to record where its weights come from: {error}; "
+            "restore that file (or export from a run without init_weights)"
+        ) from error
 
 
 def _lineage(start: str | None, train_state: str | Path) -> Lineage:
@@ -81,32 +100,26 @@ def _lineage(start: str | None, train_state: str | Path) -> Lineage:
     Raises:
         TrainStateError: an earlier stage's file is missing or unreadable, or the chain loops.
     """
-    lineage = Lineage()
+    clauses: list[str] = []
+    commands: list[str] = []
+    train_configs: list[dict] = []
     seen: set[str] = set()
     while start:
         if start in seen:
             raise TrainStateError(f"{train_state}: the chain of init_weights loops back to {start}")
         seen.add(start)
-        try:
-            try:
-                earlier = load_train_state(start)
-            except TrainStateError:
-                metadata = load_checkpoint(start).metadata
-                lineage.clauses.append(f"starting from {start} ({metadata.trained_on})")
-                lineage.commands.insert(0, metadata.command)
-                own = [metadata.extra["train_config"]] if "train_config" in metadata.extra else []
-                lineage.train_configs[:0] = list(metadata.extra.get("earlier_train_configs", [])) + own
-                break
-        except (FileNotFoundError, CheckpointError) as error:
-            raise TrainStateError(
-                f"{train_state} was trained starting from {start}, which is needed to record where its weights come from: {error}; "
-                "restore that file (or export from a run without init_weights)"
-            ) from error
-        lineage.clauses.append(f"starting from {start} ({_describe_recipe(earlier.train_config, earlier.metadata.get('data', []))})")
-        lineage.commands.insert(0, earlier.metadata.get("command", ""))
-        lineage.train_configs.insert(0, earlier.train_config)
-        start = earlier.train_config.get("init_weights")
-    return lineage
+        stage = _load_stage(start, train_state)
+        if isinstance(stage, CheckpointMetadata):
+            clauses.append(f"starting from {start} ({stage.trained_on})")
+            commands.insert(0, stage.command)
+            own = [stage.extra["train_config"]] if "train_config" in stage.extra else []
+            train_configs[:0] = list(stage.extra.get("earlier_train_configs", [])) + own
+            break
+        clauses.append(f"starting from {start} ({_describe_recipe(stage)})")
+        commands.insert(0, stage.metadata.get("command", ""))
+        train_configs.insert(0, stage.train_config)
+        start = stage.train_config.get("init_weights")
+    return Lineage(clauses, commands, train_configs)
 
 
 def export_weights(train_state: str | Path, out: str | Path, evaluations: Sequence[Path] = (), command: str = "") -> Path:
@@ -129,7 +142,7 @@ def export_weights(train_state: str | Path, out: str | Path, evaluations: Sequen
     for path in evaluations:
         figures.update(evaluation_figures(path))
     lineage = _lineage(state.train_config.get("init_weights"), train_state)
-    trained_on = "; ".join([_describe_recipe(state.train_config, state.metadata.get("data", [])), *lineage.clauses])
+    trained_on = "; ".join([_describe_recipe(state), *lineage.clauses])
     commands = [*lineage.commands, state.metadata.get("command", ""), pca.get("command", ""), command]
     metadata = CheckpointMetadata(
         trained_on=trained_on,
