@@ -59,6 +59,7 @@
       max_voxels: 0
       voxel_size_m: 0.5
       num_threads: 1
+      num_turned_views: 1
       seed: 0
     database:
       top_k: 5

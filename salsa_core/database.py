@@ -1,7 +1,9 @@
 """The keyframe descriptor database: in memory, queried with exclusion windows, saved to a file.
 
-Retrieval is two-staged: brute-force L2 on the descriptors' retrieval keys (one matmul over a
-contiguous key matrix) pre-selects ``preselect`` entries, then ``descriptor.compare`` ranks them.
+Retrieval is two-staged: brute-force L2 between the query's keys (``query_keys``, one row per
+view of the scan) and the entries' retrieval keys (one matmul over a contiguous key matrix, the
+smallest distance over the views) pre-selects ``preselect`` entries, then ``descriptor.compare``
+ranks them. Entries are stored in their ``for_storage()`` form.
 
 File format: salsa_core.io.array_file (magic b"SALSADB\\0", version 1); the JSON header holds
 the config, the entry count and the descriptor types with their field layouts.
@@ -190,7 +192,7 @@ class DescriptorDatabase:
 
     def _checked_key(self, descriptor: PlaceDescriptor) -> np.ndarray:
         if not isinstance(descriptor, PlaceDescriptor):
-            raise TypeError(f"{type(descriptor).__name__} is not a PlaceDescriptor (needs retrieval_key and compare)")
+            raise TypeError(f"{type(descriptor).__name__} is not a PlaceDescriptor (needs retrieval_key, query_keys, for_storage and compare)")
         if self._type is not None and type(descriptor) is not self._type:
             raise TypeError(
                 f"the database holds {self._type.__name__} descriptors, got {type(descriptor).__name__}; "
@@ -203,8 +205,16 @@ class DescriptorDatabase:
             raise ValueError("retrieval key has non-finite values; the descriptor is broken")
         return key
 
+    def _checked_query_keys(self, descriptor: PlaceDescriptor) -> np.ndarray:
+        """(V, D) float32 query keys of a descriptor of the stored class."""
+        self._checked_key(descriptor)
+        keys = np.asarray(descriptor.query_keys, dtype=np.float32)
+        if keys.ndim != 2 or keys.shape[1] != self._keys.shape[1] or not np.all(np.isfinite(keys)):
+            raise ValueError(f"query keys of shape {keys.shape} (or non-finite) do not match the database's (V, {self.key_dim})")
+        return keys
+
     def add(self, keyframe_id: int, stamp: float, descriptor: PlaceDescriptor, session: int = 0) -> None:
-        """Store the descriptor of a keyframe.
+        """Store the descriptor of a keyframe (its ``for_storage()`` form).
 
         Args:
             keyframe_id: unique id of the keyframe in the database.
@@ -220,6 +230,7 @@ class DescriptorDatabase:
         if keyframe_id in self._row_of:
             raise ValueError(f"keyframe {keyframe_id} is already in the database; remove it first to replace it")
         key = self._checked_key(descriptor)
+        descriptor = descriptor.for_storage()
         if self._count == self._capacity:
             self._grow(key.shape[0])
         row = self._count
@@ -272,13 +283,14 @@ class DescriptorDatabase:
         """
         if self._count == 0:
             return []
-        key = self._checked_key(descriptor)
+        keys = self._checked_query_keys(descriptor)
         allowed = self._allowed(int(query_id), float(stamp), int(session))
         num_allowed = int(allowed.sum())
         if num_allowed == 0:
             return []
         n = self._count
-        sq_dist = self._sq_norms[:n] - 2.0 * (self._keys[:n] @ key) + float(key @ key)  # (n,)
+        cross = self._keys[:n] @ keys.T  # (n, V)
+        sq_dist = (self._sq_norms[:n, None] - 2.0 * cross + np.einsum("vd,vd->v", keys, keys)[None, :]).min(axis=1)  # (n,)
         sq_dist[~allowed] = np.inf
         k = min(self.config.preselect, num_allowed)
         rows = np.argpartition(sq_dist, k - 1)[:k] if k < n else np.flatnonzero(allowed)

@@ -143,6 +143,7 @@ class KeyframeBackend:
             self._rejected += sum(not d.accepted for d in decisions)
             self._pending.extend(decisions)
         self._record("optimization", t0)
+        keyframe.descriptor = keyframe.descriptor.for_storage()  # query-only views are not kept
         self._database.add(keyframe.id, keyframe.stamp, keyframe.descriptor, keyframe.session)
         if best is not None:
             logger.info(

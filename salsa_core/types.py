@@ -63,6 +63,15 @@ class PlaceDescriptor(Protocol):
     def retrieval_key(self) -> np.ndarray:
         """(D,) float32 vector searched by nearest neighbour (L2) to pre-select candidates."""
 
+    @property
+    def query_keys(self) -> np.ndarray:
+        """(V, D) float32 keys tried when this descriptor is a query (row 0 is ``retrieval_key``;
+        more rows for descriptors that describe a scan from several views); an entry's
+        pre-selection distance is the smallest over the rows."""
+
+    def for_storage(self) -> PlaceDescriptor:
+        """The descriptor as a database entry keeps it (without query-only data)."""
+
     def compare(self, other: PlaceDescriptor) -> DescriptorMatch:
         """Full distance between this (query) descriptor and ``other`` (a database entry)."""
 

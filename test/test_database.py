@@ -213,6 +213,13 @@ class _Unregistered:
     def retrieval_key(self):
         return self.key
 
+    @property
+    def query_keys(self):
+        return self.key[None, :]
+
+    def for_storage(self):
+        return self
+
     def compare(self, other):
         from salsa_core.types import DescriptorMatch
 

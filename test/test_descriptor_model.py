@@ -67,6 +67,22 @@ def test_output_shapes_and_norms(extractor):
     assert np.isfinite(descriptor.local_features).all()
 
 
+def test_turned_views_describe_the_scan_turned_with_keypoints_in_its_own_frame(extractor):
+    """The view turned by 180 degrees of a scan turned by 180 degrees is the scan as seen: same
+    global descriptor. A view's keypoints are those of the turned scan, turned back into the
+    scan's frame."""
+    scan = street_scan(2)
+    turned_scan = scan * np.array([-1.0, -1.0, 1.0], dtype=np.float32)
+    descriptor, of_turned = extractor.compute_batch([scan, turned_scan])
+    (view,) = descriptor.turned
+    assert view.yaw_rad == pytest.approx(np.pi)
+    np.testing.assert_allclose(of_turned.turned[0].global_descriptor, descriptor.global_descriptor, atol=1e-4)
+    np.testing.assert_allclose(view.global_descriptor, of_turned.global_descriptor, atol=1e-4)
+    assert not np.allclose(view.global_descriptor, descriptor.global_descriptor, atol=1e-2)
+    np.testing.assert_allclose(view.keypoints, of_turned.keypoints * np.array([-1.0, -1.0, 1.0]), atol=1e-4)
+    assert DescriptorExtractor(SalsaConfig(seed=0, num_turned_views=0)).compute(scan).turned == ()
+
+
 def test_global_descriptor_is_invariant_to_the_order_of_the_points(model):
     cloud = voxelize(street_scan())
     permutation = torch.randperm(len(cloud), generator=torch.Generator().manual_seed(1))

@@ -136,6 +136,10 @@ def test_max_accepted_limits_loops_per_query(world):
 def test_non_salsa_descriptor_is_a_clear_error(world):
     class Other:
         retrieval_key = np.zeros(4, np.float32)
+        query_keys = np.zeros((1, 4), np.float32)
+
+        def for_storage(self):
+            return self
 
         def compare(self, other):
             return DescriptorMatch(0.0)
@@ -154,3 +158,26 @@ def test_the_pipeline_builds_the_salsa_verifier_for_the_salsa_descriptor():
     assert isinstance(verifier, SalsaVerifier)
     assert verifier.gates.min_inliers == 77 and verifier.icp_gates.max_correction_m == 4.0
     assert verifier.spectral_gv.config == config.spectral_gv and verifier.ransac == config.ransac and verifier.icp == config.icp
+
+
+def test_a_candidate_is_verified_through_the_query_view_it_was_retrieved_through(world):
+    """The query's local features as seen match nothing (random); its view turned by pi holds
+    the true ones. A candidate retrieved through that view (match yaw pi) is scored and aligned
+    with it and accepted; the same candidate retrieved as seen is not."""
+    from salsa_core.descriptor.salsa_descriptor import SalsaView
+
+    rng = np.random.default_rng(21)
+    query, match, T_match_query = _revisit(world, rng, 180.0, 4.0, 0.3)
+    true_view = query.descriptor
+    as_seen = SalsaDescriptor(
+        true_view.global_descriptor, true_view.keypoints, rng.normal(size=true_view.local_features.shape).astype(np.float32),
+        turned=(SalsaView(np.pi, true_view.global_descriptor, true_view.keypoints, true_view.local_features),),
+    )
+    query = keyframe(query.id, query.points, as_seen)
+    (through_turned,) = SalsaVerifier().verify(query, [(match, candidate(50, 3, yaw_rad=np.pi))])
+    assert through_turned.accepted, through_turned.reason
+    translation_m, rotation_deg = _pose_error(through_turned.T_match_query, T_match_query)
+    assert translation_m < 0.1 and rotation_deg < 0.5
+    (through_seen,) = SalsaVerifier().verify(query, [(match, candidate(50, 3, yaw_rad=0.0))])
+    assert not through_seen.accepted
+    assert through_seen.scores["sgv_score"] < through_turned.scores["sgv_score"]

@@ -356,7 +356,7 @@ def evaluation_sequence(
 
 
 def _descriptors(sequence, extractor, salsa: bool, keep_local: bool) -> list:
-    """Per scan: a PlaceDescriptor, or for SALSA without ``keep_local`` only its global vector
+    """Per scan: a PlaceDescriptor; for SALSA without ``keep_local`` only its global descriptors
     (local features of a whole sequence take a lot of memory; only re-ranking needs them)."""
     from tqdm import tqdm
 
@@ -370,7 +370,7 @@ def _descriptors(sequence, extractor, salsa: bool, keep_local: bool) -> list:
             return described
         for start in range(0, count, DESCRIPTOR_BATCH):
             batch = extractor.compute_batch([sequence.load(i) for i in range(start, min(count, start + DESCRIPTOR_BATCH))])
-            described += batch if keep_local else [d.global_descriptor for d in batch]
+            described += batch if keep_local else [d.without_local_features() for d in batch]
             bar.update(len(batch))
         return described
 
@@ -401,8 +401,6 @@ def run_evaluate(
     """Recall@1/5 at 5 and 20 m, MRR and F1max of each descriptor on ``sequence``; prints the
     table and, when ``out`` is given, writes ``out/retrieval.json``, ``out/retrieval.csv``,
     ``out/queries.csv`` (one row per query and descriptor) and ``out/recall_curve.png``."""
-    import numpy as np
-
     from salsa_core.factories import make_extractor
     from salsa_core.train.evaluate import evaluate_descriptors, format_table, spectral_gv_reranker
 
@@ -415,11 +413,10 @@ def run_evaluate(
         per_scan = _descriptors(sequence, extractor, salsa=name == "salsa", keep_local=rerank)
         if name == "salsa":
             notes.append(salsa_weights_note(extractor))
-            vectors = np.stack([d.global_descriptor if rerank else d for d in per_scan])
-            evaluations.append(evaluate_descriptors(vectors, sequence, name, **options))
+            evaluations.append(evaluate_descriptors(per_scan, sequence, name, **options))
             if rerank:
                 hook = spectral_gv_reranker(per_scan, sequence.stamps, map_duration_s, base.spectral_gv)
-                evaluations.append(evaluate_descriptors(vectors, sequence, "salsa+sgv", rerank=hook, **options))
+                evaluations.append(evaluate_descriptors(per_scan, sequence, "salsa+sgv", rerank=hook, **options))
             del per_scan
         else:
             if rerank:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 from pydantic import Field
 
 from salsa_core.config.base import Section
@@ -22,4 +23,16 @@ class SalsaConfig(Section):
         description="torch CPU threads of the whole process (descriptor and SpectralGV/RANSAC verification); "
         "1 measured fastest on 2 cores shared with odometry; None = torch default (one per core)",
     )
+    num_turned_views: int = Field(
+        1, ge=0, le=7,
+        description="query views: each keyframe is also described turned about the sensor z axis by k * 360 / (n + 1) degrees, "
+        "k = 1..n (n = 1: 180), and a database entry matches through the closest view, so that revisits in the opposite "
+        "direction are found; each view costs one more network pass per keyframe; 0 = the scan as seen only",
+    )
     seed: int = Field(0, ge=0, description="seed of the random weights used when no checkpoint exists, and of the max_voxels subsample")
+
+    @property
+    def turned_view_yaws_rad(self) -> list[float]:
+        """The turns of the query views (rad): k * 2 pi / (n + 1), k = 1..n."""
+        count = self.num_turned_views
+        return [2.0 * np.pi * k / (count + 1) for k in range(1, count + 1)]

@@ -14,7 +14,8 @@ from salsa_core.config.salsa import SalsaConfig
 from salsa_core.descriptor.checkpoint import CheckpointMetadata, load_checkpoint
 from salsa_core.descriptor.model import SalsaModel, SalsaModelConfig, SalsaOutput, VoxelBatch, build_model
 from salsa_core.descriptor.preprocess import EmptyCloudError, VoxelizedCloud, voxelize
-from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
+from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor, SalsaView
+from salsa_core.geometry import yaw_matrix
 
 logger = logging.getLogger(__name__)
 
@@ -124,7 +125,8 @@ class DescriptorExtractor:
 
         Returns:
             global (pca_dim,) float32 unit vector, keypoints (M, 3) float32 (the kept point of each
-            voxel, m, sensor frame) and local features (M, local_dim) float32.
+            voxel, m, sensor frame), local features (M, local_dim) float32, and the same of the
+            scan turned by each of ``config.num_turned_views`` (``SalsaDescriptor.turned``).
 
         Raises:
             EmptyCloudError: no point is left after zero, non-finite and ground removal.
@@ -132,11 +134,13 @@ class DescriptorExtractor:
         return self.compute_batch([points])[0]
 
     def compute_batch(self, scans: Sequence[np.ndarray]) -> list[SalsaDescriptor]:
-        """Descriptors of several scans in one forward pass (see :meth:`compute`).
+        """Descriptors of several scans in one forward pass (see :meth:`compute`), each with its
+        views turned by ``config.num_turned_views`` (described in the same pass).
 
         Raises:
             EmptyCloudError: a scan has no point left after preprocessing (its index is named).
         """
+        turns = self.config.turned_view_yaws_rad
         clouds = [self.preprocess(points) for points in scans]
         empty = [index for index, cloud in enumerate(clouds) if len(cloud) == 0]
         if empty:
@@ -144,13 +148,29 @@ class DescriptorExtractor:
                 f"scans {empty} have no point left for SALSA after removing zero, non-finite and ground points "
                 f"(z < {self.preprocessing.ground_height_m} m); check the sensor frame and salsa.ground_height_m"
             )
-        output = self.describe(clouds)
+        turned_clouds = [self.preprocess(_turned(points, yaw)) for points in scans for yaw in turns]
+        output = self.describe(clouds + turned_clouds)
         global_descriptors = output.global_descriptor.float().cpu().numpy()
+        local_features = [local.float().cpu().numpy() for local in output.local_features_per_cloud()]
+        keypoints = [cloud.points.numpy().astype(np.float32, copy=False) for cloud in clouds + turned_clouds]
+
+        def view(row: int, yaw: float) -> SalsaView:
+            back = _turned(keypoints[row], -yaw).astype(np.float32)
+            return SalsaView(yaw_rad=float(yaw), global_descriptor=global_descriptors[row], keypoints=back, local_features=local_features[row])
+
+        first_turned = len(clouds)
         return [
             SalsaDescriptor(
                 global_descriptor=global_descriptors[index],
-                keypoints=cloud.points.numpy().astype(np.float32, copy=False),
-                local_features=local.float().cpu().numpy(),
+                keypoints=keypoints[index],
+                local_features=local_features[index],
+                turned=tuple(view(first_turned + index * len(turns) + k, yaw) for k, yaw in enumerate(turns)),
             )
-            for index, (cloud, local) in enumerate(zip(clouds, output.local_features_per_cloud()))
+            for index in range(len(clouds))
         ]
+
+
+def _turned(points: np.ndarray, yaw_rad: float) -> np.ndarray:
+    """(N, 3) x, y, z of ``points`` (N, 3+) rotated by ``yaw_rad`` about z (extra columns dropped)."""
+    xyz = np.asarray(points, dtype=np.float64)[:, :3]
+    return xyz @ yaw_matrix(yaw_rad).T

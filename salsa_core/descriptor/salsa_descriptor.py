@@ -1,12 +1,38 @@
-"""The SALSA place descriptor as the rest of the pipeline sees it."""
+"""The SALSA place descriptor as the rest of the pipeline sees it.
+
+The trained network is not invariant to yaw: a scan taken facing the other way along the same
+road gets a distant global descriptor (measured with the stage-3 weights: median L2 0.69 between
+a scan and itself turned 180°, against 0.37 for true revisits). A query descriptor therefore
+carries *turned views*, the network's descriptors of the same scan rotated about the sensor z
+axis, and is compared with a database entry through whichever view is closest. Database entries
+keep only the scan as seen (``for_storage``).
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from salsa_core.types import DescriptorMatch, PlaceDescriptor
+
+
+@dataclass(frozen=True)
+class SalsaView:
+    """The network's descriptors of a scan turned by ``yaw_rad`` about the sensor z axis.
+
+    Attributes:
+        yaw_rad: the turn applied to the points before the network (rad, counter-clockwise).
+        global_descriptor: (D,) float32 unit vector of the turned scan.
+        keypoints: (M, 3) float32 keypoints turned back into the scan's own sensor frame (m), so
+            that poses estimated from them map the scan's points, whatever the view.
+        local_features: (M, 16) float32 local descriptor per keypoint, of the turned scan.
+    """
+
+    yaw_rad: float
+    global_descriptor: np.ndarray
+    keypoints: np.ndarray
+    local_features: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -17,16 +43,61 @@ class SalsaDescriptor:
         global_descriptor: (D,) float32, L2-normalised (D = 256 after PCA whitening, 512 without).
         keypoints: (M, 3) float32 voxel coordinates in metres, sensor frame.
         local_features: (M, 16) float32 local descriptor per keypoint.
+        turned: views of the scan turned about z (see the module docstring), tried when this
+            descriptor is a query; empty for database entries.
     """
 
     global_descriptor: np.ndarray
     keypoints: np.ndarray
     local_features: np.ndarray
+    turned: tuple[SalsaView, ...] = ()
 
     @property
     def retrieval_key(self) -> np.ndarray:
         return self.global_descriptor
 
+    @property
+    def query_keys(self) -> np.ndarray:
+        """(1 + len(turned), D) float32: the scan as seen, then each turned view's descriptor."""
+        return np.stack([self.global_descriptor, *(view.global_descriptor for view in self.turned)])
+
     def compare(self, other: PlaceDescriptor) -> DescriptorMatch:
-        """L2 distance between the global descriptors; SALSA gives no yaw estimate."""
-        return DescriptorMatch(distance=float(np.linalg.norm(self.global_descriptor - other.retrieval_key)))
+        """L2 distance to ``other``'s global descriptor through the closest view.
+
+        ``yaw_rad`` is None without turned views (SALSA alone estimates no yaw); with them it is
+        the closest view's turn (0.0 for the scan as seen), a coarse yaw of ``T_match_query``.
+        """
+        distances = np.linalg.norm(self.query_keys - np.asarray(other.retrieval_key)[None, :], axis=1)
+        best = int(np.argmin(distances))
+        yaw = None if not self.turned else (0.0 if best == 0 else self.turned[best - 1].yaw_rad)
+        return DescriptorMatch(distance=float(distances[best]), yaw_rad=yaw)
+
+    def view(self, yaw_rad: float | None) -> SalsaDescriptor:
+        """The view turned by ``yaw_rad`` (from ``compare``'s match) as a plain descriptor.
+
+        None or 0.0 is the scan as seen. Keypoints are in this scan's sensor frame either way.
+
+        Raises:
+            KeyError: no turned view has that yaw.
+        """
+        if yaw_rad is None or yaw_rad == 0.0:
+            return self.for_storage()
+        for turned in self.turned:
+            if turned.yaw_rad == yaw_rad:
+                return SalsaDescriptor(turned.global_descriptor, turned.keypoints, turned.local_features)
+        raise KeyError(f"no view turned by {yaw_rad:.4f} rad (views: {[t.yaw_rad for t in self.turned]})")
+
+    def for_storage(self) -> SalsaDescriptor:
+        """This descriptor without its turned views, as database entries keep it."""
+        return replace(self, turned=()) if self.turned else self
+
+    def without_local_features(self) -> SalsaDescriptor:
+        """Global descriptors only (every view's), for retrieval without re-ranking (saves memory)."""
+        empty_points = np.zeros((0, 3), dtype=np.float32)
+        empty_features = np.zeros((0, self.local_features.shape[1]), dtype=np.float32)
+        return SalsaDescriptor(
+            self.global_descriptor,
+            empty_points,
+            empty_features,
+            tuple(replace(view, keypoints=empty_points, local_features=empty_features) for view in self.turned),
+        )

@@ -87,6 +87,14 @@ class ScanContextDescriptor:
         """(num_rings,) float32 ring key."""
         return self.ring_key
 
+    @property
+    def query_keys(self) -> np.ndarray:
+        """(1, num_rings) float32: the ring key alone (it is already invariant to yaw)."""
+        return self.ring_key[None, :]
+
+    def for_storage(self) -> ScanContextDescriptor:
+        return self
+
     def _candidate_shifts(self, other: ScanContextDescriptor) -> np.ndarray:
         """Column shifts of this (query) matrix to try, nearest to the sector-key alignment first.
 

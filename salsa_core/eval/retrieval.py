@@ -37,6 +37,13 @@ class _GlobalVector:
     def retrieval_key(self) -> np.ndarray:
         return self.vector
 
+    @property
+    def query_keys(self) -> np.ndarray:
+        return self.vector[None, :]
+
+    def for_storage(self) -> _GlobalVector:
+        return self
+
     def compare(self, other: PlaceDescriptor) -> DescriptorMatch:
         return DescriptorMatch(distance=float(np.linalg.norm(self.vector - other.retrieval_key)))
 

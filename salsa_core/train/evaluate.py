@@ -97,8 +97,9 @@ def spectral_gv_reranker(
     re-ordered by SpectralGV score, as the SALSA verifier orders loop candidates.
 
     Args:
-        descriptors: per scan of the sequence, anything with ``keypoints`` (M, 3) and
-            ``local_features`` (M, D) (e.g. SalsaDescriptor).
+        descriptors: per scan of the sequence, a SalsaDescriptor; each candidate is scored
+            against the query view it is closest to (``compare``'s yaw, ``view``), as in the
+            SALSA verifier.
         stamps: (N,) the sequence's stamps (s); with ``map_duration_s`` they give the same
             map/query split as :func:`evaluate_descriptors`.
         config: SpectralGV settings; None = defaults.
@@ -111,8 +112,10 @@ def spectral_gv_reranker(
             return []
         query = descriptors[int(split.query_indices[query_index])]
         matches = [descriptors[int(split.map_indices[c])] for c in candidates]
-        result = scorer.score(query.keypoints, query.local_features, [m.keypoints for m in matches], [m.local_features for m in matches])
-        return [candidates[i] for i in result.ranking()]
+        by_yaw: dict = {}
+        views = [by_yaw.setdefault(yaw, query.view(yaw)) for yaw in (query.compare(m).yaw_rad for m in matches)]
+        scores = scorer.score_each(views, matches)
+        return [candidates[i] for i in np.argsort(-scores, kind="stable")]
 
     return rerank
 

@@ -8,6 +8,8 @@ Order of the gates (the first that fails is recorded, with every score measured 
 candidates: ``max_ambiguity_m`` (accepted candidates must agree on where the query is) and
 ``max_accepted`` (only the best that many stay accepted).
 
+Each candidate is scored and aligned with the query view it was retrieved through (the scan as
+seen, or turned: ``SalsaDescriptor.view``; a view's keypoints are in the query's sensor frame).
 ``T_match_query`` maps query-sensor points into the match sensor frame: RANSAC aligns the query's
 keypoints to the match's, and ICP refines that pose on the keyframes' points (the query is ICP's
 fixed cloud, prepared once per query when a candidate first reaches ICP; each candidate's points move onto it).
@@ -90,24 +92,21 @@ class SalsaVerifier:
         if not candidates:
             return []
         query_descriptor = _salsa_descriptor(query)
+        by_yaw = {yaw: query_descriptor.view(yaw) for yaw in {candidate.match.yaw_rad for _, candidate in candidates}}
+        views = [by_yaw[candidate.match.yaw_rad] for _, candidate in candidates]  # the view each was retrieved through
         match_descriptors = [_salsa_descriptor(match) for match, _ in candidates]
-        sgv = self.spectral_gv.score(
-            query_descriptor.keypoints,
-            query_descriptor.local_features,
-            [d.keypoints for d in match_descriptors],
-            [d.local_features for d in match_descriptors],
-        )
+        sgv_scores = self.spectral_gv.score_each(views, match_descriptors)
         fixed = LazyTarget(query.points, self.icp)
-        order = sgv.ranking()
+        order = np.argsort(-sgv_scores, kind="stable")
         decisions = []
         for position, index in enumerate(order):
             match, candidate = candidates[index]
-            scores = {"sgv_score": float(sgv.scores[index]), "sgv_rank": float(position)}
+            scores = {"sgv_score": float(sgv_scores[index]), "sgv_rank": float(position)}
             failure = self._ranking_failure(scores["sgv_score"], position) or prediction_failure(priors[index], self.icp_gates, scores)
             if failure is not None:
                 decisions.append(LoopDecision(candidate, False, None, scores, failure))
             else:
-                decisions.append(self._verify_pose(candidate, query_descriptor, match_descriptors[index], fixed, match, priors[index], scores))
+                decisions.append(self._verify_pose(candidate, views[index], match_descriptors[index], fixed, match, priors[index], scores))
         decisions = ambiguity_check(decisions, [candidates[i][0] for i in order], [priors[i] for i in order], self.icp_gates)
         decisions = self._limit_accepted(decisions)
         for decision in decisions:
