@@ -121,6 +121,20 @@ def time_training(scans: list[np.ndarray], config: SalsaConfig, repeats: int, cl
     return statistics.median(times)
 
 
+def time_keyframe_descriptor(scans: list[np.ndarray], num_turned_views: int, repeats: int) -> float:
+    """Median ms of ``DescriptorExtractor.compute`` per scan (the pipeline's keyframe descriptor,
+    shipped weights, with ``num_turned_views`` query views); first pass per scan discarded."""
+    extractor = DescriptorExtractor(SalsaConfig(num_turned_views=num_turned_views, num_threads=None))
+    times = []
+    for points in scans:
+        for repeat in range(repeats + 1):
+            start = time.perf_counter()
+            extractor.compute(points)
+            if repeat:
+                times.append(_ms(start))
+    return statistics.median(times)
+
+
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
@@ -155,6 +169,15 @@ def main(argv: list[str] | None = None) -> None:
                 f"aggregator {result['aggregator']:.1f}, total {result['total']:.1f} (CPU time of all threads {result['cpu']:.1f})"
             )
     print(f"peak resident memory: {peak_rss_mb():.0f} MB (after loading the model: {baseline:.0f} MB)")
+    if shipped is not None:
+        keyframe_scans = datasets["kitti00 (real, HDL-64E)"] or datasets["simulated HDL-64E city"]
+        for threads in args.threads:
+            torch.set_num_threads(threads)
+            timings = {views: time_keyframe_descriptor(keyframe_scans, views, args.repeats) for views in (0, 1)}
+            print(
+                f"[{threads} thread{'s' if threads > 1 else ''}] keyframe descriptor (DescriptorExtractor.compute, shipped weights): "
+                f"as seen only {timings[0]:.1f} ms, with the 180 deg query view (the default) {timings[1]:.1f} ms ({timings[1] / timings[0]:.2f}x)"
+            )
     training_scans = datasets["kitti00 (real, HDL-64E)"] or datasets["simulated HDL-64E city"]
     for threads in args.threads:
         torch.set_num_threads(threads)

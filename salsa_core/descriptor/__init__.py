@@ -12,7 +12,9 @@ SALSA, stage by stage (files in data-flow order):
   model.py             SalsaModel (VoxelBatch -> SalsaOutput), its config, parameter count
   checkpoint.py        one-file checkpoints (config, weights, PCA, metadata)
   convert_upstream.py  import of the released SALSA checkpoint
-  extractor.py         DescriptorExtractor.compute(points) -> SalsaDescriptor
+  extractor.py         DescriptorExtractor.compute(points) -> SalsaDescriptor (the scan and its
+                       turned query views, described in one pass)
+  salsa_descriptor.py  SalsaDescriptor: compared through the closest view; SalsaView
 
 Nothing is imported here, so that Scan Context users do not load torch.
 """
