@@ -35,17 +35,19 @@ def test_compare_goes_through_the_closest_view_and_reports_its_yaw():
     assert _descriptor(rng, near).compare(entry).yaw_rad is None  # no views: no yaw estimate
 
 
-def test_view_returns_the_turned_keypoints_and_features_and_refuses_unknown_yaws():
+def test_view_returns_the_view_turned_closest_to_the_yaw():
     rng = np.random.default_rng(1)
     query = _descriptor(rng, _unit(rng), turned_globals=(_unit(rng),))
     turned = query.view(np.pi)
     np.testing.assert_array_equal(turned.keypoints, query.turned[0].keypoints)
     np.testing.assert_array_equal(turned.local_features, query.turned[0].local_features)
     assert turned.turned == ()
-    for as_seen in (None, 0.0):
+    np.testing.assert_array_equal(query.view(2.0).local_features, turned.local_features)  # 1.1 rad from pi, 2.0 from 0
+    np.testing.assert_array_equal(query.view(-3.0).local_features, turned.local_features)  # wraps around
+    for as_seen in (None, 0.0, 1.0, -1.2):
         np.testing.assert_array_equal(query.view(as_seen).local_features, query.local_features)
-    with pytest.raises(KeyError, match="no view turned"):
-        query.view(1.0)
+    plain = query.for_storage()
+    assert plain.view(np.pi) is plain  # no turned views: the scan as seen, whatever the yaw
 
 
 def test_storage_drops_views_and_retrieval_only_drops_local_features():

@@ -73,19 +73,18 @@ class SalsaDescriptor:
         return DescriptorMatch(distance=float(distances[best]), yaw_rad=yaw)
 
     def view(self, yaw_rad: float | None) -> SalsaDescriptor:
-        """The view turned by ``yaw_rad`` (from ``compare``'s match) as a plain descriptor.
-
-        None or 0.0 is the scan as seen. Keypoints are in this scan's sensor frame either way.
-
-        Raises:
-            KeyError: no turned view has that yaw.
-        """
-        if yaw_rad is None or yaw_rad == 0.0:
+        """The view whose turn is closest to ``yaw_rad`` (e.g. ``compare``'s yaw of a match), as a
+        plain descriptor; None, or no turned views, gives the scan as seen. Keypoints are in this
+        scan's sensor frame either way."""
+        if yaw_rad is None or not self.turned:
             return self.for_storage()
-        for turned in self.turned:
-            if turned.yaw_rad == yaw_rad:
-                return SalsaDescriptor(turned.global_descriptor, turned.keypoints, turned.local_features)
-        raise KeyError(f"no view turned by {yaw_rad:.4f} rad (views: {[t.yaw_rad for t in self.turned]})")
+        turns = np.array([0.0] + [view.yaw_rad for view in self.turned])
+        gaps = np.abs(np.angle(np.exp(1j * (float(yaw_rad) - turns))))
+        best = int(np.argmin(gaps))
+        if best == 0:
+            return self.for_storage()
+        chosen = self.turned[best - 1]
+        return SalsaDescriptor(chosen.global_descriptor, chosen.keypoints, chosen.local_features)
 
     def for_storage(self) -> SalsaDescriptor:
         """This descriptor without its turned views, as database entries keep it."""
