@@ -1,11 +1,12 @@
 """The SALSA place descriptor as the rest of the pipeline sees it.
 
 The trained network is not invariant to yaw: a scan taken facing the other way along the same
-road gets a distant global descriptor (measured with the stage-3 weights: median L2 0.69 between
-a scan and itself turned 180°, against 0.37 for true revisits). A query descriptor therefore
-carries *turned views*, the network's descriptors of the same scan rotated about the sensor z
-axis, and is compared with a database entry through whichever view is closest. Database entries
-keep only the scan as seen (``for_storage``).
+road gets a distant global descriptor. A query descriptor therefore carries *turned views*, the
+network's descriptors of the same scan rotated about the sensor z axis, and is compared with a
+database entry through whichever view is closest. Database entries keep only the scan as seen
+(``for_storage``). With the shipped weights, the 180° view raised SALSA Recall@1 at 5 m from
+78.0 to 95.6% on held-out world 101 and from 94.4 to 98.0% on validation world 103 (README,
+"Shipped SALSA weights"; ``salsa.num_turned_views: 0`` gives the former).
 """
 
 from __future__ import annotations
