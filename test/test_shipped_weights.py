@@ -47,3 +47,20 @@ def test_the_shipped_weights_retrieve_revisits_of_an_unseen_world():
         best = map_indices[int(np.argmax(map_descriptors @ descriptor))]
         hits += np.linalg.norm(positions[best] - positions[query]) < 5.0
     assert hits >= 4, f"{hits}/{len(QUERIES)} revisits found"
+
+
+def test_opposite_direction_revisits_are_matched_through_the_turned_view():
+    """Queries driving the demo's first street the other way (scans 620 and 700): the database's
+    distance to the map scan they revisit goes through the 180-degree view and is smaller than
+    the distance of the scan as seen."""
+    drive = simulate_sequence(simulation_preset("demo"))
+    extractor = DescriptorExtractor()
+    positions = drive.poses[:, :3, 3]
+    map_indices = np.arange(0, MAP_END, MAP_STEP)
+    for query in QUERIES[:2]:
+        revisited = int(map_indices[np.argmin(np.linalg.norm(positions[map_indices] - positions[query], axis=1))])
+        query_descriptor, map_descriptor = extractor.compute_batch([drive.scan(query).points, drive.scan(revisited).points])
+        match = query_descriptor.compare(map_descriptor.for_storage())
+        as_seen = float(np.linalg.norm(query_descriptor.global_descriptor - map_descriptor.global_descriptor))
+        assert match.yaw_rad == pytest.approx(np.pi), (query, revisited, match, as_seen)
+        assert match.distance < as_seen
