@@ -1,7 +1,13 @@
 # A fourth training stage (not shipped unless its header says so): one more epoch from the third
 # stage's weights (config/train_salsa_stage3.yaml, runs/train_salsa_stage3/checkpoints/final.pt)
 # on six new city worlds (seeds 29-34), three of them with the 70-degree Livox-like sensor, the
-# set where SALSA trails Scan Context most, at a lower learning rate again.
+# set where SALSA trails Scan Context most, at a lower learning rate again. 225 steps, 32 min
+# on one core (beside evaluations and tests on the other).
+# NOT SHIPPED. Validation (make evaluate-validation, with the 180-degree query view), SALSA /
+# SALSA + SGV Recall@1 at 5 m, stage 3 (shipped) -> stage 4:
+#   world 103 os1_128: 98.0 / 98.4 -> 97.3 / 99.1%;  world 104 Livox-like: 38.9 / 62.4 -> 33.0 / 63.3%.
+# Re-ranked it is 0.8 points better on the mean (2-3 queries per set), raw 3.3 points worse: no
+# clear gain, so the evaluation sets were not run on it.
 # Held-out sensors (hdl64, os1_128) and world seeds (0, 101-104) stay out of training.
 # Reproduce:  (the three earlier stages, see config/train_salsa_stage3.yaml)
 #             .venv/bin/salsa train --config config/train_salsa_stage4.yaml --out runs/train_salsa_stage4
