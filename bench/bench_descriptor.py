@@ -135,6 +135,19 @@ def time_keyframe_descriptor(scans: list[np.ndarray], num_turned_views: int, rep
     return statistics.median(times)
 
 
+def descriptor_spread(scans: list[np.ndarray]) -> tuple[float, float]:
+    """Median squared L2 distance between the scans' raw (unit-norm, before PCA) and whitened
+    global descriptors with the shipped weights: the triplet loss (margin 0.1) sees the raw ones."""
+    extractor = DescriptorExtractor(SalsaConfig(num_turned_views=0))
+    output = extractor.describe([extractor.preprocess(points) for points in scans])
+    spreads = []
+    for descriptors in (output.raw_global, output.global_descriptor):
+        values = descriptors.float().numpy()
+        squared = ((values[:, None] - values[None]) ** 2).sum(-1)
+        spreads.append(float(np.median(squared[np.triu_indices(len(values), 1)])))
+    return spreads[0], spreads[1]
+
+
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
@@ -178,6 +191,11 @@ def main(argv: list[str] | None = None) -> None:
                 f"[{threads} thread{'s' if threads > 1 else ''}] keyframe descriptor (DescriptorExtractor.compute, shipped weights): "
                 f"as seen only {timings[0]:.1f} ms, with the 180 deg query view (the default) {timings[1]:.1f} ms ({timings[1] / timings[0]:.2f}x)"
             )
+        raw, whitened = descriptor_spread(keyframe_scans)
+        print(
+            f"shipped weights, {len(keyframe_scans)} scans: median squared distance between global descriptors "
+            f"{raw:.5f} before PCA (what the triplet loss, margin 0.1, sees), {whitened:.3f} after PCA whitening"
+        )
     training_scans = datasets["kitti00 (real, HDL-64E)"] or datasets["simulated HDL-64E city"]
     for threads in args.threads:
         torch.set_num_threads(threads)
