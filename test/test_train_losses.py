@@ -1,10 +1,11 @@
 """The training losses on hand-made cases."""
 
+import pytest
 import torch
 import torch.nn.functional as F
 
 from salsa_core.config.train import LossConfig
-from salsa_core.train.losses import hardest_contrastive_loss, triplet_loss
+from salsa_core.train.losses import batch_centred, hardest_contrastive_loss, triplet_loss
 
 
 def _unit(*rows):
@@ -76,3 +77,24 @@ def test_local_loss_without_pairs_is_zero_and_differentiable():
     loss = hardest_contrastive_loss(features, torch.zeros(4, 3), features, torch.zeros(4, 3), torch.zeros((0, 2), dtype=torch.int64), LossConfig())
     loss.total.backward()
     assert loss.total.item() == 0.0 and features.grad is not None
+
+
+def test_batch_centring_separates_descriptors_that_lie_almost_on_one_point():
+    """Unit descriptors within ~1e-2 of one common direction: the plain triplet loss is about the
+    margin whether a triplet is right or swapped; on the batch-centred descriptors a right
+    triplet costs nothing and a swapped one does."""
+    generator = torch.Generator().manual_seed(0)
+    common = F.normalize(torch.randn(1, 32, generator=generator), dim=1)
+    places = torch.randn(4, 32, generator=generator)
+    query = places + 0.05 * torch.randn(4, 32, generator=generator)
+    positive = places + 0.05 * torch.randn(4, 32, generator=generator)
+    negative = torch.randn(4, 32, generator=generator)
+    raw = F.normalize(common + 0.01 * torch.cat([query, positive, negative]), dim=1)
+    q, p, n = raw[:4], raw[4:8], raw[8:]
+    assert triplet_loss(q, p, n, 0.1) == pytest.approx(0.1, abs=0.01)
+    assert triplet_loss(q, n, p, 0.1) == pytest.approx(0.1, abs=0.01)
+    centred = batch_centred(raw)
+    cq, cp, cn = centred[:4], centred[4:8], centred[8:]
+    assert torch.allclose(centred.norm(dim=1), torch.ones(12))
+    assert triplet_loss(cq, cp, cn, 0.1) == 0.0
+    assert triplet_loss(cq, cn, cp, 0.1) > 0.5

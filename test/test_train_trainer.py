@@ -55,9 +55,10 @@ def _fixed_loss(model, training_set, config):
     return float(loss)
 
 
-def test_a_few_steps_reduce_the_loss(tmp_path):
+@pytest.mark.parametrize("center_global", [False, True])
+def test_a_few_steps_reduce_the_loss(tmp_path, center_global):
     training_set = TrainingSet([toy_sequence(0), toy_sequence(1)])
-    config = tiny_config(optim={"epochs": 12})
+    config = tiny_config(optim={"epochs": 12}, loss={"center_global": center_global})
     torch.manual_seed(0)
     model = PointMlpModel()
     before = _fixed_loss(model, training_set, config)

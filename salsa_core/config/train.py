@@ -52,6 +52,12 @@ class LossConfig(Section):
     """Global triplet loss plus the local hardest-contrastive consistency loss."""
 
     triplet_margin: float = Field(0.1, ge=0.0, le=4.0, description="triplet margin on squared L2 distances of unit descriptors")
+    center_global: bool = Field(
+        False,
+        description="triplet loss on the raw global descriptors centred on the batch mean and re-normalised (the directions PCA whitening "
+        "compares at inference) instead of the raw unit descriptors, which lie almost on one point (median squared distance ~1e-4, "
+        "bench/bench_descriptor.py) far inside the margin",
+    )
     local_weight: float = Field(1.0, ge=0.0, le=100.0, description="weight of the local consistency loss added to the triplet loss")
     local_positive_margin: float = Field(0.1, ge=0.0, le=10.0, description="corresponding voxels' squared feature distance below this costs nothing")
     local_negative_margin: float = Field(2.0, ge=0.0, le=10.0, description="hardest non-corresponding feature distance (L2) above this costs nothing")

@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from torch.nn import functional as F
 
 from salsa_core.config.train import LossConfig
 
@@ -55,6 +56,15 @@ def triplet_loss(query: torch.Tensor, positive: torch.Tensor, negative: torch.Te
     d_pos = (query - positive).pow(2).sum(dim=1)
     d_neg = (query - negative).pow(2).sum(dim=1)
     return torch.relu(d_pos - d_neg + margin).mean()
+
+
+def batch_centred(descriptors: torch.Tensor) -> torch.Tensor:
+    """(B, D) descriptors minus their batch mean, L2-normalised per row (differentiable).
+
+    Unit descriptors that all lie close to one point differ mostly in directions that this
+    brings to unit scale, as PCA whitening does at inference.
+    """
+    return F.normalize(descriptors - descriptors.mean(dim=0, keepdim=True), dim=1)
 
 
 def _pairwise_distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

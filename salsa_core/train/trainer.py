@@ -51,7 +51,7 @@ from salsa_core.train.distributed import (
     shard,
     shutdown_distributed,
 )
-from salsa_core.train.losses import hardest_contrastive_loss, triplet_loss
+from salsa_core.train.losses import batch_centred, hardest_contrastive_loss, triplet_loss
 from salsa_core.train.mining import MiningResult, Triplet, mine_triplets, plan_subset
 from salsa_core.train.triplets import TripletIndex, build_triplet_index
 
@@ -153,7 +153,7 @@ def batch_losses(model: nn.Module, batch: TripletBatch, config: TrainConfig, gen
     """
     output = model(batch.voxels)
     size = batch.size
-    descriptors = output.raw_global
+    descriptors = batch_centred(output.raw_global) if config.loss.center_global else output.raw_global
     global_term = triplet_loss(descriptors[:size], descriptors[size : 2 * size], descriptors[2 * size :], config.loss.triplet_margin)
     features = output.local_features_per_cloud()
     xyz = torch.split(batch.voxels.points, list(batch.voxels.cloud_sizes))
