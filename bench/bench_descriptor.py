@@ -135,10 +135,11 @@ def time_keyframe_descriptor(scans: list[np.ndarray], num_turned_views: int, rep
     return statistics.median(times)
 
 
-def descriptor_spread(scans: list[np.ndarray]) -> tuple[float, float]:
+def descriptor_spread(scans: list[np.ndarray], checkpoint: str | None = None) -> tuple[float, float]:
     """Median squared L2 distance between the scans' raw (unit-norm, before PCA) and whitened
-    global descriptors with the shipped weights: the triplet loss (margin 0.1) sees the raw ones."""
-    extractor = DescriptorExtractor(SalsaConfig(num_turned_views=0))
+    global descriptors (shipped weights, or ``checkpoint``): the triplet loss (margin 0.1) sees
+    the raw ones unless the run set ``loss.center_global``."""
+    extractor = DescriptorExtractor(SalsaConfig(checkpoint=checkpoint, num_turned_views=0))
     output = extractor.describe([extractor.preprocess(points) for points in scans])
     spreads = []
     for descriptors in (output.raw_global, output.global_descriptor):
@@ -156,6 +157,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, nargs="+", default=[2, 1], help="torch intra-op thread counts to time")
     parser.add_argument("--repeats", type=int, default=5, help="timed passes per scan (after one warm-up)")
+    parser.add_argument("--spread-checkpoint", default=None, help="also print the descriptor spread of this checkpoint")
     args = parser.parse_args(argv)
     config = SalsaConfig()
     datasets = {"kitti00 (real, HDL-64E)": kitti_scans(), "simulated HDL-64E city": simulated_scans()}
@@ -191,11 +193,12 @@ def main(argv: list[str] | None = None) -> None:
                 f"[{threads} thread{'s' if threads > 1 else ''}] keyframe descriptor (DescriptorExtractor.compute, shipped weights): "
                 f"as seen only {timings[0]:.1f} ms, with the 180 deg query view (the default) {timings[1]:.1f} ms ({timings[1] / timings[0]:.2f}x)"
             )
-        raw, whitened = descriptor_spread(keyframe_scans)
-        print(
-            f"shipped weights, {len(keyframe_scans)} scans: median squared distance between global descriptors "
-            f"{raw:.5f} before PCA (what the triplet loss, margin 0.1, sees), {whitened:.3f} after PCA whitening"
-        )
+        for checkpoint in (None, args.spread_checkpoint) if args.spread_checkpoint else (None,):
+            raw, whitened = descriptor_spread(keyframe_scans, checkpoint)
+            print(
+                f"{checkpoint or 'shipped weights'}, {len(keyframe_scans)} scans: median squared distance between global descriptors "
+                f"{raw:.5f} before PCA (what the plain triplet loss, margin 0.1, sees), {whitened:.3f} after PCA whitening"
+            )
     training_scans = datasets["kitti00 (real, HDL-64E)"] or datasets["simulated HDL-64E city"]
     for threads in args.threads:
         torch.set_num_threads(threads)
