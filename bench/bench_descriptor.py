@@ -184,25 +184,24 @@ def main(argv: list[str] | None = None) -> None:
                 f"aggregator {result['aggregator']:.1f}, total {result['total']:.1f} (CPU time of all threads {result['cpu']:.1f})"
             )
     print(f"peak resident memory: {peak_rss_mb():.0f} MB (after loading the model: {baseline:.0f} MB)")
+    real_or_simulated = datasets["kitti00 (real, HDL-64E)"] or datasets["simulated HDL-64E city"]
     if shipped is not None:
-        keyframe_scans = datasets["kitti00 (real, HDL-64E)"] or datasets["simulated HDL-64E city"]
         for threads in args.threads:
             torch.set_num_threads(threads)
-            timings = {views: time_keyframe_descriptor(keyframe_scans, views, args.repeats) for views in (0, 1)}
+            timings = {views: time_keyframe_descriptor(real_or_simulated, views, args.repeats) for views in (0, 1)}
             print(
                 f"[{threads} thread{'s' if threads > 1 else ''}] keyframe descriptor (DescriptorExtractor.compute, shipped weights): "
                 f"as seen only {timings[0]:.1f} ms, with the 180 deg query view (the default) {timings[1]:.1f} ms ({timings[1] / timings[0]:.2f}x)"
             )
         for checkpoint in (None, args.spread_checkpoint) if args.spread_checkpoint else (None,):
-            raw, whitened = descriptor_spread(keyframe_scans, checkpoint)
+            raw, whitened = descriptor_spread(real_or_simulated, checkpoint)
             print(
-                f"{checkpoint or 'shipped weights'}, {len(keyframe_scans)} scans: median squared distance between global descriptors "
+                f"{checkpoint or 'shipped weights'}, {len(real_or_simulated)} scans: median squared distance between global descriptors "
                 f"{raw:.5f} before PCA (what the plain triplet loss, margin 0.1, sees), {whitened:.3f} after PCA whitening"
             )
-    training_scans = datasets["kitti00 (real, HDL-64E)"] or datasets["simulated HDL-64E city"]
     for threads in args.threads:
         torch.set_num_threads(threads)
-        ms = time_training(training_scans, config, max(2, args.repeats // 2))
+        ms = time_training(real_or_simulated, config, max(2, args.repeats // 2))
         print(f"[{threads} thread{'s' if threads > 1 else ''}] training forward+backward: {ms:.0f} ms per cloud (batch of 3 clouds)")
     print(f"peak resident memory with training: {peak_rss_mb():.0f} MB")
     print(f"load average at the end: {os.getloadavg()[0]:.2f}")

@@ -20,6 +20,7 @@ from salsa_core.eval.retrieval import F1Result, Reranker, RetrievalResult, evalu
 from salsa_core.train.batches import describe_frames
 from salsa_core.train.datasets import ScanSequence, TrainingSet
 from salsa_core.types import PlaceDescriptor
+from salsa_core.verification.salsa_verifier import score_through_views
 from salsa_core.verification.spectral_gv import SpectralGV
 
 
@@ -112,10 +113,8 @@ def spectral_gv_reranker(
             return []
         query = descriptors[int(split.query_indices[query_index])]
         matches = [descriptors[int(split.map_indices[c])] for c in candidates]
-        by_yaw: dict = {}
-        views = [by_yaw.setdefault(yaw, query.view(yaw)) for yaw in (query.compare(m).yaw_rad for m in matches)]
-        scores = scorer.score_each(views, matches)
-        return [candidates[i] for i in np.argsort(-scores, kind="stable")]
+        scored = score_through_views(scorer, query, [query.compare(m).yaw_rad for m in matches], matches)
+        return [candidates[i] for i in scored.sgv.ranking()]
 
     return rerank
 

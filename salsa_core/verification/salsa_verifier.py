@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -31,7 +31,7 @@ from salsa_core.verification.icp import LazyTarget, prepare_source, refine_match
 from salsa_core.verification.matching import mutual_nearest_neighbours, normalize_features
 from salsa_core.verification.sampling import uniform_subsample
 from salsa_core.verification.ransac import RansacResult, ransac_pose
-from salsa_core.verification.spectral_gv import SpectralGV
+from salsa_core.verification.spectral_gv import SpectralGV, SpectralGVResult
 
 logger = logging.getLogger(__name__)
 
@@ -58,6 +58,45 @@ def match_keypoints(query: SalsaDescriptor, match: SalsaDescriptor, config: Rans
     source = np.asarray(query.keypoints, dtype=np.float64)[pairs.source]
     target = np.asarray(match.keypoints, dtype=np.float64)[pairs.target]
     return ransac_pose(source, target, config)
+
+
+@dataclass(frozen=True)
+class ViewScores:
+    """SpectralGV of a query's candidates, each through the query view it was retrieved through.
+
+    Attributes:
+        views: per candidate, that view of the query (``SalsaDescriptor.view``; keypoints in the
+            query's sensor frame), one object per distinct view.
+        sgv: the candidates' scores (``num_correspondences``: the smallest over the views).
+    """
+
+    views: list[SalsaDescriptor]
+    sgv: SpectralGVResult
+
+
+def score_through_views(scorer: SpectralGV, query: SalsaDescriptor, yaws: Sequence[float | None], matches: Sequence[SalsaDescriptor]) -> ViewScores:
+    """SpectralGV score of each match against the query view turned closest to its yaw.
+
+    Args:
+        scorer: the SpectralGV settings.
+        query: the query descriptor with its turned views.
+        yaws: per match, the yaw of its retrieval match (``DescriptorMatch.yaw_rad``).
+        matches: the candidates' descriptors.
+    """
+    groups: dict[float | None, list[int]] = {}
+    for index, yaw in enumerate(yaws):
+        groups.setdefault(yaw, []).append(index)
+    views: list[SalsaDescriptor] = [query] * len(matches)
+    scores = np.zeros(len(matches))
+    correspondences = []
+    for yaw, indices in groups.items():
+        view = query.view(yaw)
+        result = scorer.score(view.keypoints, view.local_features, [matches[i].keypoints for i in indices], [matches[i].local_features for i in indices])
+        scores[indices] = result.scores
+        correspondences.append(result.num_correspondences)
+        for i in indices:
+            views[i] = view
+    return ViewScores(views, SpectralGVResult(scores, min(correspondences, default=0)))
 
 
 class SalsaVerifier:
@@ -92,12 +131,11 @@ class SalsaVerifier:
         if not candidates:
             return []
         query_descriptor = _salsa_descriptor(query)
-        by_yaw = {yaw: query_descriptor.view(yaw) for yaw in {candidate.match.yaw_rad for _, candidate in candidates}}
-        views = [by_yaw[candidate.match.yaw_rad] for _, candidate in candidates]  # the view each was retrieved through
         match_descriptors = [_salsa_descriptor(match) for match, _ in candidates]
-        sgv_scores = self.spectral_gv.score_each(views, match_descriptors)
+        scored = score_through_views(self.spectral_gv, query_descriptor, [c.match.yaw_rad for _, c in candidates], match_descriptors)
+        views, sgv_scores = scored.views, scored.sgv.scores
         fixed = LazyTarget(query.points, self.icp)
-        order = np.argsort(-sgv_scores, kind="stable")
+        order = scored.sgv.ranking()
         decisions = []
         for position, index in enumerate(order):
             match, candidate = candidates[index]

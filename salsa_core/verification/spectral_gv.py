@@ -167,25 +167,3 @@ class SpectralGV:
                 scores[index] = value
         return SpectralGVResult(scores, n)
 
-    def score_each(self, queries: Sequence, candidates: Sequence) -> np.ndarray:
-        """(B,) SpectralGV score of each candidate against its own query.
-
-        Args:
-            queries: B objects with ``keypoints`` (Mq, 3) and ``local_features`` (Mq, D), e.g.
-                the query views candidates were retrieved through; candidates sharing one query
-                object are scored in one :meth:`score` call.
-            candidates: B objects with ``keypoints`` (Mc, 3) and ``local_features`` (Mc, D).
-        """
-        if len(queries) != len(candidates):
-            raise ValueError(f"{len(queries)} queries for {len(candidates)} candidates")
-        scores = np.zeros(len(candidates))
-        groups: dict[int, list[int]] = {}
-        for index, query in enumerate(queries):
-            groups.setdefault(id(query), []).append(index)
-        for indices in groups.values():
-            query = queries[indices[0]]
-            result = self.score(
-                query.keypoints, query.local_features, [candidates[i].keypoints for i in indices], [candidates[i].local_features for i in indices]
-            )
-            scores[indices] = result.scores
-        return scores
