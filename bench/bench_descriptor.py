@@ -138,7 +138,7 @@ def time_keyframe_descriptor(scans: list[np.ndarray], num_turned_views: int, rep
 def descriptor_spread(scans: list[np.ndarray], checkpoint: str | None = None) -> tuple[float, float]:
     """Median squared L2 distance between the scans' raw (unit-norm, before PCA) and whitened
     global descriptors (shipped weights, or ``checkpoint``): the triplet loss (margin 0.1) sees
-    the raw ones unless the run set ``loss.center_global``."""
+    the raw ones unless the run set ``loss.global_space``."""
     extractor = DescriptorExtractor(SalsaConfig(checkpoint=checkpoint, num_turned_views=0))
     output = extractor.describe([extractor.preprocess(points) for points in scans])
     spreads = []

@@ -1,4 +1,4 @@
-# Stage 4 with the triplet loss on batch-centred descriptors (loss.center_global), otherwise the
+# Stage 4 with the triplet loss on batch-centred descriptors (loss.global_space: centred), otherwise the
 # same as config/train_salsa_stage4.yaml (same start, data, seed, schedule): does the global head
 # train when its loss sees the directions PCA whitening compares? NOT SHIPPED.
 # 225 steps, 29 min on one core.
@@ -32,7 +32,7 @@ preprocess:
   crop_radius_m: 50.0
   max_voxels: 2500
 loss:
-  center_global: true
+  global_space: centred
 triplets:
   positive_radius_m: 4.0
   negative_radius_m: 15.0

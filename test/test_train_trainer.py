@@ -55,12 +55,12 @@ def _fixed_loss(model, training_set, config):
     return float(loss)
 
 
-@pytest.mark.parametrize("center_global", [False, True])
-def test_a_few_steps_reduce_the_loss(tmp_path, center_global):
+@pytest.mark.parametrize("global_space", ["raw", "centred"])
+def test_a_few_steps_reduce_the_loss(tmp_path, global_space):
     training_set = TrainingSet([toy_sequence(0), toy_sequence(1)])
-    config = tiny_config(optim={"epochs": 12}, loss={"center_global": center_global})
+    config = tiny_config(optim={"epochs": 12}, loss={"global_space": global_space})
     torch.manual_seed(0)
-    model = PointMlpModel()
+    model = PointMlpModel(pca_dim=8)
     before = _fixed_loss(model, training_set, config)
     result = train(config, training_set, tmp_path, model=model)
     after = _fixed_loss(result.model, training_set, config)
@@ -72,6 +72,22 @@ def test_a_few_steps_reduce_the_loss(tmp_path, center_global):
     assert (tmp_path / "train_config.yaml").is_file()
     state = load_train_state(result.checkpoint)
     assert state.progress.step == result.steps and state.metadata["data"][0]["name"] == "toy0"
+
+
+def test_whitened_loss_refits_the_pca_on_the_mining_descriptors(tmp_path):
+    training_set = TrainingSet([toy_sequence(0), toy_sequence(1)])
+    torch.manual_seed(0)
+    model = PointMlpModel(pca_dim=8)
+    initial = model.pca.weight.detach().clone()
+    result = train(tiny_config(loss={"global_space": "whitened"}), training_set, tmp_path, model=model)
+    assert not torch.allclose(result.model.pca.weight, initial)
+    assert torch.count_nonzero(result.model.pca.bias) > 0, "a fitted whitening removes the descriptors' mean"
+
+
+def test_whitened_loss_needs_more_mining_descriptors_than_pca_dimensions(tmp_path):
+    training_set = TrainingSet([toy_sequence(0), toy_sequence(1)])
+    with pytest.raises(ValueError, match="must be more than 16"):
+        train(tiny_config(loss={"global_space": "whitened"}), training_set, tmp_path, model=PointMlpModel(pca_dim=16))
 
 
 def test_resume_continues_exactly(tmp_path):

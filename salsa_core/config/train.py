@@ -52,11 +52,12 @@ class LossConfig(Section):
     """Global triplet loss plus the local hardest-contrastive consistency loss."""
 
     triplet_margin: float = Field(0.1, ge=0.0, le=4.0, description="triplet margin on squared L2 distances of unit descriptors")
-    center_global: bool = Field(
-        False,
-        description="triplet loss on the raw global descriptors centred on the batch mean and re-normalised (the directions PCA whitening "
-        "compares at inference) instead of the raw unit descriptors, which lie almost on one point (median squared distance ~1e-4, "
-        "bench/bench_descriptor.py) far inside the margin",
+    global_space: Literal["raw", "centred", "whitened"] = Field(
+        "raw",
+        description="where the triplet loss compares global descriptors: raw = the unit descriptors before PCA, which lie almost on one "
+        "point (median squared distance ~1e-4, bench/bench_descriptor.py) far inside the margin; centred = those minus the batch mean, "
+        "re-normalised; whitened = after the model's PCA whitening (what retrieval compares), refitted on each subset's mining "
+        "descriptors, which are then whitened too",
     )
     local_weight: float = Field(1.0, ge=0.0, le=100.0, description="weight of the local consistency loss added to the triplet loss")
     local_positive_margin: float = Field(0.1, ge=0.0, le=10.0, description="corresponding voxels' squared feature distance below this costs nothing")

@@ -153,7 +153,7 @@ def batch_losses(model: nn.Module, batch: TripletBatch, config: TrainConfig, gen
     """
     output = model(batch.voxels)
     size = batch.size
-    descriptors = batch_centred(output.raw_global) if config.loss.center_global else output.raw_global
+    descriptors = {"raw": output.raw_global, "centred": batch_centred(output.raw_global), "whitened": output.global_descriptor}[config.loss.global_space]
     global_term = triplet_loss(descriptors[:size], descriptors[size : 2 * size], descriptors[2 * size :], config.loss.triplet_margin)
     features = output.local_features_per_cloud()
     xyz = torch.split(batch.voxels.points, list(batch.voxels.cloud_sizes))
@@ -182,7 +182,28 @@ def _mine(
     label = "mine" if config.progress and context.is_main else None
     local = describe_frames(model, training_set, shard(frames, context), config.preprocess, config.triplets.mining_batch_size, context.device, progress=label)
     descriptors = gather_rows(local, len(frames), context)
+    if config.loss.global_space == "whitened":
+        descriptors = _refit_whitening(model, descriptors)
     return mine_triplets(plan, index, descriptors, frames, config.triplets.mining_margin)
+
+
+def _refit_whitening(model: nn.Module, raw: np.ndarray) -> np.ndarray:
+    """Fit ``model.pca`` on a subset's (F, D) raw mining descriptors; returns them whitened (F, pca_dim).
+
+    Every process fits on the same gathered descriptors, so the whitening stays identical.
+
+    Raises:
+        ValueError: F is not above the PCA output size.
+    """
+    pca_dim = model.pca.weight.shape[0]
+    if raw.shape[0] <= pca_dim:
+        raise ValueError(
+            f"loss.global_space 'whitened' refits the {pca_dim}-d PCA on each subset's {raw.shape[0]} mining descriptors, which "
+            f"must be more than {pca_dim}: raise triplets.queries_per_subset / negatives_per_subset, or use global_space 'centred'"
+        )
+    model.pca.fit(raw)
+    with torch.no_grad():
+        return model.pca(torch.from_numpy(raw).to(model.pca.weight)).cpu().numpy()
 
 
 def _batches(triplets: tuple[Triplet, ...], batch_size: int, world_size: int, rng: np.random.Generator) -> list[list[Triplet]]:
