@@ -56,8 +56,8 @@ class LossConfig(Section):
         "raw",
         description="where the triplet loss compares global descriptors: raw = the unit descriptors before PCA, which lie almost on one "
         "point (median squared distance ~1e-4, bench/bench_descriptor.py) far inside the margin; centred = those minus the batch mean, "
-        "re-normalised; whitened = after the model's PCA whitening (what retrieval compares), refitted on each subset's mining "
-        "descriptors, which are then whitened too",
+        "re-normalised; whitened = those centred and projected by the model's PCA whitening (the space retrieval compares), "
+        "refitted on each subset's mining descriptors, which are whitened for mining too",
     )
     local_weight: float = Field(1.0, ge=0.0, le=100.0, description="weight of the local consistency loss added to the triplet loss")
     local_positive_margin: float = Field(0.1, ge=0.0, le=10.0, description="corresponding voxels' squared feature distance below this costs nothing")

@@ -67,6 +67,16 @@ def batch_centred(descriptors: torch.Tensor) -> torch.Tensor:
     return F.normalize(descriptors - descriptors.mean(dim=0, keepdim=True), dim=1)
 
 
+def batch_whitened(descriptors: torch.Tensor, whitening: torch.Tensor) -> torch.Tensor:
+    """(B, D) descriptors minus their batch mean, projected by a fitted PCA whitening (K, D) and
+    L2-normalised per row: (B, K), differentiable.
+
+    Centring on the batch rather than on the PCA's own mean keeps the loss blind to the scale of
+    the spread, so the descriptors cannot lower it by all drifting to one point.
+    """
+    return F.normalize((descriptors - descriptors.mean(dim=0, keepdim=True)) @ whitening.t(), dim=1)
+
+
 def _pairwise_distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """(A, B) L2 distances between rows of a (A, C) and b (B, C), safe to differentiate at 0."""
     squared = (a * a).sum(1, keepdim=True) + (b * b).sum(1).unsqueeze(0) - 2.0 * a @ b.t()

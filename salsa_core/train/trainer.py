@@ -51,7 +51,7 @@ from salsa_core.train.distributed import (
     shard,
     shutdown_distributed,
 )
-from salsa_core.train.losses import batch_centred, hardest_contrastive_loss, triplet_loss
+from salsa_core.train.losses import batch_centred, batch_whitened, hardest_contrastive_loss, triplet_loss
 from salsa_core.train.mining import MiningResult, Triplet, mine_triplets, plan_subset
 from salsa_core.train.triplets import TripletIndex, build_triplet_index
 
@@ -145,6 +145,15 @@ def build_training_model(config: TrainConfig) -> nn.Module:
     return model
 
 
+def _loss_space(model: nn.Module, raw: torch.Tensor, space: str) -> torch.Tensor:
+    """The (B, D) raw global descriptors of a batch in the loss's ``global_space``."""
+    if space == "centred":
+        return batch_centred(raw)
+    if space == "whitened":
+        return batch_whitened(raw, getattr(model, "module", model).pca.weight)
+    return raw
+
+
 def batch_losses(model: nn.Module, batch: TripletBatch, config: TrainConfig, generator: torch.Generator) -> tuple[torch.Tensor, StepLosses]:
     """Forward a triplet batch and compute ``triplet + local_weight * local``.
 
@@ -153,7 +162,7 @@ def batch_losses(model: nn.Module, batch: TripletBatch, config: TrainConfig, gen
     """
     output = model(batch.voxels)
     size = batch.size
-    descriptors = {"raw": output.raw_global, "centred": batch_centred(output.raw_global), "whitened": output.global_descriptor}[config.loss.global_space]
+    descriptors = _loss_space(model, output.raw_global, config.loss.global_space)
     global_term = triplet_loss(descriptors[:size], descriptors[size : 2 * size], descriptors[2 * size :], config.loss.triplet_margin)
     features = output.local_features_per_cloud()
     xyz = torch.split(batch.voxels.points, list(batch.voxels.cloud_sizes))
