@@ -5,7 +5,7 @@ import torch
 import torch.nn.functional as F
 
 from salsa_core.config.train import LossConfig
-from salsa_core.train.losses import batch_centred, hardest_contrastive_loss, triplet_loss
+from salsa_core.train.losses import batch_centred, batch_whitened, hardest_contrastive_loss, triplet_loss
 
 
 def _unit(*rows):
@@ -98,3 +98,18 @@ def test_batch_centring_separates_descriptors_that_lie_almost_on_one_point():
     assert torch.allclose(centred.norm(dim=1), torch.ones(12))
     assert triplet_loss(cq, cp, cn, 0.1) == 0.0
     assert triplet_loss(cq, cn, cp, 0.1) > 0.5
+
+
+def test_batch_whitening_is_blind_to_the_scale_of_the_spread():
+    """Descriptors that all drift towards one point keep their batch-whitened directions, so the
+    loss cannot be lowered to the margin by collapsing; a fixed-mean whitening loses them."""
+    generator = torch.Generator().manual_seed(1)
+    whitening = torch.randn(8, 16, generator=generator)
+    centre = torch.randn(1, 16, generator=generator)
+    spread = torch.randn(6, 16, generator=generator)
+    wide, narrow = centre + spread, centre + 1e-3 * spread
+    torch.testing.assert_close(batch_whitened(narrow, whitening), batch_whitened(wide, whitening), rtol=0, atol=1e-4)
+    fixed_mean = wide.mean(dim=0, keepdim=True) + torch.randn(1, 16, generator=generator)
+    collapsed = F.normalize((narrow - fixed_mean) @ whitening.t(), dim=1)
+    assert (collapsed - collapsed[:1]).norm(dim=1).max() < 1e-2
+    assert batch_whitened(wide, whitening).shape == (6, 8)
