@@ -24,6 +24,22 @@ def test_attention_pooling_is_a_softmax_over_each_cloud_and_query_blocks_are_exa
     torch.testing.assert_close(pooling(features, sizes), tokens, rtol=1e-12, atol=1e-12)
 
 
+def test_pooling_logit_scale_multiplies_the_logits_and_concentrates_the_weights():
+    generator = torch.Generator().manual_seed(1)
+    features = torch.randn((400, 16), generator=generator, dtype=torch.float64)
+    plain = AttentionPooling(64, 16).double()
+    sharp = AttentionPooling(64, 16, logit_scale=8.0).double()
+    sharp.load_state_dict(plain.state_dict())
+    expected = torch.softmax(8.0 * plain.queries @ features.t() / 4.0, dim=1) @ features
+    torch.testing.assert_close(sharp(features, [400])[0], expected, rtol=1e-12, atol=1e-12)
+
+    def effective_points(pooling):
+        weights = torch.softmax(pooling.scale * pooling.queries @ features.t(), dim=1)
+        return torch.exp(-(weights * weights.log()).sum(dim=1)).median()
+
+    assert effective_points(sharp) < 0.5 * effective_points(plain)
+
+
 def test_aggregator_mixes_tokens_then_channels_and_normalises():
     torch.manual_seed(0)
     aggregator = SalsaAggregator(dim=16, num_tokens=512, fuser_depth=4, out_tokens=128, out_channels=4).double()

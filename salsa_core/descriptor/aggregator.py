@@ -13,23 +13,27 @@ from torch.nn import functional as F
 
 
 class AttentionPooling(nn.Module):
-    """``softmax(Q X^T / sqrt(D)) X`` per cloud, with learned queries Q (T, D) and no projections.
+    """``softmax(s Q X^T / sqrt(D)) X`` per cloud, with learned queries Q (T, D) and no projections.
+
+    ``s`` (``logit_scale``, 1 upstream) sharpens the softmax: with s = 1 and trained weights each
+    query spreads its weight over ~94% of a 2500-voxel cloud (scripted check, shipped weights),
+    so every token is close to the cloud's mean feature.
 
     The (T, N) attention matrix is built explicitly (twice as fast as ``scaled_dot_product_attention``
     on the CPU for these shapes), for at most ``max_scores`` entries at a time: larger clouds are
     pooled a block of queries at a time, which is exact since each query's softmax is over keys.
     """
 
-    def __init__(self, num_tokens: int, dim: int, max_scores: int = 1 << 24) -> None:
+    def __init__(self, num_tokens: int, dim: int, logit_scale: float = 1.0, max_scores: int = 1 << 24) -> None:
         super().__init__()
         self.queries = nn.Parameter(torch.randn(num_tokens, dim))
+        self.scale = logit_scale * dim**-0.5
         self.max_scores = max_scores
 
     def _pool(self, cloud: torch.Tensor) -> torch.Tensor:
         """(N, D) -> (T, D)."""
         block = max(1, self.max_scores // cloud.shape[0])
-        scale = cloud.shape[1] ** -0.5
-        return torch.cat([torch.softmax(queries @ cloud.t() * scale, dim=1) @ cloud for queries in torch.split(self.queries, block)])
+        return torch.cat([torch.softmax(queries @ cloud.t() * self.scale, dim=1) @ cloud for queries in torch.split(self.queries, block)])
 
     def forward(self, features: torch.Tensor, cloud_sizes: list[int]) -> torch.Tensor:
         """(N, D) local features of consecutive clouds of ``cloud_sizes`` voxels -> (B, T, D) tokens."""
@@ -63,6 +67,7 @@ class SalsaAggregator(nn.Module):
         fuser_mlp_ratio: hidden width of the fusers relative to D.
         out_tokens: tokens after the linear map across tokens.
         out_channels: channels per token after the linear map across channels.
+        pooling_logit_scale: multiplies the attention-pooling logits (1 = upstream).
     """
 
     def __init__(
@@ -73,9 +78,10 @@ class SalsaAggregator(nn.Module):
         fuser_mlp_ratio: float = 1.0,
         out_tokens: int = 128,
         out_channels: int = 4,
+        pooling_logit_scale: float = 1.0,
     ) -> None:
         super().__init__()
-        self.pooling = AttentionPooling(num_tokens, dim)
+        self.pooling = AttentionPooling(num_tokens, dim, pooling_logit_scale)
         self.fusers = nn.Sequential(*(TokenFuser(dim, fuser_mlp_ratio) for _ in range(fuser_depth)))
         self.token_proj = nn.Linear(num_tokens, out_tokens)
         self.channel_proj = nn.Linear(dim, out_channels)

@@ -43,6 +43,7 @@ class SalsaModelConfig:
         fuser_mlp_ratio: token fuser MLP width / local_dim.
         mixer_tokens: tokens after the across-token map.
         mixer_channels: channels per token after the across-channel map.
+        pooling_logit_scale: multiplier of the attention-pooling logits Q X^T / sqrt(D) (1 = upstream).
         pca_dim: global descriptor size after PCA whitening.
     """
 
@@ -68,6 +69,7 @@ class SalsaModelConfig:
     fuser_mlp_ratio: float = 1.0
     mixer_tokens: int = 128
     mixer_channels: int = 4
+    pooling_logit_scale: float = 1.0
     pca_dim: int = 256
 
     def to_dict(self) -> dict[str, Any]:
@@ -174,6 +176,7 @@ class SalsaModel(nn.Module):
             fuser_mlp_ratio=config.fuser_mlp_ratio,
             out_tokens=config.mixer_tokens,
             out_channels=config.mixer_channels,
+            pooling_logit_scale=config.pooling_logit_scale,
         )
         self.pca = PcaWhitening(self.aggregator.output_dim, config.pca_dim)
 
