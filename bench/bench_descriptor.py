@@ -135,10 +135,11 @@ def time_keyframe_descriptor(scans: list[np.ndarray], num_turned_views: int, rep
     return statistics.median(times)
 
 
-def descriptor_spread(scans: list[np.ndarray], checkpoint: str | None = None) -> tuple[float, float]:
+def descriptor_spread(scans: list[np.ndarray], checkpoint: str | None = None) -> tuple[float, float, float]:
     """Median squared L2 distance between the scans' raw (unit-norm, before PCA) and whitened
     global descriptors (shipped weights, or ``checkpoint``): the triplet loss (margin 0.1) sees
-    the raw ones unless the run set ``loss.global_space``."""
+    the raw ones unless the run set ``loss.global_space``. Third: the median share of a cloud's
+    voxels each attention-pooling query spreads its weight over (exp of the softmax entropy / N)."""
     extractor = DescriptorExtractor(SalsaConfig(checkpoint=checkpoint, num_turned_views=0))
     output = extractor.describe([extractor.preprocess(points) for points in scans])
     spreads = []
@@ -146,7 +147,14 @@ def descriptor_spread(scans: list[np.ndarray], checkpoint: str | None = None) ->
         values = descriptors.float().numpy()
         squared = ((values[:, None] - values[None]) ** 2).sum(-1)
         spreads.append(float(np.median(squared[np.triu_indices(len(values), 1)])))
-    return spreads[0], spreads[1]
+    pooling = extractor.model.aggregator.pooling
+    shares = []
+    with torch.no_grad():
+        for cloud in torch.split(output.local_features.float(), list(output.cloud_sizes)):
+            weights = torch.softmax(pooling.scale * pooling.queries.float() @ cloud.t(), dim=1)
+            entropy = -(weights * weights.clamp_min(1e-30).log()).sum(dim=1)
+            shares.append(float(entropy.exp().median()) / len(cloud))
+    return spreads[0], spreads[1], float(np.median(shares))
 
 
 def peak_rss_mb() -> float:
@@ -194,10 +202,11 @@ def main(argv: list[str] | None = None) -> None:
                 f"as seen only {timings[0]:.1f} ms, with the 180 deg query view (the default) {timings[1]:.1f} ms ({timings[1] / timings[0]:.2f}x)"
             )
         for checkpoint in (None, args.spread_checkpoint) if args.spread_checkpoint else (None,):
-            raw, whitened = descriptor_spread(real_or_simulated, checkpoint)
+            raw, whitened, share = descriptor_spread(real_or_simulated, checkpoint)
             print(
                 f"{checkpoint or 'shipped weights'}, {len(real_or_simulated)} scans: median squared distance between global descriptors "
-                f"{raw:.5f} before PCA (what the plain triplet loss, margin 0.1, sees), {whitened:.3f} after PCA whitening"
+                f"{raw:.5f} before PCA (what the plain triplet loss, margin 0.1, sees), {whitened:.3f} after PCA whitening; "
+                f"each pooling query weighs {100 * share:.0f}% of a cloud's voxels (median)"
             )
     for threads in args.threads:
         torch.set_num_threads(threads)
