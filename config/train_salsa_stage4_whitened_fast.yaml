@@ -1,6 +1,11 @@
 # Stage 4 with the triplet loss on PCA-whitened descriptors (loss.global_space: whitened), from the
 # shipped weights (the third stage), on config/train_salsa_stage4.yaml's data at 2.7x its learning rate.
-# EXPERIMENT, figures below once measured.
+# NOT SHIPPED. 101 of 225 scheduled steps trained (the rest had no mined triplet, as in
+# config/train_salsa_stage4_whitened.yaml). Triplet loss (whitened) 0.75 -> 0.51 (first / last 20
+# steps), local loss 1.85 -> 2.01: the higher rate trades the local features for the global loss.
+# Validation (make evaluate-validation), SALSA / SALSA + SGV Recall@1 at 5 m:
+#   world 103 os1_128:    96.2 / 98.0%;  world 104 Livox-like: 33.5 / 62.4%. Worse than the slower
+#   run and than the shipped weights: not shipped.
 # Reproduce:  .venv/bin/salsa train --config config/train_salsa_stage4_whitened_fast.yaml --out runs/train_salsa_stage4_whitened_fast
 #             .venv/bin/salsa fit-pca runs/train_salsa_stage4_whitened_fast/checkpoints/final.pt --out runs/train_salsa_stage4_whitened_fast/salsa_pca.pt --max-frames 1000
 #             make evaluate-validation CHECKPOINT=runs/train_salsa_stage4_whitened_fast/salsa_pca.pt EVAL_OUT=runs/eval_stage4_whitened_fast
