@@ -1,7 +1,13 @@
 # Stage 4 with 8x sharper attention pooling (model.pooling_logit_scale: 8) and the triplet loss on
 # batch-centred descriptors, from the shipped weights (the third stage), on config/train_salsa_stage4.yaml's data.
 # With the upstream scale each pooling query spreads its weight over ~94% of a cloud's voxels.
-# EXPERIMENT, figures below once measured.
+# NOT SHIPPED. 225 steps, 55 min on one core beside a second training run. Centred triplet loss
+# 0.46 -> 0.19 (first / last 20 steps), local loss 2.10 -> 2.11.
+# Each pooling query now weighs 11% of a cloud's voxels; median squared distance between the 4
+# KITTI scans' descriptors 0.00008 raw, 0.218 whitened (bench/bench_descriptor.py --spread-checkpoint).
+# Validation, SALSA / SALSA + SGV Recall@1 at 5 m: world 104 Livox-like 36.2 / 64.3% (F1max 41.9);
+# the shipped weights, measured the same day: 38.5 / 62.9% (F1max 38.1). World 103 was not run:
+# no clear gain on the Livox-like set, the one it was meant for.
 # Reproduce:  .venv/bin/salsa train --config config/train_salsa_stage4_sharp8.yaml --out runs/train_salsa_stage4_sharp8
 #             .venv/bin/salsa fit-pca runs/train_salsa_stage4_sharp8/checkpoints/final.pt --out runs/train_salsa_stage4_sharp8/salsa_pca.pt --max-frames 1000
 #             make evaluate-validation CHECKPOINT=runs/train_salsa_stage4_sharp8/salsa_pca.pt EVAL_OUT=runs/eval_stage4_sharp8
