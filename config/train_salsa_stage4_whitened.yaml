@@ -2,7 +2,7 @@
 # shipped weights (the third stage), on config/train_salsa_stage4.yaml's data.
 # NOT SHIPPED. In whitened space about half of each subset's queries had no negative closer than
 # their positive plus the margin and were skipped, so only 99 of the 225 scheduled steps trained
-# (about 16 min on one core). Triplet loss (whitened) 0.68 over the first 20 steps, 0.53 over the
+# (under 20 min on one core). Triplet loss (whitened) 0.68 over the first 20 steps, 0.53 over the
 # last 20; local loss 1.82 -> 1.85.
 # Validation (make evaluate-validation), SALSA / SALSA + SGV Recall@1 at 5 m:
 #   world 103 os1_128:    98.0 / 98.0%   (stage 3, shipped: 98.0 / 98.4 in the README table);
