@@ -151,7 +151,7 @@ def descriptor_spread(scans: list[np.ndarray], checkpoint: str | None = None) ->
     shares = []
     with torch.no_grad():
         for cloud in torch.split(output.local_features.float(), list(output.cloud_sizes)):
-            weights = torch.softmax(pooling.scale * pooling.queries.float() @ cloud.t(), dim=1)
+            weights = pooling.weights(cloud)
             entropy = -(weights * weights.clamp_min(1e-30).log()).sum(dim=1)
             shares.append(float(entropy.exp().median()) / len(cloud))
     return spreads[0], spreads[1], float(np.median(shares))

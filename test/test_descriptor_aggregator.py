@@ -34,7 +34,7 @@ def test_pooling_logit_scale_multiplies_the_logits_and_concentrates_the_weights(
     torch.testing.assert_close(sharp(features, [400])[0], expected, rtol=1e-12, atol=1e-12)
 
     def effective_points(pooling):
-        weights = torch.softmax(pooling.scale * pooling.queries @ features.t(), dim=1)
+        weights = pooling.weights(features)
         return torch.exp(-(weights * weights.log()).sum(dim=1)).median()
 
     assert effective_points(sharp) < 0.5 * effective_points(plain)

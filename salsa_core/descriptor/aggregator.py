@@ -16,7 +16,7 @@ class AttentionPooling(nn.Module):
     """``softmax(s Q X^T / sqrt(D)) X`` per cloud, with learned queries Q (T, D) and no projections.
 
     ``s`` (``logit_scale``, 1 upstream) sharpens the softmax: with s = 1 and trained weights each
-    query spreads its weight over ~94% of a 2500-voxel cloud (scripted check, shipped weights),
+    query spreads its weight over ~94% of a 2500-voxel cloud (shipped weights; bench/bench_descriptor.py),
     so every token is close to the cloud's mean feature.
 
     The (T, N) attention matrix is built explicitly (twice as fast as ``scaled_dot_product_attention``
@@ -30,10 +30,15 @@ class AttentionPooling(nn.Module):
         self.scale = logit_scale * dim**-0.5
         self.max_scores = max_scores
 
+    def weights(self, cloud: torch.Tensor, queries: torch.Tensor | None = None) -> torch.Tensor:
+        """(N, D) features of one cloud -> (T', N) attention weights of ``queries`` (all T by default), rows summing to 1."""
+        queries = self.queries if queries is None else queries
+        return torch.softmax(queries @ cloud.t() * self.scale, dim=1)
+
     def _pool(self, cloud: torch.Tensor) -> torch.Tensor:
         """(N, D) -> (T, D)."""
         block = max(1, self.max_scores // cloud.shape[0])
-        return torch.cat([torch.softmax(queries @ cloud.t() * self.scale, dim=1) @ cloud for queries in torch.split(self.queries, block)])
+        return torch.cat([self.weights(cloud, queries) @ cloud for queries in torch.split(self.queries, block)])
 
     def forward(self, features: torch.Tensor, cloud_sizes: list[int]) -> torch.Tensor:
         """(N, D) local features of consecutive clouds of ``cloud_sizes`` voxels -> (B, T, D) tokens."""
