@@ -41,6 +41,7 @@
       min_distance_m: 2.0
       min_rotation_deg: 15.0
       max_time_gap_s: 10.0
+      accumulate_scans: 1
       voxel_size_m: 0.5
       max_points: 20000
       seed: 0

@@ -39,7 +39,8 @@ class KeyframeJob:
 
     Attributes:
         keyframe: the keyframe (its descriptor still None), odometry pose T_odom_sensor (4, 4).
-        scan_points: (N, 3) float64 deskewed sensor-frame points (m) the descriptor is computed on.
+        scan_points: (N, 3) float64 deskewed sensor-frame points (m) the descriptor is computed on:
+            the keyframe's scan, merged with the ones before it when ``keyframes.accumulate_scans`` > 1.
     """
 
     keyframe: Keyframe

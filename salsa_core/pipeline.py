@@ -25,6 +25,7 @@ from salsa_core.keyframe_backend import KEYFRAME_STAGES, LATENCY_WINDOW, Keyfram
 from salsa_core.keyframe_runner import KeyframeWorkerError, make_runner
 from salsa_core.keyframes import KeyframeSelector
 from salsa_core.odometry import KissOdometry
+from salsa_core.scan_window import RecentScans
 from salsa_core.session import SessionData, read_session
 from salsa_core.types import LoopDecision, ScanResult
 
@@ -87,6 +88,7 @@ class LoopClosurePipeline:
         """The caller-side state: odometry, keyframe gate, ids, session and counters."""
         self._odometry = KissOdometry(self.config.odometry)
         self._selector = KeyframeSelector(self.config.keyframes)
+        self._recent_scans = RecentScans(self.config.keyframes.accumulate_scans)
         self._odometry_ms: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._next_id = 0
         self._session = 0
@@ -119,14 +121,16 @@ class LoopClosurePipeline:
         self._odometry_ms.append((time.perf_counter() - t0) * 1e3)
         self._scans += 1
         T_odom_sensor = odometry.T_odom_sensor
+        self._recent_scans.add(T_odom_sensor, odometry.points)
         if self.config.stamp_reference == "sweep_start":
             stamp = stamp + odometry.time_offset_s  # the pose (and deskewed points) hold at the latest point
         keyframe_id = None
         if self._selector.should_add(stamp, T_odom_sensor).add:
             keyframe_id = self._next_id
             self._next_id += 1
-            keyframe = self._selector.make_keyframe(keyframe_id, stamp, T_odom_sensor, odometry.points, session=self._session)
-            self._submit(KeyframeJob(keyframe, odometry.points))
+            points = self._recent_scans.merged()
+            keyframe = self._selector.make_keyframe(keyframe_id, stamp, T_odom_sensor, points, session=self._session)
+            self._submit(KeyframeJob(keyframe, points))
         T_map_odom = self.T_map_odom
         return ScanResult(
             stamp=stamp,

@@ -20,6 +20,12 @@ def test_shipped_pipeline_yaml_loads():
     assert isinstance(config, PipelineConfig)
 
 
+def test_livox_pipeline_yaml_merges_sweeps_for_salsa():
+    config = load_config(ROOT / "config" / "pipeline_livox.yaml")
+    assert config.descriptor == "salsa" and config.keyframes.accumulate_scans == 4
+    assert PipelineConfig().keyframes.accumulate_scans == 1  # spinning LiDARs: the scan alone
+
+
 def test_yaml_overrides_defaults(tmp_path):
     path = tmp_path / "c.yaml"
     path.write_text("odometry:\n  voxel_size_m: 0.75\ndatabase:\n  top_k: 7\n")

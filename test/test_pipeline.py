@@ -120,6 +120,49 @@ class _SlowExtractor:
         return self.inner.compute(points)
 
 
+class _RecordingExtractor:
+    """Wraps the real extractor and keeps every cloud it is asked to describe."""
+
+    def __init__(self, inner):
+        self.inner, self.clouds = inner, []
+
+    def compute(self, points):
+        self.clouds.append(np.array(points))
+        return self.inner.compute(points)
+
+
+def test_keyframes_merge_the_last_scans_in_the_keyframe_frame(short_drive):
+    """keyframes.accumulate_scans = 3: odometry and keyframe choice are unchanged; each keyframe's
+    descriptor sees its own scan (last, untouched) after the two before it, mapped into its frame."""
+    from scipy.spatial import cKDTree
+
+    from salsa_core.factories import make_extractor
+
+    runs = {}
+    for scans in (1, 3):
+        config = _config(worker="inline", keyframes={"accumulate_scans": scans})
+        recorder = _RecordingExtractor(make_extractor(config))
+        with LoopClosurePipeline(config, extractor=recorder) as pipeline:
+            runs[scans] = (replay(pipeline, _clouds(short_drive), progress=False), recorder.clouds)
+    (single_run, single), (merged_run, merged) = runs[1], runs[3]
+    np.testing.assert_allclose(merged_run.T_odom_sensor, single_run.T_odom_sensor)
+    assert merged_run.keyframe_stamps == single_run.keyframe_stamps and len(merged) == len(single) > 3
+    T = merged_run.T_odom_sensor
+    ratios = []
+    for keyframe_id in range(1, len(single)):
+        one, many = single[keyframe_id], merged[keyframe_id]
+        assert len(many) > 2.5 * len(one)
+        np.testing.assert_allclose(many[-len(one):], one, atol=1e-6)
+        earlier = many[: -len(one)]
+        scan = int(np.flatnonzero(merged_run.keyframe_of_scan == keyframe_id)[0])
+        undo = invert_transform(invert_transform(T[scan]) @ T[scan - 1])
+        wrong = earlier @ (undo @ undo)[:3, :3].T + (undo @ undo)[:3, 3]  # mapped the opposite way
+        tree = cKDTree(one)
+        # nearest-neighbour distance to the keyframe's own scan (m): the same surfaces when mapped right
+        ratios.append(np.median(tree.query(earlier)[0]) / np.median(tree.query(wrong)[0]))
+    assert max(ratios) < 1.0 and np.median(ratios) < 0.7, ratios
+
+
 @pytest.mark.parametrize("worker", ["thread", "process"])
 def test_a_full_queue_drops_keyframes_with_a_warning(short_drive, caplog, worker):
     from salsa_core.factories import make_extractor

@@ -322,9 +322,25 @@ def evaluation_sequence(
     sim_overrides: dict[str, Any] | None,
     sensor: str | None = None,
     step: int = 1,
+    accumulate: int = 1,
 ):
     """The sequence with poses to evaluate on: a bag + TUM reference, a KITTI-format folder, or
-    a simulated drive (every ``step``-th sweep rendered into memory)."""
+    a simulated drive (every ``step``-th sweep rendered into memory); with ``accumulate`` > 1
+    each scan merged with the ``accumulate - 1`` before it through the reference poses."""
+    from salsa_core.train.datasets import MergedScanSequence
+
+    if accumulate < 1:
+        raise CommandError(f"--accumulate must be >= 1 scan, got {accumulate}")
+    if sim_preset is None and step != 1:
+        raise CommandError("--seed, --sensor, --step and --set apply to --sim-preset only")
+    if accumulate == 1:
+        return _single_scan_sequence(source, reference, topic, sim_preset, seed, sim_overrides, sensor, step)
+    base = _single_scan_sequence(source, reference, topic, sim_preset, seed, sim_overrides, sensor, 1)
+    return MergedScanSequence(base, accumulate, step)
+
+
+def _single_scan_sequence(source, reference, topic, sim_preset, seed, sim_overrides, sensor, step):
+    """:func:`evaluation_sequence`'s input, one scan per frame."""
     from salsa_core.train.bag_data import reference_bag_sequence
     from salsa_core.train.datasets import KittiScanSequence, PcdFolderSequence
 

@@ -101,6 +101,7 @@ def evaluate(
     overrides: Optional[List[str]] = typer.Option(None, "--set", metavar="KEY=VALUE", help="SimulationConfig override for --sim-preset (repeatable)"),
     sensor: Optional[str] = typer.Option(None, help="sensor preset of --sim-preset (vlp16, hdl32, hdl64, os1_64, os1_128, livox_avia); default the preset's"),
     step: int = typer.Option(1, min=1, help="--sim-preset: render every step-th sweep"),
+    accumulate: int = typer.Option(1, min=1, help="merge each evaluated scan with the N-1 scans before it through the reference poses, as keyframes.accumulate_scans does in the pipeline (scans; 4 for Livox-style sensors)"),
     descriptors: Optional[List[Descriptor]] = typer.Option(None, "--descriptor", help="descriptor to evaluate (repeatable; default both)"),
     config: Optional[Path] = typer.Option(None, help="pipeline YAML: descriptor settings (salsa.checkpoint, scan_context.*, spectral_gv.*)"),
     checkpoint: Optional[Path] = typer.Option(None, help="SALSA checkpoint (overrides salsa.checkpoint); without one SALSA has random weights unless trained ones ship"),
@@ -113,7 +114,7 @@ def evaluate(
     from salsa_core.cli.commands import evaluation_sequence, parse_overrides, run_evaluate
 
     names = [d.value for d in descriptors] if descriptors else [d.value for d in Descriptor]
-    sequence = _guard(lambda: evaluation_sequence(source, reference, topic, sim_preset, seed, parse_overrides(overrides), sensor, step))
+    sequence = _guard(lambda: evaluation_sequence(source, reference, topic, sim_preset, seed, parse_overrides(overrides), sensor, step, accumulate))
     _guard(lambda: run_evaluate(sequence, list(dict.fromkeys(names)), config, checkpoint, rerank, map_duration, exclusion, out))
 
 

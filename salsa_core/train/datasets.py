@@ -20,6 +20,7 @@ from salsa_core.geometry import as_transform
 from salsa_core.io.kitti import KittiSequence, read_kitti_bin
 from salsa_core.io.pcd import read_pcd
 from salsa_core.io.trajectory import read_kitti_poses, read_times
+from salsa_core.scan_window import merge_into_frame
 from salsa_core.types import PointCloud
 
 logger = logging.getLogger(__name__)
@@ -85,6 +86,35 @@ class ArraySequence(ScanSequence):
 
     def load(self, index: int) -> np.ndarray:
         return self._clouds[index]
+
+
+class MergedScanSequence(ScanSequence):
+    """Every ``step``-th scan of ``base``, each merged with the scans just before it.
+
+    Scan ``i`` of this sequence is base scan ``i * step`` together with the ``scans - 1`` base
+    scans before it (fewer at the start), mapped through the base's poses into its own sensor
+    frame: the cloud the pipeline describes with ``keyframes.accumulate_scans`` = ``scans``.
+
+    Args:
+        base: the sequence of single scans, with a pose per scan.
+        scans: how many consecutive base scans make one cloud (>= 1).
+        step: keep every step-th base scan (>= 1).
+    """
+
+    def __init__(self, base: ScanSequence, scans: int, step: int = 1) -> None:
+        if scans < 1 or step < 1:
+            raise DatasetError(f"scans and step must be >= 1, got scans={scans}, step={step}")
+        self._base = base
+        self._scans = scans
+        self._targets = np.arange(0, len(base), step)
+        name = base.name if scans == 1 else f"{base.name}_merged{scans}"
+        super().__init__(name, base.place, base.stamps[self._targets], base.poses[self._targets])
+
+    def load(self, index: int) -> np.ndarray:
+        target = int(self._targets[index])
+        first = max(0, target - self._scans + 1)
+        clouds = [self._base.load(j) for j in range(first, target + 1)]
+        return merge_into_frame(self._base.poses[target], clouds, self._base.poses[first : target + 1]).astype(np.float32)
 
 
 class KittiScanSequence(ScanSequence):
