@@ -77,6 +77,19 @@ def test_simulated_source_renders_every_step_th_sweep_of_its_world():
     assert sequence.load(1).shape[1] == 3 and len(sequence.load(1)) > 1000
 
 
+def test_accumulated_source_merges_each_kept_sweep_with_the_ones_before_it():
+    source = {"kind": "sim", "preset": "demo", "seed": 7, "sensor": "livox_avia", "step": 3, "overrides": {"max_scans": 7, "sensor": {"points_per_scan": 2000}}}
+    (single,) = build_training_set(TrainConfig.model_validate({"data": [source]})).sequences
+    (merged,) = build_training_set(TrainConfig.model_validate({"data": [{**source, "accumulate": 3}]})).sequences
+    assert merged.name == "sim_demo_livox_avia_seed7_merged3" and merged.place == single.place
+    np.testing.assert_allclose(merged.stamps, single.stamps)
+    np.testing.assert_allclose(merged.poses, single.poses)
+    assert len(merged.load(0)) == len(single.load(0))  # the first sweep has none before it
+    newest = single.load(2)
+    assert len(merged.load(2)) > 2 * len(newest)
+    np.testing.assert_allclose(merged.load(2)[-len(newest):], newest, atol=1e-4)  # its own sweep, untouched, last
+
+
 def test_simulated_source_takes_no_path_and_others_need_one():
     with pytest.raises(ValueError, match="takes no path"):
         TrainConfig.model_validate({"data": [{"kind": "sim", "path": "x"}]})

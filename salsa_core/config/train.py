@@ -117,6 +117,11 @@ class DataSourceConfig(Section):
     seed: int = Field(0, ge=0, description="sim: world, route and noise seed")
     sensor: str | None = Field(None, description="sim: sensor preset (vlp16, hdl32, hdl64, os1_64, os1_128, livox_avia); None = the preset's")
     step: int = Field(1, ge=1, le=1000, description="sim: render every step-th sweep of the drive")
+    accumulate: int = Field(
+        1, ge=1, le=50,
+        description="each cloud merged with the scans just before it through the poses, this many in all, as the pipeline's "
+        "keyframes.accumulate_scans does (scans; sim renders every sweep, then keeps every step-th); 1 = single scans",
+    )
     overrides: dict[str, Any] = Field(default_factory=dict, description="sim: SimulationConfig overrides (nested keys), applied after seed and sensor")
 
     @model_validator(mode="after")

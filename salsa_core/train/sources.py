@@ -8,7 +8,7 @@ from pathlib import Path
 from salsa_core.config.odometry import OdometryConfig
 from salsa_core.config.train import DataSourceConfig, TrainConfig
 from salsa_core.train.bag_data import reference_bag_sequence, weak_label_bag_sequence, weak_label_triplets
-from salsa_core.train.datasets import KittiScanSequence, ScanSequence, TrainingSet
+from salsa_core.train.datasets import KittiScanSequence, MergedScanSequence, ScanSequence, TrainingSet
 from salsa_core.train.sim_data import simulated_sequence, simulation_for
 from salsa_core.train.trainer import TrainResult, train
 
@@ -16,7 +16,15 @@ logger = logging.getLogger(__name__)
 
 
 def load_source(source: DataSourceConfig, odometry: OdometryConfig) -> ScanSequence:
-    """One sequence of the recipe (bags are read into memory; weak labels run KISS-ICP)."""
+    """One sequence of the recipe (bags are read into memory; weak labels run KISS-ICP), its
+    clouds merged over ``source.accumulate`` scans when that is above 1."""
+    if source.accumulate == 1:
+        return _single_scans(source, odometry, source.step)
+    step = source.step if source.kind == "sim" else 1
+    return MergedScanSequence(_single_scans(source, odometry, 1), source.accumulate, step)
+
+
+def _single_scans(source: DataSourceConfig, odometry: OdometryConfig, step: int) -> ScanSequence:
     if source.kind == "kitti":
         return KittiScanSequence(source.path, name=source.name, place=source.place)
     if source.kind == "bag":
@@ -24,7 +32,7 @@ def load_source(source: DataSourceConfig, odometry: OdometryConfig) -> ScanSeque
     if source.kind == "sim":
         config = simulation_for(source.preset, source.seed, source.sensor, source.overrides)
         name = source.name or f"sim_{source.preset}_{source.sensor or 'preset'}_seed{source.seed}"
-        return simulated_sequence(config, name, source.place, source.step)
+        return simulated_sequence(config, name, source.place, step)
     return weak_label_bag_sequence(source.path, odometry, source.topic, source.name, source.max_points)
 
 
