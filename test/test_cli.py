@@ -146,6 +146,19 @@ def test_evaluate_a_held_out_sensor_every_other_sweep(tmp_path):
     assert written["sequence"] == "sim_corridor_hdl32" and written["scans"] == 68  # 136 sweeps, every other one
 
 
+def test_evaluate_merged_sweeps_keeps_the_scans_and_refuses_nonsense(toy_kitti, tmp_path):
+    common = ("--sim-preset", "corridor", *TINY_SIM, "--step", 2, "--descriptor", "scan_context", "--map-duration", 50)
+    result = salsa("evaluate", *common, "--accumulate", 3, "--out", tmp_path)
+    assert result.exit_code == 0, result.output
+    written = json.loads((tmp_path / "retrieval.json").read_text())
+    assert written["sequence"] == "sim_corridor_merged3" and written["scans"] == 68  # the same 68 scans, each with 2 before it
+    assert written["rows"][0]["queries"] > 10
+    refused = salsa("evaluate", *common, "--accumulate", 0)
+    assert refused.exit_code != 0 and "accumulate" in refused.output
+    stepped = salsa("evaluate", toy_kitti, "--step", 2, "--accumulate", 2, "--descriptor", "scan_context")
+    assert stepped.exit_code == 2 and "--sim-preset only" in stepped.output
+
+
 def test_export_weights_of_the_fitted_checkpoint(trained, toy_kitti, tmp_path):
     evaluated = salsa("evaluate", toy_kitti, "--descriptor", "salsa", "--checkpoint", trained["pca"], "--map-duration", 50, "--out", tmp_path)
     assert evaluated.exit_code == 0, evaluated.output
