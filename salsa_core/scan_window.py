@@ -14,7 +14,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from salsa_core.geometry import as_transform, invert_transform
+from salsa_core.geometry import as_transform, invert_transform, transform_points
 
 
 def merge_into_frame(T_world_target: np.ndarray, clouds: Sequence[np.ndarray], T_world_clouds: Sequence[np.ndarray]) -> np.ndarray:
@@ -39,8 +39,7 @@ def merge_into_frame(T_world_target: np.ndarray, clouds: Sequence[np.ndarray], T
         cloud = np.asarray(cloud)
         if cloud.ndim != 2 or cloud.shape[1] != 3:
             raise ValueError(f"cloud {index} must have shape (M, 3), got {cloud.shape}")
-        T = T_target_world @ as_transform(T_world_cloud, f"pose of cloud {index}")
-        parts.append(cloud.astype(np.float64) @ T[:3, :3].T + T[:3, 3])
+        parts.append(transform_points(T_target_world @ as_transform(T_world_cloud, f"pose of cloud {index}"), cloud))
     if not parts:
         return np.zeros((0, 3))
     return np.concatenate(parts)
