@@ -331,11 +331,10 @@ def evaluation_sequence(
 
     if accumulate < 1:
         raise CommandError(f"--accumulate must be >= 1 scan, got {accumulate}")
-    if sim_preset is None and step != 1:
-        raise CommandError("--seed, --sensor, --step and --set apply to --sim-preset only")
     if accumulate == 1:
         return _single_scan_sequence(source, reference, topic, sim_preset, seed, sim_overrides, sensor, step)
-    base = _single_scan_sequence(source, reference, topic, sim_preset, seed, sim_overrides, sensor, 1)
+    # A simulated drive renders every sweep and the merge keeps every step-th; other sources refuse --step themselves.
+    base = _single_scan_sequence(source, reference, topic, sim_preset, seed, sim_overrides, sensor, 1 if sim_preset is not None else step)
     return MergedScanSequence(base, accumulate, step)
 
 
