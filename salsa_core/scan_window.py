@@ -65,10 +65,6 @@ class RecentScans:
         """Keep a scan: (4, 4) odometry pose and (N, 3) deskewed sensor-frame points (m)."""
         self._scans.append((np.asarray(T_odom_sensor, dtype=np.float64), np.asarray(points)))
 
-    def clear(self) -> None:
-        """Forget every scan (after an odometry reset their poses no longer share a frame)."""
-        self._scans.clear()
-
     def merged(self) -> np.ndarray:
         """(N, 3) the kept scans in the newest scan's sensor frame (metres), oldest first.
 

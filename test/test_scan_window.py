@@ -58,8 +58,6 @@ def test_recent_scans_keep_the_newest_few(world_points):
         window.add(T, cloud)
     assert len(window) == 2
     np.testing.assert_allclose(window.merged(), _seen_from(POSES[2], np.concatenate([world_points[1::3], world_points[2::3]])), atol=1e-9)
-    window.clear()
-    assert len(window) == 0
     with pytest.raises(ValueError, match=">= 1"):
         RecentScans(0)
 
