@@ -4,6 +4,8 @@ Rerun: .venv/bin/python bench/bench_train.py [--threads 2] [--repeats 3] [--max-
        [--crop 50] [--model '{"channels": [16, 32, 64]}']
 Uses the KITTI 00 scans of ../shared/data (a triplet: scans 94, 95 and 198) when present, else a
 random cloud. Prints medians (ms) over the repeats; nothing is asserted. max-voxels 0 = no cap.
+Each line is followed by the same step with the backbone frozen (frozen_backbone.enabled): the
+one-off cost of caching a view's local features, and the aggregator's step on cached features.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from salsa_core.descriptor.model import SalsaModelConfig, build_model, count_par
 from salsa_core.geometry import make_transform
 from salsa_core.train.batches import build_triplet_batch
 from salsa_core.train.datasets import ArraySequence, TrainingSet
+from salsa_core.train.feature_cache import cache_local_features, cached_triplet_loss
 from salsa_core.train.mining import Triplet
 from salsa_core.train.trainer import batch_losses
 
@@ -69,6 +72,27 @@ def bench(model_overrides: dict, max_voxels: int | None, crop_m: float | None, r
         f"model {json.dumps(model_overrides) or 'default'} ({parameters / 1e6:.2f} M params), max_voxels {max_voxels}, crop {crop_m} m: "
         f"{np.mean(voxels):.0f} voxels/cloud; per cloud: load+augment+voxelize {median_ms(prepare) / 3:.0f} ms, "
         f"forward+losses+backward {median_ms(forward_backward) / 3:.0f} ms"
+    )
+    bench_frozen(model, config, repeats, training_set, median_ms(forward_backward) / 3)
+
+
+def bench_frozen(model: torch.nn.Module, config: TrainConfig, repeats: int, training_set: TrainingSet, full_step_ms: float) -> None:
+    """The same triplet with the backbone frozen: caching its views once, then aggregator steps."""
+    frozen = config.model_copy(update={"frozen_backbone": config.frozen_backbone.model_copy(update={"enabled": True, "views": 2})})
+    start = time.perf_counter()
+    cache = cache_local_features(model, training_set, frozen)
+    caching_ms = 1e3 * (time.perf_counter() - start) / (len(training_set) * cache.num_views)
+    rng = np.random.default_rng(0)
+    steps = []
+    for _ in range(repeats + 1):
+        start = time.perf_counter()
+        cached_triplet_loss(model.aggregator, cache, [Triplet(0, 1, 2)], frozen, rng).backward()
+        steps.append(time.perf_counter() - start)
+        model.zero_grad(set_to_none=True)
+    step_ms = median_ms(steps[1:]) / 3
+    print(
+        f"  frozen backbone: caching {caching_ms:.0f} ms per cloud and view (once), aggregator forward+loss+backward "
+        f"{step_ms:.1f} ms per cloud ({full_step_ms / step_ms:.0f}x less than the full step)"
     )
 
 

@@ -11,6 +11,7 @@ from salsa_core.geometry import make_transform
 from salsa_core.train.batches import build_triplet_batch
 from salsa_core.train.checkpoint import load_train_state, periodic_checkpoints
 from salsa_core.train.datasets import ArraySequence, TrainingSet
+from salsa_core.train.feature_cache import cache_local_features, cached_triplet_loss
 from salsa_core.train.mining import Triplet
 from salsa_core.train.toy import PointMlpModel, toy_sequence
 from salsa_core.train.trainer import batch_losses, train
@@ -39,6 +40,7 @@ def tiny_config(**overrides):
         "triplets": {"positive_radius_m": 3.0, "negative_radius_m": 8.0, "queries_per_subset": 6, "negatives_per_subset": 8, "mining_margin": 4.0},
         "loss": {"max_positive_pairs": 64, "hard_negative_samples": 64},
         "augment": {"enabled": False},
+        "frozen_backbone": {},
         "optim": {"epochs": 2, "batch_size": 3, "lr": 1e-3, "max_lr": 5e-3},
     }
     for key, value in overrides.items():
@@ -74,6 +76,31 @@ def test_a_few_steps_reduce_the_loss(tmp_path, global_space):
     assert state.progress.step == result.steps and state.metadata["data"][0]["name"] == "toy0"
 
 
+def test_a_frozen_backbone_keeps_its_weights_while_the_aggregator_lowers_the_triplet_loss(tmp_path):
+    training_set = TrainingSet([toy_sequence(0), toy_sequence(1)])
+    config = tiny_config(optim={"epochs": 12}, loss={"global_space": "centred"}, frozen_backbone={"enabled": True, "views": 2})
+    torch.manual_seed(0)
+    model = PointMlpModel(pca_dim=8)
+    initial = {name: value.clone() for name, value in model.state_dict().items()}
+    cache = cache_local_features(model, training_set, config)
+    triplets = [Triplet(0, 9, 4), Triplet(2, 7, 0), Triplet(4, 5, 1), Triplet(11, 18, 13)]
+
+    def fixed_loss(aggregator):
+        with torch.no_grad():
+            return float(cached_triplet_loss(aggregator, cache, triplets, config, np.random.default_rng(0)))
+
+    before = fixed_loss(model.aggregator)
+    result = train(config, training_set, tmp_path, model=model)
+    after = fixed_loss(result.model.aggregator)
+    assert result.trained_steps > 0
+    assert after < 0.8 * before, f"loss {before:.4f} -> {after:.4f}"
+    for name, value in result.model.state_dict().items():
+        changed = not torch.equal(value, initial[name])
+        assert changed == name.startswith("aggregator.") or not name.startswith(("local.", "aggregator.")), name
+    rows = list(csv.DictReader(result.log_csv.open()))
+    assert all(float(row["local_loss"]) == 0.0 for row in rows)
+
+
 def test_whitened_loss_refits_the_pca_on_the_mining_descriptors(tmp_path):
     training_set = TrainingSet([toy_sequence(0), toy_sequence(1)])
     torch.manual_seed(0)
@@ -90,9 +117,10 @@ def test_whitened_loss_needs_more_mining_descriptors_than_pca_dimensions(tmp_pat
         train(tiny_config(loss={"global_space": "whitened"}), training_set, tmp_path, model=PointMlpModel(pca_dim=16))
 
 
-def test_resume_continues_exactly(tmp_path):
+@pytest.mark.parametrize("frozen_backbone", [False, True])
+def test_resume_continues_exactly(tmp_path, frozen_backbone):
     training_set = TrainingSet([toy_sequence(0)])
-    config = tiny_config()
+    config = tiny_config(frozen_backbone={"enabled": frozen_backbone}, augment={"enabled": frozen_backbone})
     torch.manual_seed(0)
     initial = PointMlpModel().state_dict()
 

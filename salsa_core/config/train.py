@@ -81,6 +81,22 @@ class AugmentConfig(Section):
     max_height_jitter_m: float = Field(0.2, ge=0.0, le=5.0, description="uniform random sensor height change in [-max, max] (m)")
 
 
+class FrozenBackboneConfig(Section):
+    """Train the aggregator alone, on local features of a frozen backbone computed once per view.
+
+    A backbone pass costs ~100 times the pooling of its features (bench/bench_train.py), so with
+    the backbone frozen one CPU trains the global head for many epochs: mining describes every
+    frame's cached scan as seen, and each training cloud is one of its cached views.
+    """
+
+    enabled: bool = Field(False, description="freeze everything but the aggregator (and the PCA, fitted later) and train on cached local features")
+    views: int = Field(
+        3, ge=1, le=64,
+        description="cached views per frame: the scan as seen plus views - 1 independently augmented copies (augment: section); "
+        "training draws one per cloud, a self positive another than its query's",
+    )
+
+
 class OptimConfig(Section):
     """Adam with a one-cycle cosine learning-rate schedule."""
 
@@ -157,4 +173,11 @@ class TrainConfig(Section):
     triplets: TripletConfig = TripletConfig()
     loss: LossConfig = LossConfig()
     augment: AugmentConfig = AugmentConfig()
+    frozen_backbone: FrozenBackboneConfig = FrozenBackboneConfig()
     optim: OptimConfig = OptimConfig()
+
+    @model_validator(mode="after")
+    def _self_positive_view(self) -> TrainConfig:
+        if self.frozen_backbone.enabled and self.triplets.self_positive and self.frozen_backbone.views < 2:
+            raise ValueError("triplets.self_positive with a frozen backbone needs frozen_backbone.views >= 2 (a self positive is another view of its query)")
+        return self

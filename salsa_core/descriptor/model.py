@@ -180,9 +180,12 @@ class SalsaModel(nn.Module):
         )
         self.pca = PcaWhitening(self.aggregator.output_dim, config.pca_dim)
 
+    def local_features(self, batch: VoxelBatch) -> torch.Tensor:
+        """(N, local_dim) float local descriptors of the batch's voxels, in the batch's order."""
+        return self.backbone(batch.points, SparseLevel(batch.coords, batch.batch, batch.points, batch.num_clouds))
+
     def forward(self, batch: VoxelBatch) -> SalsaOutput:
-        level = SparseLevel(batch.coords, batch.batch, batch.points, batch.num_clouds)
-        local = self.backbone(batch.points, level)
+        local = self.local_features(batch)
         raw = self.aggregator(local, list(batch.cloud_sizes))
         return SalsaOutput(local_features=local, raw_global=raw, global_descriptor=self.pca(raw), cloud_sizes=batch.cloud_sizes)
 

@@ -77,6 +77,25 @@ def batch_whitened(descriptors: torch.Tensor, whitening: torch.Tensor) -> torch.
     return F.normalize((descriptors - descriptors.mean(dim=0, keepdim=True)) @ whitening.t(), dim=1)
 
 
+def global_loss_space(raw: torch.Tensor, space: str, whitening: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, D) raw unit global descriptors in the triplet loss's ``space`` (LossConfig.global_space).
+
+    Args:
+        raw: the batch's descriptors before PCA.
+        space: ``raw`` (as they are), ``centred`` (:func:`batch_centred`) or ``whitened``
+            (:func:`batch_whitened` with ``whitening``, the model's (K, D) PCA weight).
+    """
+    if space == "centred":
+        return batch_centred(raw)
+    if space == "whitened":
+        if whitening is None:
+            raise ValueError("global_space 'whitened' needs the model's PCA weight")
+        return batch_whitened(raw, whitening)
+    if space != "raw":
+        raise ValueError(f"unknown global_space {space!r}; use raw, centred or whitened")
+    return raw
+
+
 def _pairwise_distances(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """(A, B) L2 distances between rows of a (A, C) and b (B, C), safe to differentiate at 0."""
     squared = (a * a).sum(1, keepdim=True) + (b * b).sum(1).unsqueeze(0) - 2.0 * a @ b.t()

@@ -40,10 +40,14 @@ class PointMlpModel(nn.Module):
         self.aggregator = SalsaAggregator(dim=local_dim, num_tokens=num_tokens, fuser_depth=1, out_tokens=mixer_tokens, out_channels=mixer_channels)
         self.pca = PcaWhitening(self.aggregator.output_dim, pca_dim)
 
+    def local_features(self, batch: VoxelBatch) -> torch.Tensor:
+        """(N, local_dim) local features of the batch's voxels."""
+        xyz = batch.points
+        return self.local(torch.cat([xyz / 10.0, xyz.norm(dim=1, keepdim=True) / 10.0], dim=1))
+
     def forward(self, batch: VoxelBatch) -> SalsaOutput:
         """Voxels of a batch -> (N, local_dim) local features and (B, D) global descriptors."""
-        xyz = batch.points
-        local = self.local(torch.cat([xyz / 10.0, xyz.norm(dim=1, keepdim=True) / 10.0], dim=1))
+        local = self.local_features(batch)
         raw = self.aggregator(local, list(batch.cloud_sizes))
         return SalsaOutput(local_features=local, raw_global=raw, global_descriptor=self.pca(raw), cloud_sizes=batch.cloud_sizes)
 

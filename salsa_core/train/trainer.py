@@ -9,12 +9,17 @@ queries of the subset, trained or skipped, so its length is known before trainin
 
 Every random choice is seeded from ``(seed, epoch, subset, batch, rank)``, so a run resumed from
 a checkpoint (written between subsets) continues exactly as the uninterrupted run would.
+
+With ``frozen_backbone.enabled`` only the aggregator trains, with the triplet loss alone, on local
+features cached once per view (:mod:`salsa_core.train.feature_cache`); mining describes the cached
+scans as seen. Subsets, schedule, checkpoints and logs are the same.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -51,7 +56,8 @@ from salsa_core.train.distributed import (
     shard,
     shutdown_distributed,
 )
-from salsa_core.train.losses import batch_centred, batch_whitened, hardest_contrastive_loss, triplet_loss
+from salsa_core.train.feature_cache import LocalFeatureCache, cache_local_features, cached_triplet_loss, describe_cached
+from salsa_core.train.losses import global_loss_space, hardest_contrastive_loss, triplet_loss
 from salsa_core.train.mining import MiningResult, Triplet, mine_triplets, plan_subset
 from salsa_core.train.triplets import TripletIndex, build_triplet_index
 
@@ -145,13 +151,9 @@ def build_training_model(config: TrainConfig) -> nn.Module:
     return model
 
 
-def _loss_space(model: nn.Module, raw: torch.Tensor, space: str) -> torch.Tensor:
-    """The (B, D) raw global descriptors of a batch in the loss's ``global_space``."""
-    if space == "centred":
-        return batch_centred(raw)
-    if space == "whitened":
-        return batch_whitened(raw, getattr(model, "module", model).pca.weight)
-    return raw
+def _unwrapped(model: nn.Module) -> nn.Module:
+    """The model inside a DistributedDataParallel wrapper (or the model itself)."""
+    return getattr(model, "module", model)
 
 
 def batch_losses(model: nn.Module, batch: TripletBatch, config: TrainConfig, generator: torch.Generator) -> tuple[torch.Tensor, StepLosses]:
@@ -162,7 +164,7 @@ def batch_losses(model: nn.Module, batch: TripletBatch, config: TrainConfig, gen
     """
     output = model(batch.voxels)
     size = batch.size
-    descriptors = _loss_space(model, output.raw_global, config.loss.global_space)
+    descriptors = global_loss_space(output.raw_global, config.loss.global_space, _unwrapped(model).pca.weight)
     global_term = triplet_loss(descriptors[:size], descriptors[size : 2 * size], descriptors[2 * size :], config.loss.triplet_margin)
     features = output.local_features_per_cloud()
     xyz = torch.split(batch.voxels.points, list(batch.voxels.cloud_sizes))
@@ -178,19 +180,18 @@ def batch_losses(model: nn.Module, batch: TripletBatch, config: TrainConfig, gen
 
 def _mine(
     model: nn.Module,
-    training_set: TrainingSet,
+    describe: Callable[[np.ndarray], np.ndarray],
     index: TripletIndex,
     subset: np.ndarray,
     config: TrainConfig,
     rng: np.random.Generator,
     context: DistributedContext,
 ) -> MiningResult:
-    """Describe the subset's frames (a shard per process, gathered) and mine its triplets."""
+    """Describe the subset's frames (``describe``: frames -> raw descriptors; a shard per process,
+    gathered) and mine its triplets."""
     plan = plan_subset(index, subset, config.triplets.negatives_per_subset, rng)
     frames = plan.frames
-    label = "mine" if config.progress and context.is_main else None
-    local = describe_frames(model, training_set, shard(frames, context), config.preprocess, config.triplets.mining_batch_size, context.device, progress=label)
-    descriptors = gather_rows(local, len(frames), context)
+    descriptors = gather_rows(describe(shard(frames, context)), len(frames), context)
     if config.loss.global_space == "whitened":
         descriptors = _refit_whitening(model, descriptors)
     return mine_triplets(plan, index, descriptors, frames, config.triplets.mining_margin)
@@ -232,6 +233,13 @@ class _Trainer:
         self.context = context
         self.checkpoints = out_dir / "checkpoints"
         self.model = model.to(context.device)
+        self.cache: LocalFeatureCache | None = None
+        trained: nn.Module = self.model
+        if config.frozen_backbone.enabled:
+            for name, parameter in self.model.named_parameters():
+                parameter.requires_grad_(name.startswith("aggregator."))
+            self.cache = cache_local_features(self.model, training_set, config, context.device, progress=config.progress and context.is_main)
+            trained = self.model.aggregator
         self.index = build_triplet_index(training_set, config.triplets)
         self.queries = self.index.queries
         if self.queries.size == 0:
@@ -241,10 +249,10 @@ class _Trainer:
             )
         self.total_steps = _total_steps(self.queries, config)
         self.optimizer, self.scheduler = make_optimizer(self.model, config, self.total_steps)
-        self.network = self.model
+        self.network = trained
         if context.enabled:
             device_ids = [context.device.index] if context.device.type == "cuda" else None
-            self.network = DistributedDataParallel(self.model, device_ids=device_ids)
+            self.network = DistributedDataParallel(trained, device_ids=device_ids)
         self.progress = TrainProgress()
         self.trained_steps = 0
         self.running: dict[str, float] = {}
@@ -279,16 +287,31 @@ class _Trainer:
             metadata={**metadata, "trained_steps": self.trained_steps, "total_steps": self.total_steps},
         )
 
+    def _describe(self, frames: np.ndarray) -> np.ndarray:
+        """(F, D) raw mining descriptors of ``frames`` (the scans as seen)."""
+        batch_size = self.config.triplets.mining_batch_size
+        if self.cache is not None:
+            return describe_cached(self.model.aggregator, self.cache, frames, batch_size, self.context.device)
+        label = "mine" if self.config.progress and self.context.is_main else None
+        return describe_frames(self.model, self.training_set, frames, self.config.preprocess, batch_size, self.context.device, progress=label)
+
+    def _losses(self, batch: list[Triplet], rng: np.random.Generator, generator: torch.Generator) -> tuple[torch.Tensor, StepLosses] | None:
+        """The loss of this process's share of ``batch``, or None when none of it is usable."""
+        if self.cache is not None:
+            loss = cached_triplet_loss(self.network, self.cache, batch, self.config, rng, self.model.pca.weight, self.context.device)
+            return None if loss is None else (loss, StepLosses(float(loss.detach()), float(loss.detach()), 0.0, 0.0))
+        prepared = build_triplet_batch(
+            self.training_set, batch, self.config.preprocess, self.config.augment, self.config.loss.correspondence_radius_m, rng, self.context.device
+        )
+        return None if prepared is None else batch_losses(self.network, prepared, self.config, generator)
+
     def _step(self, batch: list[Triplet], rng: np.random.Generator, generator: torch.Generator) -> StepLosses | None:
         """One optimisation step on this process's share of ``batch``; None when skipped everywhere."""
-        mine = batch[self.context.rank :: self.context.world_size]
-        prepared = build_triplet_batch(
-            self.training_set, mine, self.config.preprocess, self.config.augment, self.config.loss.correspondence_radius_m, rng, self.context.device
-        )
-        if not all_true(prepared is not None, self.context):
+        losses = self._losses(batch[self.context.rank :: self.context.world_size], rng, generator)
+        if not all_true(losses is not None, self.context):
             return None
+        loss, terms = losses
         self.optimizer.zero_grad(set_to_none=True)
-        loss, terms = batch_losses(self.network, prepared, self.config, generator)
         loss.backward()
         if self.config.optim.grad_clip_norm is not None:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.optim.grad_clip_norm)
@@ -301,7 +324,7 @@ class _Trainer:
     def _train_subset(self, epoch: int, index: int, subset: np.ndarray, log: TrainingLog | None, bar: tqdm | None) -> None:
         seed = (self.config.seed, epoch, index)
         torch.manual_seed(int(np.random.default_rng([*seed, self.context.rank]).integers(2**31)))
-        mined = _mine(self.model, self.training_set, self.index, subset, self.config, np.random.default_rng([*seed, 0]), self.context)
+        mined = _mine(self.model, self._describe, self.index, subset, self.config, np.random.default_rng([*seed, 0]), self.context)
         batches = _batches(mined.triplets, self.config.optim.batch_size, self.context.world_size, np.random.default_rng([*seed, 1]))
         budget = _budget(subset, self.config.optim.batch_size)
         self.network.train()

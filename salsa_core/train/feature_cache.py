@@ -1,0 +1,163 @@
+"""Training the aggregator alone: local features of a frozen backbone, computed once per view.
+
+With the backbone frozen, a frame's local features depend only on its (augmented) cloud, so they
+are computed once: view 0 is the scan as seen (mining describes it), views 1.. are independently
+augmented copies (each training cloud is one of its frame's views). Pooling cached features
+costs a small fraction of a backbone pass, so one CPU trains the global head for many epochs.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from salsa_core.config.train import TrainConfig
+from salsa_core.descriptor.model import VoxelBatch
+from salsa_core.train.augmentation import augment_cloud
+from salsa_core.train.batches import prepare_cloud
+from salsa_core.train.datasets import TrainingSet
+from salsa_core.train.losses import global_loss_space, triplet_loss
+from salsa_core.train.mining import Triplet
+
+logger = logging.getLogger(__name__)
+
+_SEED_LIMIT = 2**31 - 1
+
+
+@dataclass(frozen=True)
+class LocalFeatureCache:
+    """Local features of every frame of a training set, per view.
+
+    Attributes:
+        views: ``views[v][f]`` is the (N, D) float16 local features of view v of frame f, one row
+            per voxel (on the CPU); (0, D) when that view's cloud has no voxel. View 0 is the
+            scan as seen.
+    """
+
+    views: tuple[tuple[torch.Tensor, ...], ...]
+
+    @property
+    def num_views(self) -> int:
+        return len(self.views)
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.views[0])
+
+
+@torch.no_grad()
+def cache_local_features(model: nn.Module, training_set: TrainingSet, config: TrainConfig, device: torch.device | str = "cpu", progress: bool = False) -> LocalFeatureCache:
+    """Run the model's backbone (``model.local_features``, eval mode) on every frame's views.
+
+    View v > 0 of a frame is augmented by ``config.augment`` with a generator seeded from
+    ``(config.seed, frame, v)``, so a resumed run caches the same views.
+
+    Args:
+        model: a model with the SalsaModel interface (``local_features(VoxelBatch)``).
+        training_set: the frames.
+        config: ``frozen_backbone.views``, ``augment`` and ``preprocess``.
+        device: where the backbone runs.
+        progress: show a progress bar over the frames.
+    """
+    was_training = model.training
+    model.eval()
+    views: list[list[torch.Tensor]] = [[] for _ in range(config.frozen_backbone.views)]
+    empty = 0
+    try:
+        for frame in tqdm(range(len(training_set)), desc="cache local features", unit="scan", disable=not progress):
+            points = training_set.load(frame)
+            for view, features in enumerate(views):
+                rng = np.random.default_rng([config.seed, frame, view])
+                cloud_points = points if view == 0 else augment_cloud(points, config.augment, rng).points
+                cloud = prepare_cloud(cloud_points, config.preprocess, int(rng.integers(_SEED_LIMIT)))
+                if len(cloud) == 0:
+                    empty += 1
+                    features.append(torch.zeros((0, model.aggregator.pooling.queries.shape[1]), dtype=torch.float16))
+                    continue
+                features.append(model.local_features(VoxelBatch.from_clouds([cloud], device)).to("cpu", torch.float16))
+    finally:
+        model.train(was_training)
+    if empty:
+        logger.warning("%d cached views have no voxel after preprocessing; triplets drawing them are skipped", empty)
+    return LocalFeatureCache(tuple(tuple(v) for v in views))
+
+
+def _stack(cache: LocalFeatureCache, picks: Sequence[tuple[int, int]], device: torch.device | str) -> tuple[torch.Tensor, list[int]]:
+    """(view, frame) picks -> their features concatenated (float32 on ``device``) and the cloud sizes."""
+    clouds = [cache.views[view][frame] for view, frame in picks]
+    return torch.cat(clouds).to(device, torch.float32), [len(c) for c in clouds]
+
+
+@torch.no_grad()
+def describe_cached(aggregator: nn.Module, cache: LocalFeatureCache, frames: np.ndarray, batch_size: int, device: torch.device | str = "cpu") -> np.ndarray:
+    """(F, D) float32 raw global descriptors of view 0 of ``frames`` (eval mode); zero rows for
+    frames without voxels, as :func:`salsa_core.train.batches.describe_frames` gives."""
+    frames = np.asarray(frames, dtype=np.int64)
+    present = [int(f) for f in frames if len(cache.views[0][int(f)])]
+    rows = {f: i for i, f in enumerate(present)}
+    was_training = aggregator.training
+    aggregator.eval()
+    try:
+        blocks = [aggregator(*_stack(cache, [(0, f) for f in present[s : s + batch_size]], device)).float().cpu() for s in range(0, len(present), batch_size)]
+    finally:
+        aggregator.train(was_training)
+    if not blocks:
+        raise ValueError(f"none of {len(frames)} frames has a voxel after preprocessing; check ground_height_m and crop_radius_m")
+    described = torch.cat(blocks).numpy()
+    descriptors = np.zeros((len(frames), described.shape[1]), dtype=np.float32)
+    for i, frame in enumerate(frames):
+        if int(frame) in rows:
+            descriptors[i] = described[rows[int(frame)]]
+    return descriptors
+
+
+def draw_views(triplet: Triplet, num_views: int, rng: np.random.Generator) -> tuple[int, int, int]:
+    """Views of a triplet's query, positive and negative, each uniform; a self positive
+    (positive == query) gets another view than its query's.
+
+    Raises:
+        ValueError: a self positive with a single cached view.
+    """
+    query, positive, negative = (int(v) for v in rng.integers(num_views, size=3))
+    if triplet.positive == triplet.query:
+        if num_views < 2:
+            raise ValueError("a self positive needs at least 2 cached views; raise frozen_backbone.views")
+        positive = (query + 1 + int(rng.integers(num_views - 1))) % num_views
+    return query, positive, negative
+
+
+def cached_triplet_loss(
+    aggregator: nn.Module,
+    cache: LocalFeatureCache,
+    triplets: Sequence[Triplet],
+    config: TrainConfig,
+    rng: np.random.Generator,
+    whitening: torch.Tensor | None = None,
+    device: torch.device | str = "cpu",
+) -> torch.Tensor | None:
+    """The triplet loss of ``triplets`` on one drawn view per cloud, in ``config.loss.global_space``.
+
+    Triplets with a view that has no voxel are skipped.
+
+    Returns:
+        A scalar tensor (for backward), or None when no triplet is left.
+    """
+    picks: list[tuple[tuple[int, int], tuple[int, int], tuple[int, int]]] = []
+    for triplet in triplets:
+        views = draw_views(triplet, cache.num_views, rng)
+        chosen = tuple(zip(views, (triplet.query, triplet.positive, triplet.negative)))
+        if all(len(cache.views[v][f]) for v, f in chosen):
+            picks.append(chosen)
+    if not picks:
+        return None
+    ordered = [p[0] for p in picks] + [p[1] for p in picks] + [p[2] for p in picks]
+    raw = aggregator(*_stack(cache, ordered, device))
+    descriptors = global_loss_space(raw, config.loss.global_space, whitening)
+    size = len(picks)
+    return triplet_loss(descriptors[:size], descriptors[size : 2 * size], descriptors[2 * size :], config.loss.triplet_margin)
