@@ -5,7 +5,7 @@ import torch
 import torch.nn.functional as F
 
 from salsa_core.config.train import LossConfig
-from salsa_core.train.losses import batch_centred, batch_whitened, hardest_contrastive_loss, triplet_loss
+from salsa_core.train.losses import batch_centred, batch_whitened, global_loss_space, hardest_contrastive_loss, triplet_loss
 
 
 def _unit(*rows):
@@ -113,3 +113,37 @@ def test_batch_whitening_is_blind_to_the_scale_of_the_spread():
     collapsed = F.normalize((narrow - fixed_mean) @ whitening.t(), dim=1)
     assert (collapsed - collapsed[:1]).norm(dim=1).max() < 1e-2
     assert batch_whitened(wide, whitening).shape == (6, 8)
+
+
+def test_loss_space_picks_the_transform_and_refuses_what_it_cannot_do():
+    generator = torch.Generator().manual_seed(2)
+    raw = F.normalize(torch.randn(5, 16, generator=generator), dim=1)
+    whitening = torch.randn(8, 16, generator=generator)
+    assert global_loss_space(raw, "raw") is raw
+    torch.testing.assert_close(global_loss_space(raw, "centred"), batch_centred(raw))
+    torch.testing.assert_close(global_loss_space(raw, "whitened", whitening), batch_whitened(raw, whitening))
+    with pytest.raises(ValueError, match="PCA weight"):
+        global_loss_space(raw, "whitened")
+    with pytest.raises(ValueError, match="unknown global_space"):
+        global_loss_space(raw, "cosine")
+
+
+def test_hardest_negatives_closer_than_the_positives_make_shrinking_the_spread_lower_the_raw_loss():
+    """Why the raw triplet loss collapses: when the mined negatives lie closer than the positives,
+    scaling every descriptor's offset from the common point by s < 1 lowers the hinge towards the
+    margin, so gradient descent shrinks the spread; the centred loss does not change with s."""
+    generator = torch.Generator().manual_seed(3)
+    common = F.normalize(torch.randn(1, 32, generator=generator), dim=1)
+    query = torch.randn(6, 32, generator=generator)
+    negative = query + 0.5 * torch.randn(6, 32, generator=generator)
+    positive = query + 2.0 * torch.randn(6, 32, generator=generator)
+    offsets = torch.cat([query, positive, negative])
+
+    def losses(scale):
+        raw = F.normalize(common + scale * 1e-2 * offsets, dim=1)
+        centred = batch_centred(raw)
+        return float(triplet_loss(raw[:6], raw[6:12], raw[12:], 0.1)), float(triplet_loss(centred[:6], centred[6:12], centred[12:], 0.1))
+
+    (raw_wide, centred_wide), (raw_narrow, centred_narrow) = losses(1.0), losses(0.1)
+    assert 0.1 < raw_narrow < raw_wide
+    assert centred_narrow == pytest.approx(centred_wide, rel=0.02)

@@ -84,9 +84,10 @@ class AugmentConfig(Section):
 class FrozenBackboneConfig(Section):
     """Train the aggregator alone, on local features of a frozen backbone computed once per view.
 
-    A backbone pass costs ~100 times the pooling of its features (bench/bench_train.py), so with
-    the backbone frozen one CPU trains the global head for many epochs: mining describes every
-    frame's cached scan as seen, and each training cloud is one of its cached views.
+    A training step on cached features costs about 1/29 of a full step per cloud (bench/bench_train.py:
+    13.7 against 402 ms at 2500 voxels, one thread), so one CPU trains the global head for many
+    epochs: mining describes every frame's cached scan as seen, and each training cloud is one of
+    its cached views. The local loss does not apply (the local features are fixed).
     """
 
     enabled: bool = Field(False, description="freeze everything but the aggregator (and the PCA, fitted later) and train on cached local features")

@@ -2,8 +2,9 @@
 
 With the backbone frozen, a frame's local features depend only on its (augmented) cloud, so they
 are computed once: view 0 is the scan as seen (mining describes it), views 1.. are independently
-augmented copies (each training cloud is one of its frame's views). Pooling cached features
-costs a small fraction of a backbone pass, so one CPU trains the global head for many epochs.
+augmented copies (each training cloud is one of its frame's views). An aggregator step on cached
+features costs about 1/29 of a full training step per cloud (bench/bench_train.py), so one CPU
+trains the global head for many epochs.
 """
 
 from __future__ import annotations
