@@ -233,13 +233,6 @@ class _Trainer:
         self.context = context
         self.checkpoints = out_dir / "checkpoints"
         self.model = model.to(context.device)
-        self.cache: LocalFeatureCache | None = None
-        trained: nn.Module = self.model
-        if config.frozen_backbone.enabled:
-            for name, parameter in self.model.named_parameters():
-                parameter.requires_grad_(name.startswith("aggregator."))
-            self.cache = cache_local_features(self.model, training_set, config, context.device, progress=config.progress and context.is_main)
-            trained = self.model.aggregator
         self.index = build_triplet_index(training_set, config.triplets)
         self.queries = self.index.queries
         if self.queries.size == 0:
@@ -247,6 +240,13 @@ class _Trainer:
                 f"no frame has a positive within {config.triplets.positive_radius_m} m; "
                 "use sequences with revisits or nearby frames, raise positive_radius_m, or set self_positive"
             )
+        self.cache: LocalFeatureCache | None = None
+        trained: nn.Module = self.model
+        if config.frozen_backbone.enabled:
+            for name, parameter in self.model.named_parameters():
+                parameter.requires_grad_(name.startswith("aggregator."))
+            self.cache = cache_local_features(self.model, training_set, config, context.device, progress=config.progress and context.is_main)
+            trained = self.model.aggregator
         self.total_steps = _total_steps(self.queries, config)
         self.optimizer, self.scheduler = make_optimizer(self.model, config, self.total_steps)
         self.network = trained
