@@ -22,7 +22,7 @@ from salsa_core.train.mining import Triplet
 
 logger = logging.getLogger(__name__)
 
-_SEED_LIMIT = 2**31 - 1
+SEED_LIMIT = 2**31 - 1  # exclusive bound of the per-cloud seeds drawn from a generator
 
 
 def prepare_cloud(points: np.ndarray, preprocess: TrainPreprocessConfig, seed: int = 0) -> VoxelizedCloud:
@@ -85,7 +85,7 @@ def build_triplet_batch(
         voxelized, rigid = [], []
         for frame in (triplet.query, triplet.positive, triplet.negative):
             augmented = augment_cloud(training_set.load(frame), augment, rng)
-            voxelized.append(prepare_cloud(augmented.points, preprocess, int(rng.integers(_SEED_LIMIT))))
+            voxelized.append(prepare_cloud(augmented.points, preprocess, int(rng.integers(SEED_LIMIT))))
             rigid.append(augmented.T_augmented_sensor)
         if any(len(cloud) == 0 for cloud in voxelized):
             logger.warning("triplet %s dropped: a cloud has no voxel after preprocessing", triplet)
@@ -153,11 +153,21 @@ def describe_frames(
     finally:
         bar.close()
         model.train(was_training)
-    if not rows:
-        raise ValueError(f"none of {len(frames)} frames has a voxel after preprocessing; check ground_height_m and crop_radius_m")
-    if len(rows) < len(frames):
+    if rows and len(rows) < len(frames):
         logger.warning("%d frames have no voxel after preprocessing; they get zero descriptors", len(frames) - len(rows))
-    raw = torch.cat(blocks).numpy()
-    descriptors = np.zeros((len(frames), raw.shape[1]), dtype=np.float32)
-    descriptors[rows] = raw
+    return rows_into_frames(len(frames), rows, blocks)
+
+
+def rows_into_frames(num_frames: int, rows: Sequence[int], blocks: Sequence[torch.Tensor]) -> np.ndarray:
+    """(num_frames, D) float32 descriptors: the rows of ``blocks`` (concatenated, (len(rows), D))
+    at the positions ``rows``, zeros for the frames without a voxel.
+
+    Raises:
+        ValueError: no frame had a voxel (``rows`` is empty).
+    """
+    if not rows:
+        raise ValueError(f"none of {num_frames} frames has a voxel after preprocessing; check ground_height_m and crop_radius_m")
+    described = torch.cat(list(blocks)).numpy()
+    descriptors = np.zeros((num_frames, described.shape[1]), dtype=np.float32)
+    descriptors[list(rows)] = described
     return descriptors

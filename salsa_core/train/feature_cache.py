@@ -21,15 +21,12 @@ from tqdm import tqdm
 from salsa_core.config.train import TrainConfig
 from salsa_core.descriptor.model import VoxelBatch
 from salsa_core.train.augmentation import augment_cloud
-from salsa_core.train.batches import prepare_cloud
+from salsa_core.train.batches import SEED_LIMIT, prepare_cloud, rows_into_frames
 from salsa_core.train.datasets import TrainingSet
-from salsa_core.train.losses import global_loss_space, triplet_loss
+from salsa_core.train.losses import stacked_triplet_loss
 from salsa_core.train.mining import Triplet
 
 logger = logging.getLogger(__name__)
-
-_SEED_LIMIT = 2**31 - 1
-
 
 @dataclass(frozen=True)
 class LocalFeatureCache:
@@ -76,7 +73,7 @@ def cache_local_features(model: nn.Module, training_set: TrainingSet, config: Tr
             for view, features in enumerate(views):
                 rng = np.random.default_rng([config.seed, frame, view])
                 cloud_points = points if view == 0 else augment_cloud(points, config.augment, rng).points
-                cloud = prepare_cloud(cloud_points, config.preprocess, int(rng.integers(_SEED_LIMIT)))
+                cloud = prepare_cloud(cloud_points, config.preprocess, int(rng.integers(SEED_LIMIT)))
                 if len(cloud) == 0:
                     empty += 1
                     features.append(torch.zeros((0, model.aggregator.pooling.queries.shape[1]), dtype=torch.float16))
@@ -100,22 +97,17 @@ def describe_cached(aggregator: nn.Module, cache: LocalFeatureCache, frames: np.
     """(F, D) float32 raw global descriptors of view 0 of ``frames`` (eval mode); zero rows for
     frames without voxels, as :func:`salsa_core.train.batches.describe_frames` gives."""
     frames = np.asarray(frames, dtype=np.int64)
-    present = [int(f) for f in frames if len(cache.views[0][int(f)])]
-    rows = {f: i for i, f in enumerate(present)}
+    rows = [i for i, frame in enumerate(frames) if len(cache.views[0][int(frame)])]
     was_training = aggregator.training
     aggregator.eval()
     try:
-        blocks = [aggregator(*_stack(cache, [(0, f) for f in present[s : s + batch_size]], device)).float().cpu() for s in range(0, len(present), batch_size)]
+        blocks = [
+            aggregator(*_stack(cache, [(0, int(frames[i])) for i in rows[s : s + batch_size]], device)).float().cpu()
+            for s in range(0, len(rows), batch_size)
+        ]
     finally:
         aggregator.train(was_training)
-    if not blocks:
-        raise ValueError(f"none of {len(frames)} frames has a voxel after preprocessing; check ground_height_m and crop_radius_m")
-    described = torch.cat(blocks).numpy()
-    descriptors = np.zeros((len(frames), described.shape[1]), dtype=np.float32)
-    for i, frame in enumerate(frames):
-        if int(frame) in rows:
-            descriptors[i] = described[rows[int(frame)]]
-    return descriptors
+    return rows_into_frames(len(frames), rows, blocks)
 
 
 def draw_views(triplet: Triplet, num_views: int, rng: np.random.Generator) -> tuple[int, int, int]:
@@ -158,7 +150,4 @@ def cached_triplet_loss(
     if not picks:
         return None
     ordered = [p[0] for p in picks] + [p[1] for p in picks] + [p[2] for p in picks]
-    raw = aggregator(*_stack(cache, ordered, device))
-    descriptors = global_loss_space(raw, config.loss.global_space, whitening)
-    size = len(picks)
-    return triplet_loss(descriptors[:size], descriptors[size : 2 * size], descriptors[2 * size :], config.loss.triplet_margin)
+    return stacked_triplet_loss(aggregator(*_stack(cache, ordered, device)), config.loss, whitening)

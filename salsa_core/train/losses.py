@@ -77,6 +77,14 @@ def batch_whitened(descriptors: torch.Tensor, whitening: torch.Tensor) -> torch.
     return F.normalize((descriptors - descriptors.mean(dim=0, keepdim=True)) @ whitening.t(), dim=1)
 
 
+def stacked_triplet_loss(raw: torch.Tensor, config: LossConfig, whitening: torch.Tensor | None = None) -> torch.Tensor:
+    """The triplet loss of (3B, D) raw global descriptors stacked as queries, positives, negatives
+    (B rows each), compared in ``config.global_space`` with ``config.triplet_margin``."""
+    descriptors = global_loss_space(raw, config.global_space, whitening)
+    size = descriptors.shape[0] // 3
+    return triplet_loss(descriptors[:size], descriptors[size : 2 * size], descriptors[2 * size :], config.triplet_margin)
+
+
 def global_loss_space(raw: torch.Tensor, space: str, whitening: torch.Tensor | None = None) -> torch.Tensor:
     """(B, D) raw unit global descriptors in the triplet loss's ``space`` (LossConfig.global_space).
 

@@ -57,7 +57,7 @@ from salsa_core.train.distributed import (
     shutdown_distributed,
 )
 from salsa_core.train.feature_cache import LocalFeatureCache, cache_local_features, cached_triplet_loss, describe_cached
-from salsa_core.train.losses import global_loss_space, hardest_contrastive_loss, triplet_loss
+from salsa_core.train.losses import hardest_contrastive_loss, stacked_triplet_loss
 from salsa_core.train.mining import MiningResult, Triplet, mine_triplets, plan_subset
 from salsa_core.train.triplets import TripletIndex, build_triplet_index
 
@@ -164,8 +164,7 @@ def batch_losses(model: nn.Module, batch: TripletBatch, config: TrainConfig, gen
     """
     output = model(batch.voxels)
     size = batch.size
-    descriptors = global_loss_space(output.raw_global, config.loss.global_space, _unwrapped(model).pca.weight)
-    global_term = triplet_loss(descriptors[:size], descriptors[size : 2 * size], descriptors[2 * size :], config.loss.triplet_margin)
+    global_term = stacked_triplet_loss(output.raw_global, config.loss, _unwrapped(model).pca.weight)
     features = output.local_features_per_cloud()
     xyz = torch.split(batch.voxels.points, list(batch.voxels.cloud_sizes))
     local_terms = [
