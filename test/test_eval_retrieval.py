@@ -6,6 +6,7 @@ import pytest
 from salsa_core.config.scan_context import ScanContextConfig
 from salsa_core.descriptor.scan_context import ScanContextExtractor
 from salsa_core.eval.retrieval import (
+    RerankedMatch,
     SequentialRetrieval,
     evaluate_map_query,
     evaluate_retrieval,
@@ -127,7 +128,7 @@ def test_scan_context_descriptors_are_accepted():
 
 def crafted_sequence() -> SequentialRetrieval:
     return SequentialRetrieval(
-        descriptor_distance=np.array([0.1, 0.2, 0.3, 0.4, 0.5, np.inf]),
+        acceptance_distance=np.array([0.1, 0.2, 0.3, 0.4, 0.5, np.inf]),
         match_index=np.array([0, 0, 0, 0, 0, -1]),
         match_distance_m=np.array([1.0, 25.0, 2.0, 10.0, 2.0, np.inf]),  # TP, FP, TP, ignored, TP, none
         nearest_revisit_m=np.array([1.0, 2.0, 1.0, 1.0, 1.0, 50.0]),  # five revisits
@@ -157,7 +158,7 @@ def test_sequential_retrieval_on_an_out_and_back_drive():
     x = np.concatenate([np.arange(60.0), 59.5 - np.arange(60.0)])
     positions = np.column_stack([x, np.zeros(120), np.zeros(120)])
     seq = sequential_retrieval(positions, positions, stamps, exclusion_s=30.0)
-    assert np.all(seq.match_index[:31] == -1) and np.all(np.isinf(seq.descriptor_distance[:31]))
+    assert np.all(seq.match_index[:31] == -1) and np.all(np.isinf(seq.acceptance_distance[:31]))
     # the return leg finds its earlier pass 0.5 m away as soon as that pass is older than 30 s
     back = np.arange(75, 120)
     np.testing.assert_allclose(seq.match_distance_m[back], 0.5)
@@ -168,3 +169,36 @@ def test_sequential_retrieval_on_an_out_and_back_drive():
     assert result.f1_max == 1.0 and result.best.fp == 0
     with pytest.raises(ValueError, match="time order"):
         sequential_retrieval(positions, positions, stamps[::-1])
+
+
+def test_sequential_reranking_chooses_the_top1_and_its_acceptance_distance():
+    # out and back along x; the return leg's descriptors are shifted 10 m, so by descriptor its
+    # nearest earlier scan is the wrong one, while a hook that knows the true positions (a
+    # stand-in for geometric verification) picks the right one among the top 20
+    stamps = np.arange(120.0)
+    x = np.concatenate([np.arange(60.0), 59.5 - np.arange(60.0)])
+    positions = np.column_stack([x, np.zeros(120), np.zeros(120)])
+    descriptors = positions.copy()
+    descriptors[60:, 0] += 10.0
+    plain = sequential_retrieval(descriptors, positions, stamps, exclusion_s=30.0)
+    calls = []
+
+    def oracle(query, candidates):
+        calls.append((query, list(candidates)))
+        offsets = np.linalg.norm(positions[candidates] - positions[query], axis=1)
+        best = int(np.argmin(offsets))
+        return RerankedMatch(match_index=candidates[best], acceptance_distance=float(offsets[best]))
+
+    reranked = sequential_retrieval(descriptors, positions, stamps, exclusion_s=30.0, rerank=oracle, top=20)
+    back = np.arange(85, 120)
+    assert np.all(plain.match_distance_m[back] > 5.0)
+    np.testing.assert_allclose(reranked.match_distance_m[back], 0.5)
+    np.testing.assert_allclose(reranked.acceptance_distance[back], 0.5)  # the hook's distance, not the descriptor's
+    assert all(len(c) == min(20, q - 30) for q, c in calls)  # every searchable query, its top 20
+    strict = {"tp_radius_m": 3.0, "fp_radius_m": 5.0}  # so that the 10 m matches count as false
+    assert f1_max(reranked, **strict).f1_max == 1.0 and f1_max(plain, **strict).f1_max < 0.5
+
+    declined = sequential_retrieval(descriptors, positions, stamps, exclusion_s=30.0, rerank=lambda q, c: None)
+    assert np.all(declined.match_index == -1) and np.all(np.isinf(declined.acceptance_distance))
+    with pytest.raises(ValueError, match="must choose one of the candidates"):
+        sequential_retrieval(descriptors, positions, stamps, exclusion_s=30.0, rerank=lambda q, c: RerankedMatch(q, 0.0))

@@ -1,10 +1,14 @@
 """Descriptor evaluation figures on a toy drive with a return leg."""
 
+from dataclasses import replace
+
 import numpy as np
+import pytest
 import torch
+from test_verification_scenes import box_scene, keypoint_pairs, planar_pose
 
 from salsa_core.config.train import TrainPreprocessConfig
-from salsa_core.train.evaluate import evaluate_descriptors, format_table, sequence_descriptors
+from salsa_core.train.evaluate import SpectralGVReranking, evaluate_descriptors, format_table, sequence_descriptors
 from salsa_core.train.toy import PointMlpModel, toy_sequence
 
 
@@ -25,3 +29,23 @@ def test_sequence_descriptors_are_unit_norm_per_scan():
     descriptors = sequence_descriptors(PointMlpModel(), toy_sequence(1, scans=6), TrainPreprocessConfig(ground_height_m=None))
     assert descriptors.shape == (6, 16)
     np.testing.assert_allclose(np.linalg.norm(descriptors, axis=1), 1.0, atol=1e-5)
+
+
+def test_spectral_gv_reranking_prefers_the_geometric_match_over_the_nearer_descriptor():
+    rng = np.random.default_rng(4)
+    pair = keypoint_pairs(box_scene(rng).astype(np.float32), planar_pose(3.0, -1.0, 0.4), rng, count=1200, outlier_fraction=0.5)
+    other = box_scene(rng).astype(np.float32)[:1200]
+    distractor = replace(pair.match, keypoints=other, local_features=rng.normal(size=(1200, 16)).astype(np.float32))
+    # scans 0 (the true match) and 1 (another place) form the map; scan 2 is the query, whose
+    # global descriptor lies nearer the distractor's
+    unit = np.eye(256, dtype=np.float32)
+    scans = [replace(pair.match, global_descriptor=unit[0]), replace(distractor, global_descriptor=unit[1]),
+             replace(pair.query, global_descriptor=(0.4 * unit[0] + 0.9 * unit[1]) / np.hypot(0.4, 0.9))]
+    reranking = SpectralGVReranking(scans)
+    scores = reranking.score(2, [1, 0]).scores
+    assert scores[1] > 3 * scores[0] > 0
+    chosen = reranking.sequential()(2, [1, 0])
+    assert chosen.match_index == 0 and chosen.acceptance_distance == pytest.approx(-scores[1])
+    assert reranking.sequential()(2, []) is None
+    map_query = reranking.map_query(np.array([0.0, 1.0, 100.0]), map_duration_s=50.0)  # map = scans 0, 1
+    assert map_query(0, [1, 0]) == [0, 1]

@@ -417,7 +417,7 @@ def run_evaluate(
     table and, when ``out`` is given, writes ``out/retrieval.json``, ``out/retrieval.csv``,
     ``out/queries.csv`` (one row per query and descriptor) and ``out/recall_curve.png``."""
     from salsa_core.factories import make_extractor
-    from salsa_core.train.evaluate import evaluate_descriptors, format_table, spectral_gv_reranker
+    from salsa_core.train.evaluate import SpectralGVReranking, evaluate_descriptors, format_table
 
     overrides: dict[str, Any] = {"salsa": {"checkpoint": str(checkpoint)}} if checkpoint is not None else {}
     base = load_config(config_path, overrides)
@@ -430,8 +430,11 @@ def run_evaluate(
             notes.append(salsa_weights_note(extractor))
             evaluations.append(evaluate_descriptors(per_scan, sequence, name, **options))
             if rerank:
-                hook = spectral_gv_reranker(per_scan, sequence.stamps, map_duration_s, base.spectral_gv)
-                evaluations.append(evaluate_descriptors(per_scan, sequence, "salsa+sgv", rerank=hook, **options))
+                reranking = SpectralGVReranking(per_scan, base.spectral_gv)
+                evaluations.append(evaluate_descriptors(
+                    per_scan, sequence, "salsa+sgv",
+                    rerank=reranking.map_query(sequence.stamps, map_duration_s), sequential_rerank=reranking.sequential(), **options,
+                ))
             del per_scan
         else:
             if rerank:
@@ -443,7 +446,10 @@ def run_evaluate(
             "lower --map-duration so that revisits fall after the map part"
         )
     if rerank:
-        notes.append("salsa+sgv: the top 20 of each query re-ordered by SpectralGV (Recall and MRR; F1max is the plain top-1)")
+        notes.append(
+            "salsa+sgv: the top 20 of each query re-ordered by SpectralGV (Recall and MRR); "
+            "F1max of the sequential top 20's best SpectralGV score, thresholded on that score"
+        )
     table = format_table(evaluations)
     typer.echo(f"{sequence.name}: {len(sequence)} scans, map = first {map_duration_s:g} s, F1max exclusion window {exclusion_s:g} s")
     typer.echo(table)

@@ -28,6 +28,26 @@ first) -> the same or a subset of those indices in the new order (e.g. by Spectr
 
 
 @dataclass(frozen=True)
+class RerankedMatch:
+    """A sequential re-ranker's top-1 for one query.
+
+    Attributes:
+        match_index: the chosen scan, one of the candidates it was given.
+        acceptance_distance: what F1max thresholds for it, lower = more confident (e.g. minus
+            its SpectralGV score).
+    """
+
+    match_index: int
+    acceptance_distance: float
+
+
+SequentialReranker = Callable[[int, list[int]], "RerankedMatch | None"]
+"""Picks one query's top-1 in sequential retrieval: (query scan index, candidate scan indices by
+descriptor distance, best first) -> the chosen candidate and its acceptance distance, or None to
+accept nothing for this query."""
+
+
+@dataclass(frozen=True)
 class _GlobalVector:
     """A bare (D,) float32 global descriptor compared by L2 (for array inputs)."""
 
@@ -287,14 +307,16 @@ class SequentialRetrieval:
     """Top-1 retrieval of every scan against the scans older than the exclusion window.
 
     Attributes:
-        descriptor_distance: (N,) float64 distance of the top-1 entry (inf: nothing searchable).
+        acceptance_distance: (N,) float64 what F1max thresholds for the top-1 entry, lower =
+            more confident: its descriptor distance, or the re-ranker's acceptance distance
+            (inf: nothing searchable or nothing chosen).
         match_index: (N,) int64 index of the top-1 scan, -1 when none.
         match_distance_m: (N,) float64 ground-truth distance query - top-1 (m), inf when none.
         nearest_revisit_m: (N,) float64 distance to the nearest searchable scan (m), inf when none.
         exclusion_s: the exclusion window (s).
     """
 
-    descriptor_distance: np.ndarray
+    acceptance_distance: np.ndarray
     match_index: np.ndarray
     match_distance_m: np.ndarray
     nearest_revisit_m: np.ndarray
@@ -308,6 +330,8 @@ def sequential_retrieval(
     *,
     exclusion_s: float = 30.0,
     preselect: int = 50,
+    rerank: SequentialReranker | None = None,
+    top: int = 20,
 ) -> SequentialRetrieval:
     """Process scans in time order; each queries the scans more than ``exclusion_s`` older.
 
@@ -316,26 +340,39 @@ def sequential_retrieval(
         positions: (N, 3) ground-truth positions (m). stamps: (N,) non-decreasing (s).
         exclusion_s: scans newer than the query stamp minus this are not searched (s).
         preselect: entries pre-selected by retrieval key before the full comparison.
+        rerank: optional hook choosing each query's top-1 among its ``top`` nearest entries
+            (e.g. by SpectralGV score); without it the nearest entry is the top-1 and its
+            descriptor distance the acceptance distance.
+        top: entries handed to ``rerank`` per query (unused without it).
+
+    Raises:
+        ValueError: unordered stamps, mismatched lengths, or a hook that chose a scan it was
+            not given.
     """
     positions, stamps = check_positions_stamps(positions, stamps)
     scans = as_descriptors(descriptors)
     if len(scans) != positions.shape[0]:
         raise ValueError(f"{len(scans)} descriptors for {positions.shape[0]} positions")
-    database = DescriptorDatabase(DatabaseConfig(top_k=1, preselect=preselect, exclude_recent_s=exclusion_s))
+    top_k = top if rerank is not None else 1
+    database = DescriptorDatabase(DatabaseConfig(top_k=top_k, preselect=max(preselect, top_k), exclude_recent_s=exclusion_s))
     n = len(scans)
     distance = np.full(n, np.inf)
     match = np.full(n, -1, dtype=np.int64)
     for i, descriptor in enumerate(scans):
         candidates = database.query(i, float(stamps[i]), descriptor)
-        if candidates:
+        if candidates and rerank is None:
             distance[i] = candidates[0].match.distance
             match[i] = candidates[0].match_id
+        elif candidates:
+            chosen = _chosen(rerank, i, [c.match_id for c in candidates])
+            if chosen is not None:
+                distance[i], match[i] = chosen.acceptance_distance, chosen.match_index
         database.add(i, float(stamps[i]), descriptor)
     found = match >= 0
     match_m = np.full(n, np.inf)
     match_m[found] = np.linalg.norm(positions[found] - positions[match[found]], axis=1)
     return SequentialRetrieval(
-        descriptor_distance=distance,
+        acceptance_distance=distance,
         match_index=match,
         match_distance_m=match_m,
         nearest_revisit_m=nearest_past_distance(positions, stamps, exclusion_s),
@@ -343,11 +380,21 @@ def sequential_retrieval(
     )
 
 
+def _chosen(rerank: SequentialReranker, query_index: int, candidates: list[int]) -> RerankedMatch | None:
+    chosen = rerank(query_index, list(candidates))
+    if chosen is not None and int(chosen.match_index) not in candidates:
+        raise ValueError(
+            f"the sequential re-ranking hook must choose one of the candidates {candidates} of scan {query_index}; "
+            f"got {chosen.match_index}"
+        )
+    return chosen
+
+
 @dataclass(frozen=True)
 class PrecisionRecall:
     """Sequential detection counts at one acceptance threshold.
 
-    A query is accepted when its top-1 descriptor distance is <= ``threshold``. TP: accepted and
+    A query is accepted when its top-1 acceptance distance is <= ``threshold``. TP: accepted and
     the match lies within ``tp_radius_m``; FP: accepted and beyond ``fp_radius_m`` (between the
     two radii: ignored); FN: not accepted although a searchable scan lies within ``tp_radius_m``.
     Precision is 1.0 when nothing is accepted; recall is 0.0 when there is no revisit.
@@ -372,7 +419,7 @@ class F1Result:
 
     Attributes:
         best: counts at the threshold of maximum F1 (the first such threshold).
-        thresholds: (T,) ascending thresholds swept (every distinct top-1 distance).
+        thresholds: (T,) ascending thresholds swept (every distinct top-1 acceptance distance).
         precision, recall: (T,) float64 along the thresholds.
     """
 
@@ -388,8 +435,8 @@ class F1Result:
 
 def _counts(retrieval: SequentialRetrieval, thresholds: np.ndarray, tp_radius_m: float, fp_radius_m: float):
     """(T,) TP, FP, FN counts for each threshold (vectorised over sorted distances)."""
-    order = np.argsort(retrieval.descriptor_distance, kind="stable")
-    distances = retrieval.descriptor_distance[order]
+    order = np.argsort(retrieval.acceptance_distance, kind="stable")
+    distances = retrieval.acceptance_distance[order]
     true_match = retrieval.match_distance_m[order] <= tp_radius_m
     false_match = retrieval.match_distance_m[order] > fp_radius_m
     revisit = retrieval.nearest_revisit_m[order] <= tp_radius_m
@@ -418,7 +465,7 @@ def precision_recall_at(
 
 
 def f1_max(retrieval: SequentialRetrieval, *, tp_radius_m: float = 3.0, fp_radius_m: float = 20.0) -> F1Result:
-    """Sweep every distinct finite top-1 distance as the threshold; keep the F1 maximum.
+    """Sweep every distinct finite top-1 acceptance distance as the threshold; keep the F1 maximum.
 
     Args:
         tp_radius_m: an accepted match within this is true, and a searchable scan within this
@@ -427,7 +474,7 @@ def f1_max(retrieval: SequentialRetrieval, *, tp_radius_m: float = 3.0, fp_radiu
     """
     if fp_radius_m < tp_radius_m:
         raise ValueError(f"fp_radius_m ({fp_radius_m}) must be >= tp_radius_m ({tp_radius_m})")
-    finite = retrieval.descriptor_distance[np.isfinite(retrieval.descriptor_distance)]
+    finite = retrieval.acceptance_distance[np.isfinite(retrieval.acceptance_distance)]
     thresholds = np.unique(finite) if finite.size else np.array([0.0])
     tp, fp, fn = _counts(retrieval, thresholds, tp_radius_m, fp_radius_m)
     precision, recall = _rates(tp, fp, fn)

@@ -16,12 +16,22 @@ from torch import nn
 
 from salsa_core.config.train import TrainPreprocessConfig
 from salsa_core.config.verification import SpectralGVConfig
-from salsa_core.eval.retrieval import F1Result, Reranker, RetrievalResult, evaluate_retrieval, f1_max, sequential_retrieval, split_by_time
+from salsa_core.eval.retrieval import (
+    F1Result,
+    RerankedMatch,
+    Reranker,
+    RetrievalResult,
+    SequentialReranker,
+    evaluate_retrieval,
+    f1_max,
+    sequential_retrieval,
+    split_by_time,
+)
 from salsa_core.train.batches import describe_frames
 from salsa_core.train.datasets import ScanSequence, TrainingSet
 from salsa_core.types import PlaceDescriptor
 from salsa_core.verification.salsa_verifier import score_through_views
-from salsa_core.verification.spectral_gv import SpectralGV
+from salsa_core.verification.spectral_gv import SpectralGV, SpectralGVResult
 
 
 @dataclass(frozen=True)
@@ -71,6 +81,7 @@ def evaluate_descriptors(
     exclusion_s: float = 30.0,
     tp_radius_m: float = 3.0,
     fp_radius_m: float = 20.0,
+    sequential_rerank: SequentialReranker | None = None,
     **retrieval_options,
 ) -> DescriptorEvaluation:
     """Retrieval and sequential loop-closure figures of per-scan descriptors of ``sequence``.
@@ -83,40 +94,62 @@ def evaluate_descriptors(
         exclusion_s: sequential retrieval ignores scans newer than this before the query (s).
         tp_radius_m: accepted matches within this are true (m).
         fp_radius_m: accepted matches beyond this are false (m).
+        sequential_rerank: optional hook choosing each sequential query's top-1 among its top 20
+            (``SpectralGVReranking.sequential``), so that F1max is that of the re-ranked top-1.
         retrieval_options: passed to ``evaluate_map_query`` (e.g. ``rerank`` for SpectralGV).
     """
     positions = sequence.poses[:, :3, 3]
     retrieval = evaluate_retrieval(descriptors, positions, sequence.stamps, map_duration_s=map_duration_s, **retrieval_options)
-    sequential = sequential_retrieval(descriptors, positions, sequence.stamps, exclusion_s=exclusion_s)
+    sequential = sequential_retrieval(descriptors, positions, sequence.stamps, exclusion_s=exclusion_s, rerank=sequential_rerank)
     return DescriptorEvaluation(descriptor, sequence.name, retrieval, f1_max(sequential, tp_radius_m=tp_radius_m, fp_radius_m=fp_radius_m))
 
 
-def spectral_gv_reranker(
-    descriptors: Sequence, stamps: np.ndarray, map_duration_s: float = 170.0, config: SpectralGVConfig | None = None
-) -> Reranker:
-    """A ``rerank`` hook for :func:`evaluate_descriptors`: each query's retrieved map entries
-    re-ordered by SpectralGV score, as the SALSA verifier orders loop candidates.
+class SpectralGVReranking:
+    """SpectralGV re-ranking of one sequence's scans, as the SALSA verifier orders loop candidates:
+    each candidate is scored against the query view it is closest to (``compare``'s yaw,
+    ``view``), and a higher score is better.
 
     Args:
-        descriptors: per scan of the sequence, a SalsaDescriptor; each candidate is scored
-            against the query view it is closest to (``compare``'s yaw, ``view``), as in the
-            SALSA verifier.
-        stamps: (N,) the sequence's stamps (s); with ``map_duration_s`` they give the same
-            map/query split as :func:`evaluate_descriptors`.
+        descriptors: per scan of the sequence, a SalsaDescriptor (with local features).
         config: SpectralGV settings; None = defaults.
     """
-    split = split_by_time(stamps, map_duration_s)
-    scorer = SpectralGV(config)
 
-    def rerank(query_index: int, candidates: list[int]) -> list[int]:
-        if not candidates:
-            return []
-        query = descriptors[int(split.query_indices[query_index])]
-        matches = [descriptors[int(split.map_indices[c])] for c in candidates]
-        scored = score_through_views(scorer, query, [query.compare(m).yaw_rad for m in matches], matches)
-        return [candidates[i] for i in scored.sgv.ranking()]
+    def __init__(self, descriptors: Sequence, config: SpectralGVConfig | None = None):
+        self.descriptors = descriptors
+        self.scorer = SpectralGV(config)
 
-    return rerank
+    def score(self, query_scan: int, candidate_scans: Sequence[int]) -> SpectralGVResult:
+        """SpectralGV scores of the candidate scans (C of them) against the query scan."""
+        query = self.descriptors[int(query_scan)]
+        matches = [self.descriptors[int(c)] for c in candidate_scans]
+        return score_through_views(self.scorer, query, [query.compare(m).yaw_rad for m in matches], matches).sgv
+
+    def map_query(self, stamps: np.ndarray, map_duration_s: float = 170.0) -> Reranker:
+        """A ``rerank`` hook for :func:`evaluate_descriptors`: each query's retrieved map entries
+        by descending score. ``stamps`` (N,) (s) and ``map_duration_s`` give the same map/query
+        split as :func:`evaluate_descriptors`."""
+        split = split_by_time(stamps, map_duration_s)
+
+        def rerank(query_index: int, candidates: list[int]) -> list[int]:
+            if not candidates:
+                return []
+            result = self.score(split.query_indices[query_index], split.map_indices[candidates])
+            return [candidates[i] for i in result.ranking()]
+
+        return rerank
+
+    def sequential(self) -> SequentialReranker:
+        """A ``sequential_rerank`` hook for :func:`evaluate_descriptors`: the candidate of the
+        highest score, with minus that score as its acceptance distance."""
+
+        def rerank(query_scan: int, candidates: list[int]) -> RerankedMatch | None:
+            if not candidates:
+                return None
+            result = self.score(query_scan, candidates)
+            best = int(result.ranking()[0])
+            return RerankedMatch(match_index=candidates[best], acceptance_distance=-float(result.scores[best]))
+
+        return rerank
 
 
 def format_table(evaluations: Sequence[DescriptorEvaluation]) -> str:
