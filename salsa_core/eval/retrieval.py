@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
+from tqdm import tqdm
 
 from salsa_core.config.database import DatabaseConfig
 from salsa_core.database import DescriptorDatabase
@@ -227,7 +228,8 @@ def evaluate_map_query(
     evaluated = np.flatnonzero(nearest_m <= true_radius_m)
     lists = retrieve(map_descriptors, [queries[i] for i in evaluated], top=top, preselect=preselect)
     if rerank is not None:
-        lists = [_reranked(rerank, int(q), candidates) for q, candidates in zip(evaluated, lists)]
+        pairs = tqdm(zip(evaluated, lists), total=len(lists), desc="re-rank", unit="query", leave=False)
+        lists = [_reranked(rerank, int(q), candidates) for q, candidates in pairs]
 
     radii = sorted({float(r) for r in recall_radii_m} | {float(true_radius_m)})
     ranks = {r: np.full(evaluated.size, -1, dtype=np.int64) for r in radii}
@@ -358,7 +360,8 @@ def sequential_retrieval(
     n = len(scans)
     distance = np.full(n, np.inf)
     match = np.full(n, -1, dtype=np.int64)
-    for i, descriptor in enumerate(scans):
+    bar = tqdm(scans, desc="sequential re-rank", unit="scan", leave=False, disable=rerank is None)
+    for i, descriptor in enumerate(bar):
         candidates = database.query(i, float(stamps[i]), descriptor)
         if candidates and rerank is None:
             distance[i] = candidates[0].match.distance
