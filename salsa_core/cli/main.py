@@ -105,7 +105,7 @@ def evaluate(
     descriptors: Optional[List[Descriptor]] = typer.Option(None, "--descriptor", help="descriptor to evaluate (repeatable; default both)"),
     config: Optional[Path] = typer.Option(None, help="pipeline YAML: descriptor settings (salsa.checkpoint, scan_context.*, spectral_gv.*)"),
     checkpoint: Optional[Path] = typer.Option(None, help="SALSA checkpoint (overrides salsa.checkpoint); without one SALSA has random weights unless trained ones ship"),
-    rerank: bool = typer.Option(False, "--rerank", help="also report SALSA with each query's top 20 re-ordered by SpectralGV (holds every scan's SALSA keypoints and local features in memory)"),
+    rerank: bool = typer.Option(False, "--rerank", help="also report SALSA with each query's top 20 re-ordered by SpectralGV, for Recall/MRR and for F1max (holds every scan's SALSA keypoints and local features in memory)"),
     map_duration: float = typer.Option(170.0, min=0.0, help="the first seconds form the map, later scans are queries (s)"),
     exclusion: float = typer.Option(30.0, min=0.0, help="F1max: scans newer than this before the query are not searched (s)"),
     out: Optional[Path] = typer.Option(None, "--out", help="write retrieval.json and retrieval.csv here"),
