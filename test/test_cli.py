@@ -112,7 +112,8 @@ def test_evaluate_a_simulated_drive_with_scan_context(tmp_path):
     assert np.mean(found) == pytest.approx(row["R@1_5m"])
     assert all((float(q["top1_distance_m"]) <= 5.0) == hit for q, hit in zip(queries, found))
     assert all(int(q["query_scan"]) > int(q["top1_scan"]) >= 0 for q in queries)  # map = the first 50 s
-    assert (tmp_path / "recall_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for figure in ("recall_curve.png", "precision_recall.png"):
+        assert (tmp_path / figure).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_evaluate_a_bag_with_its_reference_matches_the_simulation(sim_dir, tmp_path):

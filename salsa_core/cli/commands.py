@@ -415,7 +415,8 @@ def run_evaluate(
 ) -> dict:
     """Recall@1/5 at 5 and 20 m, MRR and F1max of each descriptor on ``sequence``; prints the
     table and, when ``out`` is given, writes ``out/retrieval.json``, ``out/retrieval.csv``,
-    ``out/queries.csv`` (one row per query and descriptor) and ``out/recall_curve.png``."""
+    ``out/queries.csv`` (one row per query and descriptor), ``out/recall_curve.png`` and
+    ``out/precision_recall.png``."""
     from salsa_core.factories import make_extractor
     from salsa_core.train.evaluate import SpectralGVReranking, evaluate_descriptors, format_table
 
@@ -466,7 +467,7 @@ def run_evaluate(
     }
     if out is not None:
         _write_results(Path(out), results, evaluations, sequence, map_duration_s)
-        typer.echo(f"results in {out}/ (retrieval.json, retrieval.csv, queries.csv, recall_curve.png)")
+        typer.echo(f"results in {out}/ (retrieval.json, retrieval.csv, queries.csv, recall_curve.png, precision_recall.png)")
     return results
 
 
@@ -474,7 +475,7 @@ def _write_results(out: Path, results: dict, evaluations: Sequence, sequence, ma
     import json
 
     from salsa_core.eval.retrieval import split_by_time
-    from salsa_core.eval.retrieval_report import QUERY_FIELDS, plot_recall_curves, query_rows
+    from salsa_core.eval.retrieval_report import QUERY_FIELDS, plot_precision_recall, plot_recall_curves, query_rows
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "retrieval.json").write_text(json.dumps(results, indent=2) + "\n")
@@ -485,6 +486,7 @@ def _write_results(out: Path, results: dict, evaluations: Sequence, sequence, ma
     _write_csv(out / "queries.csv", queries, list(QUERY_FIELDS))
     title = f"{sequence.name}: {evaluations[0].retrieval.num_queries if evaluations else 0} queries"
     plot_recall_curves([(e.descriptor, e.retrieval.recall_curve(5.0)) for e in evaluations], title, out / "recall_curve.png")
+    plot_precision_recall([(e.descriptor, e.f1) for e in evaluations], f"{sequence.name}: sequential loop detection", out / "precision_recall.png")
 
 
 def _write_csv(path: Path, rows: list[dict], fields: list[str]) -> None:

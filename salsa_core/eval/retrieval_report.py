@@ -1,7 +1,8 @@
-"""Per-query rows and the Recall@N figure of map/query retrieval results (``salsa evaluate``).
+"""Per-query rows and the figures of retrieval results (``salsa evaluate``).
 
 The table of ``salsa evaluate`` gives the averages; these say which queries failed and how far
-off their first match was, and draw the Recall@N curves the place-recognition papers show.
+off their first match was, and draw the Recall@N curves the place-recognition papers show and the
+precision-recall curves of sequential loop detection behind F1max.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from salsa_core.eval.retrieval import MapQuerySplit, RetrievalResult
+from salsa_core.eval.retrieval import F1Result, MapQuerySplit, RetrievalResult
 from salsa_core.figures import pyplot, save_figure
 
 QUERY_FIELDS = ("descriptor", "query_scan", "stamp_s", "rank_5m", "rank_20m", "top1_scan", "top1_distance_m")
@@ -70,4 +71,30 @@ def plot_recall_curves(curves: Sequence[tuple[str, np.ndarray]], title: str, png
     axis.grid(alpha=0.3)
     axis.set_title(title)
     axis.legend(loc="lower right")
+    return save_figure(figure, png_path)
+
+
+def plot_precision_recall(curves: Sequence[tuple[str, F1Result]], title: str, png_path: str | Path) -> Path:
+    """Precision against recall of sequential top-1 loop detection as the acceptance threshold
+    sweeps, one line per descriptor, with its F1max point marked.
+
+    Args:
+        curves: (name, F1Result of ``f1_max``) per descriptor.
+        title: figure title (the sequence).
+        png_path: output PNG, parent folders created.
+
+    Returns:
+        The PNG path.
+    """
+    figure, axis = pyplot().subplots(figsize=(6, 4.5))
+    for name, result in curves:
+        line, = axis.plot(100.0 * result.recall, 100.0 * result.precision, label=f"{name} (F1max {100.0 * result.f1_max:.1f}%)")
+        axis.plot(100.0 * result.best.recall, 100.0 * result.best.precision, marker="o", color=line.get_color())
+    axis.set_xlabel("recall (%)")
+    axis.set_ylabel("precision (%)")
+    axis.set_xlim(0, 101)
+    axis.set_ylim(0, 101)
+    axis.grid(alpha=0.3)
+    axis.set_title(title)
+    axis.legend(loc="lower left")
     return save_figure(figure, png_path)
