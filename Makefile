@@ -32,7 +32,7 @@ TRAIN_RUN ?= runs/train_salsa_stage3
 CHECKPOINT ?= $(TRAIN_RUN)/salsa_pca.pt
 EVAL_OUT ?= runs/eval
 HELD_OUT_SIM := --sim-preset demo --step 4 --set route.duration_s=360 --map-duration 180
-EVAL_SETS := world101_vlp16 world102_hdl64 world0_demo hku2_livox hku2_livox_merged4 validation_world103_os1_128 validation_world104_livox validation_world104_livox_merged4
+EVAL_SETS := world101_vlp16 world102_hdl64 world0_demo hku2_livox hku2_livox_merged4 hku2_livox_merged4_livox_config validation_world103_os1_128 validation_world104_livox validation_world104_livox_merged4 validation_world104_livox_merged4_livox_config
 
 weights: setup
 	$(VENV)/bin/salsa train --config config/train_salsa.yaml --out runs/train_salsa
@@ -48,6 +48,7 @@ evaluate-weights: setup
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --rerank --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/world0_demo
 	$(VENV)/bin/salsa evaluate ../shared/data/hku2 --map-duration 86.9 --rerank --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/hku2_livox
 	$(VENV)/bin/salsa evaluate ../shared/data/hku2 --map-duration 86.9 --accumulate 4 --rerank --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/hku2_livox_merged4
+	$(VENV)/bin/salsa evaluate ../shared/data/hku2 --map-duration 86.9 --accumulate 4 --rerank --config config/pipeline_livox.yaml --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/hku2_livox_merged4_livox_config
 
 # Validation sets for choosing between training runs and re-ranking settings: world seeds 103 and
 # 104 (never trained on, and not among the evaluation sets above), with the held-out os1_128
@@ -57,6 +58,7 @@ evaluate-validation: setup
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 103 --sensor os1_128 --rerank --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world103_os1_128
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 104 --sensor livox_avia --rerank --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world104_livox
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 104 --sensor livox_avia --accumulate 4 --rerank --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world104_livox_merged4
+	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 104 --sensor livox_avia --accumulate 4 --rerank --config config/pipeline_livox.yaml --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world104_livox_merged4_livox_config
 
 bench: setup
 	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done

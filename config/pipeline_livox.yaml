@@ -1,8 +1,17 @@
 # Pipeline settings for a forward-looking non-repetitive scanner (Livox Avia / Mid-70 style):
 # one sweep covers only part of the field of view, and a different part in the next sweep, so
 # each keyframe is described from its last 4 sweeps merged through odometry (0.4 s at 10 Hz).
-# `salsa replay BAG --config config/pipeline_livox.yaml`; on the node,
-# `--ros-args -p descriptor:=salsa -p keyframes.accumulate_scans:=4`. Other settings: defaults.
+# SALSA crops at 100 m instead of the 50 m its weights were trained with: within 50 m a 70 deg
+# scanner sees little of a place (chosen on the validation world 104 between 50, 100 and 190 m;
+# figures in the README's Livox section).
+# `salsa replay BAG --config config/pipeline_livox.yaml`; on the node, `--ros-args -p descriptor:=salsa
+# -p keyframes.accumulate_scans:=4 -p salsa.preprocess_from_checkpoint:=false -p salsa.crop_radius_m:=100.0
+# -p salsa.max_voxels:=2500`. Other settings: defaults.
 descriptor: salsa
 keyframes:
   accumulate_scans: 4
+salsa:
+  preprocess_from_checkpoint: false  # use the three fields below, not the weights' training values
+  crop_radius_m: 100.0
+  max_voxels: 2500
+  ground_height_m: -1.5

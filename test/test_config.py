@@ -5,6 +5,7 @@ from pathlib import Path
 import pytest
 
 from salsa_core.config import ConfigError, PipelineConfig, dump_config, load_config
+from salsa_core.descriptor.extractor import DescriptorExtractor
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -24,6 +25,10 @@ def test_livox_pipeline_yaml_merges_sweeps_for_salsa():
     config = load_config(ROOT / "config" / "pipeline_livox.yaml")
     assert config.descriptor == "salsa" and config.keyframes.accumulate_scans == 4
     assert PipelineConfig().keyframes.accumulate_scans == 1  # spinning LiDARs: the scan alone
+    # the Livox file crops SALSA's input at 100 m; the default keeps the shipped weights' own 50 m
+    livox, default = DescriptorExtractor(config.salsa).preprocessing, DescriptorExtractor(PipelineConfig().salsa).preprocessing
+    assert (livox.crop_radius_m, livox.max_voxels, livox.ground_height_m) == (100.0, 2500, -1.5)
+    assert default.crop_radius_m == 50.0 and default.max_voxels == 2500
 
 
 def test_yaml_overrides_defaults(tmp_path):
