@@ -363,11 +363,12 @@ def sequential_retrieval(
     bar = tqdm(scans, desc="sequential re-rank", unit="scan", leave=False, disable=rerank is None)
     for i, descriptor in enumerate(bar):
         candidates = database.query(i, float(stamps[i]), descriptor)
-        if candidates and rerank is None:
-            distance[i] = candidates[0].match.distance
-            match[i] = candidates[0].match_id
-        elif candidates:
-            chosen = _chosen(rerank, i, [c.match_id for c in candidates])
+        if candidates:
+            chosen = (
+                RerankedMatch(candidates[0].match_id, candidates[0].match.distance)
+                if rerank is None
+                else _chosen(rerank, i, [c.match_id for c in candidates])
+            )
             if chosen is not None:
                 distance[i], match[i] = chosen.acceptance_distance, chosen.match_index
         database.add(i, float(stamps[i]), descriptor)

@@ -28,6 +28,7 @@ from salsa_core.train.mining import Triplet
 
 logger = logging.getLogger(__name__)
 
+
 @dataclass(frozen=True)
 class LocalFeatureCache:
     """Local features of every frame of a training set, per view.
