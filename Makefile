@@ -32,7 +32,7 @@ TRAIN_RUN ?= runs/train_salsa_stage3
 CHECKPOINT ?= $(TRAIN_RUN)/salsa_pca.pt
 EVAL_OUT ?= runs/eval
 HELD_OUT_SIM := --sim-preset demo --step 4 --set route.duration_s=360 --map-duration 180
-EVAL_SETS := world101_vlp16 world102_hdl64 world0_demo hku2_livox hku2_livox_merged4 hku2_livox_merged4_livox_config validation_world103_os1_128 validation_world104_livox validation_world104_livox_merged4 validation_world104_livox_merged4_livox_config
+EVAL_SETS := world101_vlp16 world102_hdl64 world0_demo hku2_livox hku2_livox_merged4 hku2_livox_merged4_livox_config validation_world103_os1_128 validation_world105_vlp16 validation_world104_livox validation_world104_livox_merged4 validation_world104_livox_merged4_livox_config
 
 weights: setup
 	$(VENV)/bin/salsa train --config config/train_salsa.yaml --out runs/train_salsa
@@ -50,12 +50,13 @@ evaluate-weights: setup
 	$(VENV)/bin/salsa evaluate ../shared/data/hku2 --map-duration 86.9 --accumulate 4 --rerank --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/hku2_livox_merged4
 	$(VENV)/bin/salsa evaluate ../shared/data/hku2 --map-duration 86.9 --accumulate 4 --rerank --config config/pipeline_livox.yaml --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/hku2_livox_merged4_livox_config
 
-# Validation sets for choosing between training runs and re-ranking settings: world seeds 103 and
-# 104 (never trained on, and not among the evaluation sets above), with the held-out os1_128
-# sensor and the Livox-like one (also as the pipeline describes it with config/pipeline_livox.yaml:
+# Validation sets for choosing between training runs and re-ranking settings: world seeds 103, 105
+# and 104 (never trained on, and not among the evaluation sets above), with the held-out os1_128
+# sensor, the 16-beam one and the Livox-like one (also as the pipeline describes it with config/pipeline_livox.yaml:
 # each cloud merged from its last 4 sweeps). The evaluation sets are only reported, never chosen on.
 evaluate-validation: setup
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 103 --sensor os1_128 --rerank --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world103_os1_128
+	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 105 --sensor vlp16 --rerank --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world105_vlp16
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 104 --sensor livox_avia --rerank --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world104_livox
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 104 --sensor livox_avia --accumulate 4 --rerank --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world104_livox_merged4
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 104 --sensor livox_avia --accumulate 4 --rerank --config config/pipeline_livox.yaml --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world104_livox_merged4_livox_config

@@ -1,4 +1,5 @@
-"""SpectralGV: the score formula, ranking of true matches, uniform subsampling, bounded memory."""
+"""SpectralGV: the score formula, ranking of true matches, the implied sensor distance and the
+nearest-first ranking, uniform subsampling, bounded memory."""
 
 import numpy as np
 import pytest
@@ -6,7 +7,7 @@ from test_verification_scenes import box_scene, keypoint_pairs, planar_pose
 
 from salsa_core.config.verification import SpectralGVConfig
 from salsa_core.geometry import make_transform, transform_points, yaw_matrix
-from salsa_core.verification.spectral_gv import SpectralGV
+from salsa_core.verification.spectral_gv import SpectralGV, SpectralGVResult
 
 
 def _reference_score(query_points, query_features, candidate_points, candidate_features, d=0.4, iterations=5):
@@ -64,6 +65,47 @@ def test_true_match_ranks_first_among_distractors(scene_points):
     distractor_best = np.delete(result.scores, true_index).max()
     assert result.scores[true_index] > 3 * distractor_best
 
+
+
+@pytest.mark.parametrize("x_m, y_m, yaw_deg", [(6.0, -3.0, 170.0), (0.5, 1.0, -20.0), (14.0, 2.0, 90.0)])
+def test_distance_is_that_between_the_two_sensors(scene_points, x_m, y_m, yaw_deg):
+    rng = np.random.default_rng(7)
+    pair = keypoint_pairs(scene_points, planar_pose(x_m, y_m, np.radians(yaw_deg)), rng, count=1500, outlier_fraction=0.6)
+    scrambled = rng.permutation(pair.match.keypoints)
+    result = SpectralGV().score(pair.query.keypoints, pair.query.local_features, [pair.match.keypoints, scrambled], [pair.match.local_features] * 2)
+    assert result.distances_m[0] == pytest.approx(np.hypot(x_m, y_m), abs=0.1)
+    assert np.isfinite(result.distances_m[1])
+
+
+def test_ranking_puts_the_nearest_of_the_alike_scores_first():
+    scores = np.array([0.30, 0.50, 0.47, 0.20, 0.46])
+    distances = np.array([1.0, 6.0, 2.0, 0.5, np.inf])
+    def ranking(ratio):
+        return SpectralGVResult(scores, distances, 100, ratio).ranking().tolist()
+    assert ranking(0.9) == [2, 1, 4, 0, 3]  # 0.47 and 0.46 are within 90% of 0.50; 4 has no distance
+    assert ranking(1.0) == [1, 2, 4, 0, 3]  # by score alone
+    assert ranking(0.3) == [3, 0, 2, 1, 4]
+    assert SpectralGVResult(np.zeros(3), distances[:3], 0, 0.9).ranking().tolist() == [0, 1, 2]
+    assert SpectralGVResult(np.zeros(0), np.zeros(0), 0, 0.9).ranking().tolist() == []
+
+
+def test_the_nearer_scan_of_one_place_ranks_first(scene_points):
+    """Two scans of the query's place, 1 m and 7 m away, score alike; the nearer comes first
+    unless the ranking is by score alone."""
+    rng = np.random.default_rng(8)
+    far = keypoint_pairs(scene_points, planar_pose(7.0, 0.0, 0.2), rng, count=1500, outlier_fraction=0.5)
+    T_near_query = planar_pose(1.0, 0.0, 0.1)
+    near = transform_points(T_near_query @ np.linalg.inv(planar_pose(7.0, 0.0, 0.2)), far.match.keypoints).astype(np.float32)
+    query = far.query
+    near_features = far.match.local_features.copy()
+    near_features[rng.random(len(near_features)) < 0.03] = rng.normal(size=16)  # a few features lost: a slightly lower score
+    features = [far.match.local_features, near_features]
+    by_distance = SpectralGV(SpectralGVConfig(nearest_score_ratio=0.9)).score(query.keypoints, query.local_features, [far.match.keypoints, near], features)
+    by_score = SpectralGV(SpectralGVConfig(nearest_score_ratio=1.0)).score(query.keypoints, query.local_features, [far.match.keypoints, near], features)
+    np.testing.assert_allclose(by_distance.distances_m, [7.0, 1.0], atol=0.1)
+    assert 0.9 * by_distance.scores[0] <= by_distance.scores[1] < by_distance.scores[0]
+    assert by_distance.ranking().tolist() == [1, 0]
+    assert by_score.ranking().tolist() == [0, 1]
 
 def test_score_is_invariant_to_the_candidate_frame(scene_points):
     rng = np.random.default_rng(3)

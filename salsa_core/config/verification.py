@@ -57,6 +57,14 @@ class SpectralGVConfig(Section):
     power_iterations: int = Field(5, ge=1, le=100, description="power iterations for the leading eigenvector")
     batch_size: int = Field(1, ge=1, le=100, description="candidates whose (N, N) compatibility matrices are held at once: memory batch_size * N^2 * 4 bytes")
     seed: int = Field(0, ge=0, description="random seed of the uniform subsample")
+    nearest_score_ratio: float = Field(
+        0.9,
+        gt=0.0,
+        le=1.0,
+        description="candidates scoring at least this fraction of the best score are ranked first, nearest first by the sensor "
+        "distance their consistent correspondences imply; 1 = by score alone (upstream SpectralGV)",
+    )
+    pose_weight_ratio: float = Field(0.5, gt=0.0, le=1.0, description="correspondences whose eigenvector weight is at least this fraction of the largest fit the rigid motion that gives a candidate's distance")
 
 
 class RansacConfig(Section):

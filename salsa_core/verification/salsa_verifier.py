@@ -88,15 +88,17 @@ def score_through_views(scorer: SpectralGV, query: SalsaDescriptor, yaws: Sequen
         groups.setdefault(yaw, []).append(index)
     views: list[SalsaDescriptor] = [query] * len(matches)
     scores = np.zeros(len(matches))
+    distances = np.full(len(matches), np.inf)
     correspondences = []
     for yaw, indices in groups.items():
         view = query.view(yaw)
         result = scorer.score(view.keypoints, view.local_features, [matches[i].keypoints for i in indices], [matches[i].local_features for i in indices])
         scores[indices] = result.scores
+        distances[indices] = result.distances_m
         correspondences.append(result.num_correspondences)
         for i in indices:
             views[i] = view
-    return ViewScores(views, SpectralGVResult(scores, min(correspondences, default=0)))
+    return ViewScores(views, SpectralGVResult(scores, distances, min(correspondences, default=0), scorer.config.nearest_score_ratio))
 
 
 class SalsaVerifier:
@@ -133,13 +135,15 @@ class SalsaVerifier:
         query_descriptor = _salsa_descriptor(query)
         match_descriptors = [_salsa_descriptor(match) for match, _ in candidates]
         scored = score_through_views(self.spectral_gv, query_descriptor, [c.match.yaw_rad for _, c in candidates], match_descriptors)
-        views, sgv_scores = scored.views, scored.sgv.scores
+        views, sgv = scored.views, scored.sgv
         fixed = LazyTarget(query.points, self.icp)
-        order = scored.sgv.ranking()
+        order = sgv.ranking()
         decisions = []
         for position, index in enumerate(order):
             match, candidate = candidates[index]
-            scores = {"sgv_score": float(sgv_scores[index]), "sgv_rank": float(position)}
+            scores = {"sgv_score": float(sgv.scores[index]), "sgv_rank": float(position)}
+            if np.isfinite(sgv.distances_m[index]):
+                scores["sgv_distance_m"] = float(sgv.distances_m[index])
             failure = self._ranking_failure(scores["sgv_score"], position) or prediction_failure(priors[index], self.icp_gates, scores)
             if failure is not None:
                 decisions.append(LoopDecision(candidate, False, None, scores, failure))

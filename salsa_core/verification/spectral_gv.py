@@ -6,6 +6,12 @@ motion could map one onto the other: M_ij = max(0, 1 - (||p_i - p_j|| - ||q_i - 
 The leading eigenvector v of M (power iteration from ones) weights the consistent cluster and
 the score is v^T M v / N. A true revisit has a large consistent cluster; a distractor does not.
 
+Ranking (a departure from upstream, which orders by score alone): several scans of one place
+score alike, and the score does not say which lies nearest. So the correspondences that carry
+the cluster (weight >= ``pose_weight_ratio`` x the largest) fit a rigid motion (Kabsch), whose
+translation is the distance between the two sensors; the candidates scoring at least
+``nearest_score_ratio`` x the best come first, nearest first, then the rest by score.
+
 Bounded cost: the query is subsampled uniformly (seeded, whatever the input order) to
 N = ``num_points`` keypoints and each candidate to ``candidate_points``; the query's (N, N)
 distances are computed once for all candidates, and the candidates' compatibility matrices are
@@ -29,6 +35,7 @@ import numpy as np
 import torch
 
 from salsa_core.config.verification import SpectralGVConfig
+from salsa_core.verification.kabsch import kabsch_transform
 from salsa_core.verification.matching import nearest_neighbours, normalize_features
 from salsa_core.verification.sampling import uniform_subsample
 
@@ -39,15 +46,29 @@ class SpectralGVResult:
 
     Attributes:
         scores: (B,) float64 v^T M v / N per candidate (0 for a candidate without keypoints).
+        distances_m: (B,) float64 distance between the query and candidate sensors implied by
+            the candidate's consistent correspondences (m); inf when fewer than 3 carry it.
         num_correspondences: N, correspondences per candidate (query keypoints used).
+        nearest_score_ratio: candidates scoring at least this fraction of the best are ranked
+            nearest first (``SpectralGVConfig.nearest_score_ratio``).
     """
 
     scores: np.ndarray
+    distances_m: np.ndarray
     num_correspondences: int
+    nearest_score_ratio: float
 
     def ranking(self) -> np.ndarray:
-        """(B,) int64 candidate indices by descending score (stable for ties)."""
-        return np.argsort(-self.scores, kind="stable").astype(np.int64)
+        """(B,) int64 candidate indices, best first: those scoring at least
+        ``nearest_score_ratio`` x the best score by ascending ``distances_m``, then the others by
+        descending score (stable for ties)."""
+        by_score = np.argsort(-self.scores, kind="stable").astype(np.int64)
+        if len(by_score) == 0 or self.scores[by_score[0]] <= 0.0:
+            return by_score
+        close = self.scores[by_score] >= self.nearest_score_ratio * self.scores[by_score[0]]
+        near = by_score[close]
+        near = near[np.argsort(self.distances_m[near], kind="stable")]
+        return np.concatenate([near, by_score[~close]])
 
 
 _BLOCK_ELEMENTS = 1 << 18  # compatibility entries built at once (1 MiB of float32)
@@ -100,15 +121,28 @@ def _compatibility(query_distances: torch.Tensor, matched: torch.Tensor, scale: 
     return row_sums
 
 
-def _power_scores(compatibility: torch.Tensor, row_sums: torch.Tensor, iterations: int) -> torch.Tensor:
-    """(B,) v^T M v / N for the (B, N, N) matrices after ``iterations`` power iterations from
-    ones; ``row_sums`` (B, N) is the first iteration's product M 1."""
+def _power_scores(compatibility: torch.Tensor, row_sums: torch.Tensor, iterations: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B,) v^T M v / N and (B, N) unit eigenvectors v of the (B, N, N) matrices after
+    ``iterations`` power iterations from ones; ``row_sums`` (B, N) is the first iteration's
+    product M 1."""
     vector = row_sums[:, :, None]
     vector = vector / vector.norm(dim=1, keepdim=True).clamp_(min=1e-12)
     for _ in range(iterations - 1):
         vector = torch.bmm(compatibility, vector)
         vector = vector / vector.norm(dim=1, keepdim=True).clamp_(min=1e-12)
-    return (vector * torch.bmm(compatibility, vector)).sum(dim=(1, 2)) / compatibility.shape[1]
+    scores = (vector * torch.bmm(compatibility, vector)).sum(dim=(1, 2)) / compatibility.shape[1]
+    return scores, vector[:, :, 0]
+
+
+def _sensor_distance(query_points: np.ndarray, matched_points: np.ndarray, weights: np.ndarray, weight_ratio: float) -> float:
+    """Distance (m) between the two sensors: the translation of the rigid motion (Kabsch) that maps
+    the (N, 3) matched candidate points onto the (N, 3) query points, fitted on the pairs whose
+    (N,) eigenvector weight is at least ``weight_ratio`` x the largest; inf when fewer than 3."""
+    keep = weights >= weight_ratio * weights.max()
+    if weights.max() <= 0.0 or np.count_nonzero(keep) < 3:
+        return float("inf")
+    T_query_candidate = kabsch_transform(matched_points[keep], query_points[keep])
+    return float(np.linalg.norm(T_query_candidate[:3, 3]))
 
 
 class SpectralGV:
@@ -141,10 +175,11 @@ class SpectralGV:
         rng = np.random.default_rng(config.seed)
         count = len(candidate_keypoints)
         scores = np.zeros(count)
+        distances = np.full(count, np.inf)
         keep = uniform_subsample(len(query_keypoints), config.num_points, rng)
         n = int(keep.shape[0])
         if n == 0:
-            return SpectralGVResult(scores, 0)
+            return SpectralGVResult(scores, distances, 0, config.nearest_score_ratio)
         query_points = torch.from_numpy(np.asarray(query_keypoints, dtype=np.float32)[keep])
         features = normalize_features(query_features[keep])
         query_distances = _scaled_distances(query_points[None], config.distance_m)[0]  # (N, N)
@@ -163,7 +198,9 @@ class SpectralGV:
             compatibility = buffer[: len(block)]
             block_points = torch.from_numpy(np.stack([matched_points for _, matched_points in block]))
             row_sums = _compatibility(query_distances, block_points, config.distance_m, compatibility)
-            for (index, _), value in zip(block, _power_scores(compatibility, row_sums, config.power_iterations).tolist()):
+            block_scores, vectors = _power_scores(compatibility, row_sums, config.power_iterations)
+            for (index, matched_points), value, weights in zip(block, block_scores.tolist(), vectors.numpy()):
                 scores[index] = value
-        return SpectralGVResult(scores, n)
+                distances[index] = _sensor_distance(query_points.numpy(), matched_points, weights, config.pose_weight_ratio)
+        return SpectralGVResult(scores, distances, n, config.nearest_score_ratio)
 
