@@ -49,6 +49,7 @@ def test_ransac_and_icp_recover_the_pose(world, outlier_fraction, yaw_deg, offse
     translation_m, rotation_deg = _pose_error(decision.T_match_query, T_match_query)
     assert translation_m < 0.1 and rotation_deg < 0.5
     assert decision.scores["inlier_ratio"] == pytest.approx(1.0 - outlier_fraction, abs=0.05)
+    assert decision.scores["sgv_distance_m"] == pytest.approx(offset_m, abs=0.2)  # what SpectralGV's ranking reads
     for key in ("sgv_score", "inliers", "inlier_ratio", "overlap", "rmse_m", "icp_correspondences"):
         assert key in decision.scores
 
