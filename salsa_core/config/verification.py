@@ -81,6 +81,6 @@ class RansacConfig(Section):
 class SalsaGatesConfig(Section):
     min_sgv_score: float = Field(0.0, ge=0.0, description="minimum SpectralGV score")
     max_pose_candidates: int = Field(3, ge=1, le=100, description="only the best this many candidates after SpectralGV re-ranking get RANSAC + ICP (all of them, so that their agreement can be checked)")
-    max_accepted: int = Field(1, ge=1, le=100, description="accepted candidates kept per query (best SpectralGV score first); further ones are rejected")
+    max_accepted: int = Field(1, ge=1, le=100, description="accepted candidates kept per query (in SpectralGV ranking order); further ones are rejected")
     min_inliers: int = Field(30, ge=3, description="minimum RANSAC inliers")
     min_inlier_ratio: float = Field(0.1, ge=0.0, le=1.0, description="minimum RANSAC inlier ratio (inliers / mutual nearest-neighbour correspondences)")

@@ -107,7 +107,8 @@ def evaluate_descriptors(
 class SpectralGVReranking:
     """SpectralGV re-ranking of one sequence's scans, as the SALSA verifier orders loop candidates:
     each candidate is scored against the query view it is closest to (``compare``'s yaw,
-    ``view``), and a higher score is better.
+    ``view``) and ranked by ``SpectralGVResult.ranking`` (those within
+    ``config.nearest_score_ratio`` of the best score nearest first, then by score).
 
     Args:
         descriptors: per scan of the sequence, a SalsaDescriptor (with local features).
@@ -139,8 +140,8 @@ class SpectralGVReranking:
         return rerank
 
     def sequential(self) -> SequentialReranker:
-        """A ``sequential_rerank`` hook for :func:`evaluate_descriptors`: the candidate of the
-        highest score, with minus that score as its acceptance distance."""
+        """A ``sequential_rerank`` hook for :func:`evaluate_descriptors`: the first-ranked
+        candidate, with minus its score as its acceptance distance."""
 
         def rerank(query_scan: int, candidates: list[int]) -> RerankedMatch | None:
             if not candidates:
