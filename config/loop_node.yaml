@@ -99,6 +99,8 @@
       power_iterations: 5
       batch_size: 1
       seed: 0
+      nearest_score_ratio: 0.9
+      pose_weight_ratio: 0.5
     ransac:
       num_points: 2000
       edge_ratio: 0.8
