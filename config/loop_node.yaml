@@ -100,6 +100,7 @@
       batch_size: 1
       seed: 0
       nearest_score_ratio: 0.9
+      nearest_max_offset_m: 10.0
       pose_weight_ratio: 0.5
     ransac:
       num_points: 2000

@@ -80,13 +80,18 @@ def test_distance_is_that_between_the_two_sensors(scene_points, x_m, y_m, yaw_de
 def test_ranking_puts_the_nearest_of_the_alike_scores_first():
     scores = np.array([0.30, 0.50, 0.47, 0.20, 0.46])
     distances = np.array([1.0, 6.0, 2.0, 0.5, np.inf])
-    def ranking(ratio):
-        return SpectralGVResult(scores, distances, 100, ratio).ranking().tolist()
+    def ranking(ratio, positions=None, offset_m=10.0):
+        return SpectralGVResult(scores, distances, 100, ratio, offset_m).ranking(positions).tolist()
     assert ranking(0.9) == [2, 1, 4, 0, 3]  # 0.47 and 0.46 are within 90% of 0.50; 4 has no distance
     assert ranking(1.0) == [1, 2, 4, 0, 3]  # by score alone
     assert ranking(0.3) == [3, 0, 2, 1, 4]
-    assert SpectralGVResult(np.zeros(3), distances[:3], 0, 0.9).ranking().tolist() == [0, 1, 2]
-    assert SpectralGVResult(np.zeros(0), np.zeros(0), 0, 0.9).ranking().tolist() == []
+    # the map guard: candidate 2 lies 60 m from the top-scoring candidate 1 (a look-alike), 3 and 0 near it
+    positions = np.array([[4.0, 0.0, 0.0], [0.0, 0.0, 0.0], [60.0, 0.0, 0.0], [0.0, 3.0, 0.0], [1.0, 1.0, 0.0]])
+    assert ranking(0.9, positions) == [1, 4, 2, 0, 3]
+    assert ranking(0.3, positions) == [3, 0, 1, 4, 2]
+    assert ranking(0.3, positions, offset_m=None) == ranking(0.3)
+    assert SpectralGVResult(np.zeros(3), distances[:3], 0, 0.9, 10.0).ranking().tolist() == [0, 1, 2]
+    assert SpectralGVResult(np.zeros(0), np.zeros(0), 0, 0.9, 10.0).ranking().tolist() == []
 
 
 def test_the_nearer_scan_of_one_place_ranks_first(scene_points):

@@ -41,7 +41,8 @@ def test_spectral_gv_reranking_prefers_the_geometric_match_over_the_nearer_descr
     unit = np.eye(256, dtype=np.float32)
     scans = [replace(pair.match, global_descriptor=unit[0]), replace(distractor, global_descriptor=unit[1]),
              replace(pair.query, global_descriptor=(0.4 * unit[0] + 0.9 * unit[1]) / np.hypot(0.4, 0.9))]
-    reranking = SpectralGVReranking(scans)
+    positions = np.array([[0.0, 0.0, 0.0], [80.0, 0.0, 0.0], [3.0, -1.0, 0.0]])
+    reranking = SpectralGVReranking(scans, positions)
     scores = reranking.score(2, [1, 0]).scores
     assert scores[1] > 3 * scores[0] > 0
     chosen = reranking.sequential()(2, [1, 0])

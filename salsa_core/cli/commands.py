@@ -431,7 +431,7 @@ def run_evaluate(
             notes.append(salsa_weights_note(extractor))
             evaluations.append(evaluate_descriptors(per_scan, sequence, name, **options))
             if rerank:
-                reranking = SpectralGVReranking(per_scan, base.spectral_gv)
+                reranking = SpectralGVReranking(per_scan, sequence.poses[:, :3, 3], base.spectral_gv)
                 evaluations.append(evaluate_descriptors(
                     per_scan, sequence, "salsa+sgv",
                     rerank=reranking.map_query(sequence.stamps, map_duration_s), sequential_rerank=reranking.sequential(), **options,

@@ -64,6 +64,12 @@ class SpectralGVConfig(Section):
         description="candidates scoring at least this fraction of the best score are ranked first, nearest first by the sensor "
         "distance their consistent correspondences imply; 1 = by score alone (upstream SpectralGV)",
     )
+    nearest_max_offset_m: float | None = Field(
+        10.0,
+        gt=0.0,
+        description="a candidate joins the nearest-first group only when its map position lies within this of the top-scoring "
+        "candidate's (a scan of the same place, not a look-alike elsewhere) (m); None = no check",
+    )
     pose_weight_ratio: float = Field(0.5, gt=0.0, le=1.0, description="correspondences whose eigenvector weight is at least this fraction of the largest fit the rigid motion that gives a candidate's distance")
 
 

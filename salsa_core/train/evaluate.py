@@ -108,15 +108,18 @@ class SpectralGVReranking:
     """SpectralGV re-ranking of one sequence's scans, as the SALSA verifier orders loop candidates:
     each candidate is scored against the query view it is closest to (``compare``'s yaw,
     ``view``) and ranked by ``SpectralGVResult.ranking`` (those within
-    ``config.nearest_score_ratio`` of the best score nearest first, then by score).
+    ``config.nearest_score_ratio`` of the best score and ``config.nearest_max_offset_m`` of the
+    top-scoring candidate's position nearest first, then by score).
 
     Args:
         descriptors: per scan of the sequence, a SalsaDescriptor (with local features).
+        positions: (N, 3) the scans' positions (m), the map's poses that the guard reads.
         config: SpectralGV settings; None = defaults.
     """
 
-    def __init__(self, descriptors: Sequence, config: SpectralGVConfig | None = None):
+    def __init__(self, descriptors: Sequence, positions: np.ndarray, config: SpectralGVConfig | None = None):
         self.descriptors = descriptors
+        self.positions = np.asarray(positions, dtype=np.float64)
         self.scorer = SpectralGV(config)
 
     def score(self, query_scan: int, candidate_scans: Sequence[int]) -> SpectralGVResult:
@@ -134,8 +137,9 @@ class SpectralGVReranking:
         def rerank(query_index: int, candidates: list[int]) -> list[int]:
             if not candidates:
                 return []
-            result = self.score(split.query_indices[query_index], split.map_indices[candidates])
-            return [candidates[i] for i in result.ranking()]
+            scans = split.map_indices[candidates]
+            result = self.score(split.query_indices[query_index], scans)
+            return [candidates[i] for i in result.ranking(self.positions[scans])]
 
         return rerank
 
@@ -147,7 +151,7 @@ class SpectralGVReranking:
             if not candidates:
                 return None
             result = self.score(query_scan, candidates)
-            best = int(result.ranking()[0])
+            best = int(result.ranking(self.positions[candidates])[0])
             return RerankedMatch(match_index=candidates[best], acceptance_distance=-float(result.scores[best]))
 
         return rerank

@@ -98,7 +98,7 @@ def score_through_views(scorer: SpectralGV, query: SalsaDescriptor, yaws: Sequen
         correspondences.append(result.num_correspondences)
         for i in indices:
             views[i] = view
-    return ViewScores(views, SpectralGVResult(scores, distances, min(correspondences, default=0), scorer.config.nearest_score_ratio))
+    return ViewScores(views, SpectralGVResult(scores, distances, min(correspondences, default=0), scorer.config.nearest_score_ratio, scorer.config.nearest_max_offset_m))
 
 
 class SalsaVerifier:
@@ -137,7 +137,7 @@ class SalsaVerifier:
         scored = score_through_views(self.spectral_gv, query_descriptor, [c.match.yaw_rad for _, c in candidates], match_descriptors)
         views, sgv = scored.views, scored.sgv
         fixed = LazyTarget(query.points, self.icp)
-        order = sgv.ranking()
+        order = sgv.ranking(np.array([match.T_odom_sensor[:3, 3] for match, _ in candidates]))
         decisions = []
         for position, index in enumerate(order):
             match, candidate = candidates[index]

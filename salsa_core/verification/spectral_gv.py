@@ -10,7 +10,8 @@ Ranking (a departure from upstream, which orders by score alone): several scans 
 score alike, and the score does not say which lies nearest. So the correspondences that carry
 the cluster (weight >= ``pose_weight_ratio`` x the largest) fit a rigid motion (Kabsch), whose
 translation is the distance between the two sensors; the candidates scoring at least
-``nearest_score_ratio`` x the best come first, nearest first, then the rest by score.
+``nearest_score_ratio`` x the best, and lying (by the map) within ``nearest_max_offset_m`` of the
+top-scoring one, come first, nearest first, then the rest by score.
 
 Bounded cost: the query is subsampled uniformly (seeded, whatever the input order) to
 N = ``num_points`` keypoints and each candidate to ``candidate_points``; the query's (N, N)
@@ -51,21 +52,32 @@ class SpectralGVResult:
         num_correspondences: N, correspondences per candidate (query keypoints used).
         nearest_score_ratio: candidates scoring at least this fraction of the best are ranked
             nearest first (``SpectralGVConfig.nearest_score_ratio``).
+        nearest_max_offset_m: ...and only those within this of the top-scoring candidate on the
+            map (m; ``SpectralGVConfig.nearest_max_offset_m``); None = no check.
     """
 
     scores: np.ndarray
     distances_m: np.ndarray
     num_correspondences: int
     nearest_score_ratio: float
+    nearest_max_offset_m: float | None
 
-    def ranking(self) -> np.ndarray:
+    def ranking(self, candidate_positions: np.ndarray | None = None) -> np.ndarray:
         """(B,) int64 candidate indices, best first: those scoring at least
-        ``nearest_score_ratio`` x the best score by ascending ``distances_m``, then the others by
-        descending score (stable for ties)."""
+        ``nearest_score_ratio`` x the best score (and, with ``candidate_positions``, lying within
+        ``nearest_max_offset_m`` of the top-scoring candidate) by ascending ``distances_m``, then
+        the others by descending score (stable for ties).
+
+        Args:
+            candidate_positions: optional (B, 3) candidate positions in one map frame (m).
+        """
         by_score = np.argsort(-self.scores, kind="stable").astype(np.int64)
         if len(by_score) == 0 or self.scores[by_score[0]] <= 0.0:
             return by_score
         close = self.scores[by_score] >= self.nearest_score_ratio * self.scores[by_score[0]]
+        if candidate_positions is not None and self.nearest_max_offset_m is not None:
+            positions = np.asarray(candidate_positions, dtype=np.float64)[by_score]
+            close &= np.linalg.norm(positions - positions[0], axis=1) <= self.nearest_max_offset_m
         near = by_score[close]
         near = near[np.argsort(self.distances_m[near], kind="stable")]
         return np.concatenate([near, by_score[~close]])
@@ -179,7 +191,7 @@ class SpectralGV:
         keep = uniform_subsample(len(query_keypoints), config.num_points, rng)
         n = int(keep.shape[0])
         if n == 0:
-            return SpectralGVResult(scores, distances, 0, config.nearest_score_ratio)
+            return SpectralGVResult(scores, distances, 0, config.nearest_score_ratio, config.nearest_max_offset_m)
         query_points = torch.from_numpy(np.asarray(query_keypoints, dtype=np.float32)[keep])
         features = normalize_features(query_features[keep])
         query_distances = _scaled_distances(query_points[None], config.distance_m)[0]  # (N, N)
@@ -202,5 +214,5 @@ class SpectralGV:
             for (index, matched_points), value, weights in zip(block, block_scores.tolist(), vectors.numpy()):
                 scores[index] = value
                 distances[index] = _sensor_distance(query_points.numpy(), matched_points, weights, config.pose_weight_ratio)
-        return SpectralGVResult(scores, distances, n, config.nearest_score_ratio)
+        return SpectralGVResult(scores, distances, n, config.nearest_score_ratio, config.nearest_max_offset_m)
 
