@@ -5,10 +5,10 @@ import pytest
 from test_verification_scenes import box_scene, candidate, keyframe, keypoint_pairs, observe, planar_pose
 
 from salsa_core.config import PipelineConfig
-from salsa_core.config.verification import IcpGatesConfig, SalsaGatesConfig
+from salsa_core.config.verification import IcpGatesConfig, SalsaGatesConfig, SpectralGVConfig
 from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
 from salsa_core.factories import make_verifier
-from salsa_core.geometry import invert_transform, make_transform, rotation_angle
+from salsa_core.geometry import invert_transform, make_transform, rotation_angle, transform_points
 from salsa_core.types import DescriptorMatch
 from salsa_core.verification.base import Verifier
 from salsa_core.verification.salsa_verifier import SalsaVerifier, match_keypoints
@@ -94,6 +94,25 @@ def test_true_match_is_re_ranked_first_and_distractors_are_rejected(world):
         assert rejected.failure.gate in {"max_accepted", "max_pose_candidates", "min_inliers", "min_inlier_ratio"}
         assert rejected.failure.value is not None and rejected.failure.threshold is not None
 
+
+
+@pytest.mark.parametrize("offset_m, first", [(10.0, 3), (None, 7)])
+def test_a_nearer_look_alike_elsewhere_on_the_map_does_not_jump_the_ranking(world, offset_m, first):
+    """A look-alike that SpectralGV puts 1 m from the query (the true match: 5 m) but whose
+    keyframe lies 60 m away on the map stays behind the true match unless the guard is off."""
+    rng = np.random.default_rng(9)
+    query, match, T_world_query = _revisit(world, rng, 30.0, 5.0, 0.5)
+    T_near_query = planar_pose(1.0, 0.0, 0.0)
+    moved = transform_points(T_near_query @ invert_transform(T_world_query), match.descriptor.keypoints).astype(np.float32)
+    features = match.descriptor.local_features.copy()
+    features[rng.random(len(features)) < 0.03] = rng.normal(size=features.shape[1])  # a slightly lower score
+    look_alike = keyframe(7, match.points, SalsaDescriptor(np.zeros(256, np.float32), moved, features), T_odom_sensor=planar_pose(60.0, 0.0, 0.0))
+    verifier = SalsaVerifier(spectral_gv=SpectralGVConfig(nearest_max_offset_m=offset_m))
+    decisions = verifier.verify(query, [(match, candidate(50, 3, rank=0)), (look_alike, candidate(50, 7, rank=1))])
+    by_id = {d.candidate.match_id: d.scores for d in decisions}
+    assert 0.9 * by_id[3]["sgv_score"] <= by_id[7]["sgv_score"] < by_id[3]["sgv_score"]
+    assert by_id[7]["sgv_distance_m"] == pytest.approx(1.0, abs=0.2) and by_id[3]["sgv_distance_m"] == pytest.approx(5.0, abs=0.2)
+    assert decisions[0].candidate.match_id == first
 
 def test_every_gate_records_value_and_threshold(world):
     rng = np.random.default_rng(8)
