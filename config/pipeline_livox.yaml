@@ -4,9 +4,9 @@
 # SALSA crops at 100 m instead of the 50 m its weights were trained with: within 50 m a 70 deg
 # scanner sees little of a place (chosen on the validation world 104 between 50, 100 and 190 m;
 # figures in the README's Livox section).
-# `salsa replay BAG --config config/pipeline_livox.yaml`; on the node, `--ros-args -p descriptor:=salsa
-# -p keyframes.accumulate_scans:=4 -p salsa.preprocess_from_checkpoint:=false -p salsa.crop_radius_m:=100.0
-# -p salsa.max_voxels:=2500`. Other settings: defaults.
+# `salsa replay BAG --config config/pipeline_livox.yaml`; on the node, `--ros-args --params-file
+# config/loop_node_livox.yaml`, generated from this file (`python -m salsa_ros.parameters --pipeline-config
+# config/pipeline_livox.yaml --write config/loop_node_livox.yaml`). Other settings: defaults.
 descriptor: salsa
 keyframes:
   accumulate_scans: 4

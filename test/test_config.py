@@ -40,6 +40,17 @@ def test_yaml_overrides_defaults(tmp_path):
     assert config.keyframes == PipelineConfig().keyframes
 
 
+def test_given_defaults_sit_under_the_file(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text("odometry:\n  voxel_size_m: 0.75\nworker: thread\n")
+    base = PipelineConfig(worker="process", database={"top_k": 7})
+    config = load_config(path, defaults=base)
+    assert config.database.top_k == 7  # from the given defaults
+    assert config.worker == "thread" and config.odometry.voxel_size_m == 0.75  # the file wins
+    assert config.keyframes == PipelineConfig().keyframes  # neither sets it: code defaults
+    assert load_config(defaults=base) == base
+
+
 @pytest.mark.parametrize(
     ("yaml_text", "expected"),
     [

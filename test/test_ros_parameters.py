@@ -10,7 +10,7 @@ import yaml
 from pydantic import Field
 from rcl_interfaces.msg import ParameterType
 
-from salsa_core.config import ConfigError, PipelineConfig
+from salsa_core.config import ConfigError, PipelineConfig, load_config
 from salsa_core.config.base import Section
 from salsa_ros.node_config import NodeConfig
 from salsa_ros.parameters import (
@@ -22,6 +22,7 @@ from salsa_ros.parameters import (
     pipeline_specs,
     section_specs,
 )
+from salsa_ros.parameters import main as parameters_main
 
 ROOT = Path(__file__).resolve().parents[1]
 DOMAIN_ID = 41  # this module's private ROS domain
@@ -129,6 +130,30 @@ def test_loop_node_yaml_mirrors_the_defaults():
         assert type(value) is next(s.kind for s in node_specs() + pipeline_specs() if s.name == name), name
 
 
+def _livox_pipeline() -> PipelineConfig:
+    return load_config(ROOT / "config" / "pipeline_livox.yaml", defaults=NODE_PIPELINE_DEFAULTS)
+
+
+def test_loop_node_livox_yaml_carries_the_livox_pipeline_settings():
+    path = ROOT / "config" / "loop_node_livox.yaml"
+    written = _flatten(yaml.safe_load(path.read_text())["/**"]["ros__parameters"])
+    expected = _flatten(yaml.safe_load(parameters_yaml(pipeline=_livox_pipeline()))["/**"]["ros__parameters"])
+    assert written == expected, (
+        "config/loop_node_livox.yaml is out of date with config/pipeline_livox.yaml; regenerate it with `.venv/bin/python -m "
+        "salsa_ros.parameters --pipeline-config config/pipeline_livox.yaml --write config/loop_node_livox.yaml`"
+    )
+    for name, value in _flatten(yaml.safe_load((ROOT / "config" / "pipeline_livox.yaml").read_text())).items():
+        assert written[name] == value, name
+    defaults = _flatten(yaml.safe_load((ROOT / "config" / "loop_node.yaml").read_text())["/**"]["ros__parameters"])
+    assert written["worker"] == "process" and written["descriptor"] != defaults["descriptor"]
+
+
+def test_parameters_main_refuses_a_missing_pipeline_config(tmp_path, capsys):
+    assert parameters_main(["--pipeline-config", str(tmp_path / "none.yaml"), "--write", str(tmp_path / "out.yaml")]) == 2
+    assert "none.yaml not found" in capsys.readouterr().err
+    assert not (tmp_path / "out.yaml").exists()
+
+
 # --- on a real rclpy node --------------------------------------------------------------------
 
 rclpy = pytest.importorskip("rclpy")
@@ -177,6 +202,18 @@ def test_params_file_and_overrides_are_declared_and_validated(context):
         assert node.set_parameters([Parameter("publish_rejected", value=True)])[0].successful
         assert params.node.publish_rejected
         assert changes == [{"odometry.voxel_size_m"}, {"publish_rejected"}]
+    finally:
+        node.destroy_node()
+
+
+def test_livox_params_file_gives_the_node_the_livox_pipeline(context):
+    node = _node(context, "--params-file", str(ROOT / "config" / "loop_node_livox.yaml"))
+    try:
+        params = NodeParameters(node)
+        assert params.pipeline == _livox_pipeline()
+        assert params.pipeline.descriptor == "salsa" and params.pipeline.keyframes.accumulate_scans == 4
+        assert params.pipeline.salsa.crop_radius_m == 100.0 and not params.pipeline.salsa.preprocess_from_checkpoint
+        assert params.node == NodeConfig()
     finally:
         node.destroy_node()
 

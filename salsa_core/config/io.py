@@ -53,14 +53,16 @@ def load_config(
     path: str | Path | None = None,
     overrides: dict[str, Any] | None = None,
     model: type[M] = PipelineConfig,
+    defaults: M | None = None,
 ) -> M:
-    """Defaults in code, overridden by the YAML file at ``path``, then by ``overrides``.
+    """Defaults in code (or the fields set in ``defaults``), overridden by the YAML file at
+    ``path``, then by ``overrides``.
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
         ConfigError: a key is unknown, or a value has the wrong type or is out of range.
     """
-    data: dict[str, Any] = {}
+    data: dict[str, Any] = defaults.model_dump(exclude_unset=True) if defaults is not None else {}
     source = "<defaults>"
     if path is not None:
         path = Path(path)
@@ -72,7 +74,7 @@ def load_config(
             raise ConfigError(f"{path} is not valid YAML: {error}") from None
         if loaded is not None and not isinstance(loaded, dict):
             raise ConfigError(f"invalid configuration in {path}: expected a mapping at the top level")
-        data = loaded or {}
+        data = deep_merge(data, loaded or {})
         source = str(path)
     if overrides:
         data = deep_merge(data, overrides)
