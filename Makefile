@@ -5,7 +5,7 @@ PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 PYTEST_ENV := ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-77}
 
-.PHONY: setup demo test test-all bench weights evaluate-weights evaluate-validation clean
+.PHONY: setup demo test test-all bench weights reevaluate-weights evaluate-weights evaluate-validation clean
 
 $(STAMP): requirements.txt constraints.txt setup.py
 	python3 -m venv $(VENV)
@@ -41,6 +41,12 @@ weights: setup
 	$(VENV)/bin/salsa fit-pca $(TRAIN_RUN)/checkpoints/final.pt --out $(CHECKPOINT) --max-frames 1000
 	$(MAKE) evaluate-weights evaluate-validation CHECKPOINT=$(CHECKPOINT)
 	$(VENV)/bin/salsa export-weights $(CHECKPOINT) --out salsa_core/weights/salsa.pt $(foreach set,$(EVAL_SETS),--evaluation $(EVAL_OUT)/$(set)/retrieval.json)
+
+# The shipped weights evaluated again (after a change to retrieval, re-ranking or the sets), their
+# metadata's figures replaced by the new ones; the weights themselves stay as they are.
+reevaluate-weights: setup
+	$(MAKE) evaluate-weights evaluate-validation CHECKPOINT=salsa_core/weights/salsa.pt
+	$(VENV)/bin/salsa export-weights salsa_core/weights/salsa.pt --out salsa_core/weights/salsa.pt $(foreach set,$(EVAL_SETS),--evaluation $(EVAL_OUT)/$(set)/retrieval.json)
 
 evaluate-weights: setup
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 101 --sensor vlp16 --rerank --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/world101_vlp16

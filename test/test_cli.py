@@ -172,6 +172,11 @@ def test_export_weights_of_the_fitted_checkpoint(trained, toy_kitti, tmp_path):
     assert metadata.command.startswith("salsa train --config") and " && salsa fit-pca " in metadata.command and "salsa export-weights" in metadata.command
     refused = salsa("export-weights", trained["checkpoint"], "--out", tmp_path / "x.pt")
     assert refused.exit_code == 2 and "fit-pca" in refused.output
+    again = salsa("export-weights", tmp_path / "salsa.pt", "--out", tmp_path / "again.pt", "--evaluation", tmp_path / "retrieval.json")
+    assert again.exit_code == 0 and "6 evaluation figures" in again.output, again.output
+    assert load_checkpoint(tmp_path / "again.pt").metadata.command == metadata.command + f" && salsa export-weights {tmp_path / 'salsa.pt'} --out {tmp_path / 'again.pt'} --evaluation {tmp_path / 'retrieval.json'}"
+    unevaluated = salsa("export-weights", tmp_path / "salsa.pt", "--out", tmp_path / "none.pt")
+    assert unevaluated.exit_code == 2 and "--evaluation" in unevaluated.output
 
 
 def test_fine_tune_from_exported_weights(trained, tmp_path):

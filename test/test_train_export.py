@@ -33,15 +33,17 @@ def fitted(tmp_path):
     return fit_pca(trained, training_set, tmp_path / "pca.pt", batch_size=8, command="salsa fit-pca trained.pt --out pca.pt").checkpoint, trained
 
 
-def _retrieval_json(path, value):
-    rows = [{"sequence": "held_out", "descriptor": "salsa", "R@1_5m": value, "MRR": value + 1.0, "queries": 10}]
-    path.write_text(json.dumps({"sequence": "held_out", "rows": rows}))
-    return path
+def _retrieval_json(folder, value, sequence="sim_seed7"):
+    """A retrieval.json of set ``folder.name`` (salsa evaluate --out FOLDER)."""
+    rows = [{"sequence": sequence, "descriptor": "salsa", "R@1_5m": value, "MRR": value + 1.0, "queries": 10}]
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "retrieval.json").write_text(json.dumps({"sequence": sequence, "rows": rows}))
+    return folder / "retrieval.json"
 
 
 def test_export_writes_half_precision_weights_with_the_recipe_and_figures(fitted, tmp_path):
     pca_state, _ = fitted
-    out = export_weights(pca_state, tmp_path / "salsa.pt", [_retrieval_json(tmp_path / "r.json", 91.5)], command="salsa export-weights")
+    out = export_weights(pca_state, tmp_path / "salsa.pt", [_retrieval_json(tmp_path / "held_out", 91.5)], command="salsa export-weights")
     loaded = load_checkpoint(out)
     meta = loaded.metadata
     assert meta.pca_fitted and meta.evaluation == {"held_out/salsa/R@1_5m": 91.5, "held_out/salsa/MRR": 92.5}
@@ -73,6 +75,37 @@ def test_export_refuses_a_state_without_a_fitted_pca(fitted, tmp_path):
     _, trained = fitted
     with pytest.raises(TrainStateError, match="fit-pca"):
         export_weights(trained, tmp_path / "salsa.pt")
+
+
+def test_exported_weights_take_newer_figures_and_keep_everything_else(fitted, tmp_path):
+    pca_state, _ = fitted
+    first = export_weights(pca_state, tmp_path / "salsa.pt", [_retrieval_json(tmp_path / "old" / "held_out", 50.0)], command="salsa export-weights")
+    again = export_weights(first, tmp_path / "again.pt", [_retrieval_json(tmp_path / "new" / "held_out", 97.0)], command="salsa export-weights salsa.pt")
+    before, after = load_checkpoint(first).metadata, load_checkpoint(again).metadata
+    assert after.evaluation == {"held_out/salsa/R@1_5m": 97.0, "held_out/salsa/MRR": 98.0}
+    assert after.command == before.command + " && salsa export-weights salsa.pt"
+    assert (after.trained_on, after.preprocess, after.created, after.source) == (before.trained_on, before.preprocess, before.created, before.source)
+    assert after.extra["evaluated"] and {k: v for k, v in after.extra.items() if k != "evaluated"} == before.extra
+    old, new = torch.load(first, weights_only=True)["state_dict"], torch.load(again, weights_only=True)["state_dict"]
+    assert old.keys() == new.keys() and all(torch.equal(old[key], new[key]) for key in old)  # float16 -> float32 -> float16 is exact
+    with pytest.raises(ValueError, match="--evaluation"):
+        export_weights(first, tmp_path / "none.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(TrainStateError, match="neither"):
+        export_weights(tmp_path / "junk.pt", tmp_path / "junk_out.pt", [tmp_path / "new" / "held_out" / "retrieval.json"])
+
+
+def test_runs_of_one_sequence_with_other_options_keep_their_own_figures(fitted, tmp_path):
+    pca_state, _ = fitted
+    single = _retrieval_json(tmp_path / "hku2", 60.0, sequence="hku2")
+    merged = _retrieval_json(tmp_path / "hku2_merged4", 67.0, sequence="hku2_merged4")
+    livox = _retrieval_json(tmp_path / "hku2_merged4_livox_config", 77.0, sequence="hku2_merged4")
+    figures = load_checkpoint(export_weights(pca_state, tmp_path / "salsa.pt", [single, merged, livox])).metadata.evaluation
+    assert {key: value for key, value in figures.items() if key.endswith("R@1_5m")} == {
+        "hku2/salsa/R@1_5m": 60.0, "hku2_merged4/salsa/R@1_5m": 67.0, "hku2_merged4_livox_config/salsa/R@1_5m": 77.0
+    }
+    with pytest.raises(ValueError, match="own --out folder"):
+        export_weights(pca_state, tmp_path / "x.pt", [single, _retrieval_json(tmp_path / "other" / "hku2", 1.0)])
 
 
 def test_evaluation_figures_refuse_other_json(tmp_path):

@@ -291,12 +291,13 @@ def run_fit_pca(
 
 
 def run_export_weights(train_state: Path, out: Path, evaluations: Sequence[Path]):
-    """Write the float16 model checkpoint of a PCA-fitted training state (the shipped weights' format)."""
+    """Write the float16 model checkpoint of a PCA-fitted training state (the shipped weights' format),
+    or rewrite a model checkpoint with the figures of ``evaluations``."""
     from salsa_core.descriptor.checkpoint import load_checkpoint
     from salsa_core.train.export import export_weights
 
     if not Path(train_state).is_file():
-        raise FileNotFoundError(f"training state {train_state} not found")
+        raise FileNotFoundError(f"{train_state} not found; give a training state (salsa fit-pca output) or a model checkpoint")
     argv = ["salsa", "export-weights", train_state, "--out", out] + [part for path in evaluations for part in ("--evaluation", path)]
     written = export_weights(train_state, out, evaluations, command=_command_line(*argv))
     loaded = load_checkpoint(written)

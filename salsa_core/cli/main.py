@@ -159,11 +159,11 @@ def fit_pca(
 
 @app.command("export-weights")
 def export_weights(
-    train_state: Path = typer.Argument(..., help="PCA-fitted training state (salsa fit-pca output)"),
+    train_state: Path = typer.Argument(..., help="PCA-fitted training state (salsa fit-pca output), or a model checkpoint whose figures the --evaluation results replace"),
     out: Path = typer.Option(..., "--out", help="model checkpoint to write (salsa_core/weights/salsa.pt is the one the package loads by default)"),
     evaluations: Optional[List[Path]] = typer.Option(None, "--evaluation", help="retrieval.json of a salsa evaluate run, stored in the metadata (repeatable)"),
 ) -> None:
-    """Write a trained model as the compact float16 checkpoint the pipeline and node load."""
+    """Write a trained model as the compact float16 checkpoint the pipeline and node load (or store newer figures in one)."""
     from salsa_core.cli.commands import run_export_weights
 
     _guard(lambda: run_export_weights(train_state, out, evaluations or []))

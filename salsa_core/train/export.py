@@ -5,7 +5,9 @@ whose floating-point weights are stored in float16 (half the size; they are wide
 when loaded) and whose metadata carries the data recipe, the training seed, the preprocessing,
 the commands that made it and the evaluation figures of ``salsa evaluate`` runs. Weights
 fine-tuned in stages (each run's ``init_weights`` the previous run's) carry every stage's recipe,
-command and training config.
+command and training config. A model checkpoint given instead of a training state (e.g. the
+shipped weights, evaluated again after a change to the evaluation) keeps its weights and record
+and gets the new figures.
 """
 
 from __future__ import annotations
@@ -13,13 +15,14 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from datetime import datetime, timezone
 from pathlib import Path
 
 import torch
 
 from salsa_core.descriptor.checkpoint import CheckpointError, CheckpointMetadata, load_checkpoint, save_checkpoint
-from salsa_core.train.checkpoint import TrainState, TrainStateError, load_train_state, load_trained_model
+from salsa_core.train.checkpoint import TRAIN_STATE_FORMAT, TrainState, TrainStateError, load_train_state, load_trained_model
 
 logger = logging.getLogger(__name__)
 
@@ -27,7 +30,10 @@ _FIGURES = ("R@1_5m", "R@5_5m", "R@1_20m", "R@5_20m", "MRR", "F1max")
 
 
 def evaluation_figures(results: Path) -> dict[str, float]:
-    """``{sequence/descriptor/figure: value}`` from a ``retrieval.json`` written by ``salsa evaluate``.
+    """``{set/descriptor/figure: value}`` from a ``retrieval.json`` written by ``salsa evaluate``.
+
+    The set is the name of the folder the file lies in (``salsa evaluate --out DIR``, e.g.
+    ``hku2_livox_merged4_livox_config``), which tells apart runs of one sequence with other options.
 
     Raises:
         FileNotFoundError: no such file.
@@ -43,7 +49,24 @@ def evaluation_figures(results: Path) -> dict[str, float]:
     for row in data["rows"]:
         for name in _FIGURES:
             if name in row:
-                figures[f"{data['sequence']}/{row['descriptor']}/{name}"] = float(row[name])
+                figures[f"{results.resolve().parent.name}/{row['descriptor']}/{name}"] = float(row[name])
+    return figures
+
+
+def _all_figures(evaluations: Sequence[Path]) -> dict[str, float]:
+    """The figures of every ``retrieval.json`` in ``evaluations``, none overwritten.
+
+    Raises:
+        ValueError: two files lie in folders of one name (their sets would collide).
+    """
+    figures: dict[str, float] = {}
+    seen: dict[str, Path] = {}
+    for path in evaluations:
+        name = Path(path).resolve().parent.name
+        if name in seen:
+            raise ValueError(f"{path} and {seen[name]} both lie in a folder named {name!r}; give each salsa evaluate run its own --out folder name")
+        seen[name] = Path(path)
+        figures.update(evaluation_figures(path))
     return figures
 
 
@@ -122,25 +145,39 @@ def _lineage(start: str | None, train_state: str | Path) -> Lineage:
     return Lineage(clauses, commands, train_configs)
 
 
+def _is_train_state(path: str | Path) -> bool:
+    """Whether ``path`` holds a training state (rather than a model checkpoint or anything else)."""
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # torch raises several types for foreign or corrupt files; the loaders say why
+        return False
+    return isinstance(payload, dict) and payload.get("format") == TRAIN_STATE_FORMAT
+
+
 def export_weights(train_state: str | Path, out: str | Path, evaluations: Sequence[Path] = (), command: str = "") -> Path:
     """Write the model of ``train_state`` as a float16 model checkpoint at ``out``.
 
     Args:
-        train_state: a training state whose PCA was fitted (``salsa fit-pca`` output).
+        train_state: a training state whose PCA was fitted (``salsa fit-pca`` output), or a model
+            checkpoint, whose weights, training record and preprocessing are then kept as they are,
+            its figures replaced by those of ``evaluations`` and the date of that in
+            ``extra["evaluated"]``.
         out: the checkpoint to write (the shipped one is ``salsa_core/weights/salsa.pt``).
         evaluations: ``retrieval.json`` files whose figures go into the metadata.
         command: the export command line, appended to the training and PCA commands.
 
     Raises:
-        TrainStateError: ``train_state`` is not a SALSA training state, or its PCA was never fitted.
+        TrainStateError: ``train_state`` is neither a SALSA training state nor a model checkpoint,
+            or its PCA was never fitted.
+        ValueError: a model checkpoint given without ``evaluations``, or two evaluations of one set name.
     """
+    figures = _all_figures(evaluations)
+    if not _is_train_state(train_state):
+        return _reevaluated(train_state, out, figures, command)
     model, state = load_trained_model(train_state)
     pca = state.metadata.get("pca")
     if not pca:
         raise TrainStateError(f"{train_state} has no fitted PCA; run salsa fit-pca on it first")
-    figures: dict[str, float] = {}
-    for path in evaluations:
-        figures.update(evaluation_figures(path))
     lineage = _lineage(state.train_config.get("init_weights"), train_state)
     trained_on = "; ".join([_describe_recipe(state), *lineage.clauses])
     commands = [*lineage.commands, state.metadata.get("command", ""), pca.get("command", ""), command]
@@ -161,3 +198,21 @@ def export_weights(train_state: str | Path, out: str | Path, evaluations: Sequen
         },
     )
     return save_checkpoint(out, model.half(), metadata)
+
+
+def _reevaluated(weights: str | Path, out: str | Path, figures: dict[str, float], command: str) -> Path:
+    """The model checkpoint ``weights`` written to ``out`` with ``figures`` as its evaluation."""
+    try:
+        loaded = load_checkpoint(weights)
+    except CheckpointError as error:
+        raise TrainStateError(f"{weights} is neither a SALSA training state nor a model checkpoint: {error}") from None
+    if not figures:
+        raise ValueError(f"{weights} is a model checkpoint: give the --evaluation results that replace its figures")
+    metadata = loaded.metadata
+    metadata = replace(
+        metadata,
+        evaluation=figures,
+        command=" && ".join(c for c in (metadata.command, command) if c),
+        extra={**metadata.extra, "evaluated": datetime.now(timezone.utc).isoformat(timespec="seconds")},
+    )
+    return save_checkpoint(out, loaded.model.half(), metadata)
