@@ -179,6 +179,25 @@ def test_export_weights_of_the_fitted_checkpoint(trained, toy_kitti, tmp_path):
     assert unevaluated.exit_code == 2 and "--evaluation" in unevaluated.output
 
 
+def test_fit_pca_refits_exported_weights_on_their_recorded_data(trained, tmp_path):
+    exported = tmp_path / "salsa.pt"
+    assert salsa("export-weights", trained["pca"], "--out", exported).exit_code == 0
+    result = salsa("fit-pca", exported, "--out", tmp_path / "refit.pt")
+    assert result.exit_code == 0 and "fitted on" in result.output, result.output
+    from salsa_core.descriptor.checkpoint import load_checkpoint
+
+    refit = load_checkpoint(tmp_path / "refit.pt").metadata
+    assert refit.command.endswith(f"salsa fit-pca {exported} --out {tmp_path / 'refit.pt'}") and refit.extra["pca"]["num_descriptors"] > 0
+    from dataclasses import replace
+
+    from salsa_core.descriptor.checkpoint import save_checkpoint
+
+    loaded = load_checkpoint(exported)
+    save_checkpoint(tmp_path / "bare.pt", loaded.model, replace(loaded.metadata, extra={}))
+    bare = salsa("fit-pca", tmp_path / "bare.pt", "--out", tmp_path / "x.pt")
+    assert bare.exit_code == 2 and "--config" in bare.output
+
+
 def test_fine_tune_from_exported_weights(trained, tmp_path):
     exported = tmp_path / "salsa.pt"
     assert salsa("export-weights", trained["pca"], "--out", exported).exit_code == 0

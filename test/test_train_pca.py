@@ -54,3 +54,32 @@ def test_fit_pca_needs_more_frames_than_dimensions(setup, tmp_path):
     _, _, path, _ = setup
     with pytest.raises(ValueError, match="needs more than 6 frames"):
         fit_pca(path, TrainingSet([toy_sequence(0, scans=6)]), tmp_path / "pca.pt")
+
+
+def test_fit_pca_refits_model_weights_on_new_data(setup, tmp_path):
+    """Model weights (e.g. the shipped ones) refitted on other data: only the whitening changes,
+    the record is kept and extended, figures measured with the old whitening are dropped."""
+    from salsa_core.descriptor.checkpoint import CheckpointMetadata, load_checkpoint, save_checkpoint
+
+    config, model, _, training_set = setup
+    model.pca.fit(describe_frames(model, training_set, np.arange(16), config.preprocess, 8))
+    metadata = CheckpointMetadata(trained_on="toy", command="salsa train", evaluation={"toy/salsa/R@1_5m": 0.5}, pca_fitted=True,
+                                  preprocess=config.preprocess.model_dump(), extra={"weights_dtype": "float16"})
+    weights = save_checkpoint(tmp_path / "salsa.pt", model.half(), metadata)
+    other = TrainingSet([toy_sequence(2, scans=8), toy_sequence(3, scans=8)])
+    fit = fit_pca(weights, other, tmp_path / "refit.pt", batch_size=8, command="salsa fit-pca salsa.pt")
+    before, after = torch.load(weights, weights_only=True), torch.load(fit.checkpoint, weights_only=True)
+    assert after["format"] == before["format"] and fit.num_descriptors == 16
+    assert {v.dtype for v in after["state_dict"].values() if v.is_floating_point()} == {torch.float16}
+    pca_keys = {"pca.weight", "pca.bias"}
+    assert all(torch.equal(before["state_dict"][k], after["state_dict"][k]) for k in before["state_dict"] if k not in pca_keys)
+    assert not torch.equal(before["state_dict"]["pca.weight"], after["state_dict"]["pca.weight"])
+    refit = load_checkpoint(fit.checkpoint)
+    assert refit.metadata.command == "salsa train && salsa fit-pca salsa.pt" and refit.metadata.evaluation == {}
+    assert refit.metadata.trained_on == "toy" and refit.metadata.extra["pca"]["num_descriptors"] == 16
+    raw = describe_frames(refit.model, other, np.arange(16), config.preprocess, 8)
+    projected = F.linear(torch.from_numpy(raw).double(), refit.model.pca.weight.double(), refit.model.pca.bias.double()).numpy()
+    np.testing.assert_allclose(np.cov(projected.T), np.eye(6), atol=0.05)  # whitened on the new data (float16 weights)
+    (tmp_path / "junk.pt").write_bytes(b"no")
+    with pytest.raises(ValueError, match="neither"):
+        fit_pca(tmp_path / "junk.pt", other, tmp_path / "x.pt")

@@ -253,6 +253,20 @@ def run_train(
     return result
 
 
+def _own_training_config(checkpoint: Path):
+    """The training config ``checkpoint`` records: a training state's own, or the last stage's of a model checkpoint."""
+    from salsa_core.config.train import TrainConfig
+    from salsa_core.descriptor.checkpoint import load_checkpoint
+    from salsa_core.train.checkpoint import is_train_state, load_train_state
+
+    if is_train_state(checkpoint):
+        return TrainConfig.model_validate(load_train_state(checkpoint).train_config)
+    recorded = load_checkpoint(checkpoint).metadata.extra.get("train_config")
+    if not recorded:
+        raise CommandError(f"{checkpoint} records no training data recipe; give --config with the data to fit the PCA on")
+    return TrainConfig.model_validate(recorded)
+
+
 def run_fit_pca(
     checkpoint: Path,
     config_path: Path | None,
@@ -264,9 +278,7 @@ def run_fit_pca(
     batch_size: int,
     device: str | None,
 ):
-    """Fit the PCA whitening of a training checkpoint on its training data; write ``out``."""
-    from salsa_core.config.train import TrainConfig
-    from salsa_core.train.checkpoint import load_train_state
+    """Fit the PCA whitening of a training state or model checkpoint on training data; write ``out``."""
     from salsa_core.train.pca import fit_pca
     from salsa_core.train.sources import build_training_set
 
@@ -277,7 +289,7 @@ def run_fit_pca(
     else:
         if bags:
             raise CommandError("--bag needs --config (the bags are added to that config's data recipe)")
-        config = TrainConfig.model_validate(load_train_state(checkpoint).train_config)
+        config = _own_training_config(checkpoint)
         logger.info("data recipe from the checkpoint's own training config")
     argv = ["salsa", "fit-pca", checkpoint, "--out", out] + (["--config", config_path] if config_path else [])
     argv += [part for bag in bags for part in ("--bag", bag)] + [part for ref in references for part in ("--reference", ref)]

@@ -141,8 +141,8 @@ def train(
 
 @app.command("fit-pca")
 def fit_pca(
-    checkpoint: Path = typer.Argument(..., help="training checkpoint (e.g. RUN/checkpoints/final.pt)"),
-    out: Path = typer.Option(..., "--out", help="new checkpoint with the fitted PCA (usable as salsa.checkpoint)"),
+    checkpoint: Path = typer.Argument(..., help="training checkpoint (e.g. RUN/checkpoints/final.pt), or model weights (e.g. salsa_core/weights/salsa.pt) to refit on your own data"),
+    out: Path = typer.Option(..., "--out", help="new checkpoint with the fitted PCA (usable as salsa.checkpoint; model weights give model weights)"),
     config: Optional[Path] = typer.Option(None, "--config", help="training YAML whose data: the PCA is fitted on (default: the checkpoint's own recipe)"),
     bags: Optional[List[Path]] = typer.Option(None, "--bag", help=_BAG_HELP),
     references: Optional[List[Path]] = typer.Option(None, "--reference", help="TUM reference of each --bag, in order"),

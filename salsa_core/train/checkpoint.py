@@ -93,6 +93,15 @@ def save_train_state(path: str | Path, state: TrainState) -> Path:
     return path
 
 
+def is_train_state(path: str | Path) -> bool:
+    """Whether ``path`` holds a training state (rather than a model checkpoint or anything else)."""
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception:  # torch raises several types for missing, foreign or corrupt files; the loaders say why
+        return False
+    return isinstance(payload, dict) and payload.get("format") == TRAIN_STATE_FORMAT
+
+
 def load_train_state(path: str | Path, map_location: str | torch.device = "cpu") -> TrainState:
     """Read a training state written by :func:`save_train_state`.
 

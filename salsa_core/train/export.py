@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 
 from salsa_core.descriptor.checkpoint import CheckpointError, CheckpointMetadata, load_checkpoint, save_checkpoint
-from salsa_core.train.checkpoint import TRAIN_STATE_FORMAT, TrainState, TrainStateError, load_train_state, load_trained_model
+from salsa_core.train.checkpoint import TrainState, TrainStateError, is_train_state, load_train_state, load_trained_model
 
 logger = logging.getLogger(__name__)
 
@@ -145,15 +145,6 @@ def _lineage(start: str | None, train_state: str | Path) -> Lineage:
     return Lineage(clauses, commands, train_configs)
 
 
-def _is_train_state(path: str | Path) -> bool:
-    """Whether ``path`` holds a training state (rather than a model checkpoint or anything else)."""
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception:  # torch raises several types for foreign or corrupt files; the loaders say why
-        return False
-    return isinstance(payload, dict) and payload.get("format") == TRAIN_STATE_FORMAT
-
-
 def export_weights(train_state: str | Path, out: str | Path, evaluations: Sequence[Path] = (), command: str = "") -> Path:
     """Write the model of ``train_state`` as a float16 model checkpoint at ``out``.
 
@@ -172,7 +163,7 @@ def export_weights(train_state: str | Path, out: str | Path, evaluations: Sequen
         ValueError: a model checkpoint given without ``evaluations``, or two evaluations of one set name.
     """
     figures = _all_figures(evaluations)
-    if not _is_train_state(train_state):
+    if not is_train_state(train_state):
         return _reevaluated(train_state, out, figures, command)
     model, state = load_trained_model(train_state)
     pca = state.metadata.get("pca")

@@ -11,8 +11,9 @@ import torch
 from torch import nn
 
 from salsa_core.config.train import TrainConfig, TrainPreprocessConfig
+from salsa_core.descriptor.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from salsa_core.train.batches import describe_frames
-from salsa_core.train.checkpoint import load_trained_model, save_train_state
+from salsa_core.train.checkpoint import TrainStateError, is_train_state, load_trained_model, save_train_state
 from salsa_core.train.datasets import TrainingSet
 
 logger = logging.getLogger(__name__)
@@ -80,18 +81,44 @@ def fit_pca(
     device: str = "cpu",
     command: str = "",
 ) -> PcaFit:
-    """Load a training checkpoint, fit its model's PCA on ``training_set``, write the result to ``out``.
+    """Load a trained model, fit its PCA on ``training_set``, write the result to ``out``.
 
-    The written file is a training state like the input with the fitted PCA in its model
-    weights and ``metadata["pca"]`` describing the fit (frames, data and ``command``).
+    ``checkpoint`` is a training state or a model checkpoint (e.g. the shipped weights, refitted
+    on the user's own sensor data without training). A training state gives a training state like
+    it, with the fitted PCA in its model weights and ``metadata["pca"]`` describing the fit
+    (frames, data and ``command``). A model checkpoint gives a float16 model checkpoint with the
+    same training record, ``extra["pca"]`` describing the new fit, ``command`` appended, and no
+    evaluation figures (they were measured with the old whitening).
 
     Raises:
-        TrainStateError: ``checkpoint`` is not a training state of a SALSA model.
+        TrainStateError: ``checkpoint`` is neither a training state of a SALSA model nor a model checkpoint.
         ValueError: too few frames.
     """
+    if not is_train_state(checkpoint):
+        return _fit_model_checkpoint_pca(checkpoint, training_set, out, max_frames, batch_size, device, command)
     model, state = load_trained_model(checkpoint)
     preprocess = TrainConfig.model_validate(state.train_config).preprocess
     fit = fit_model_pca(model, training_set, preprocess, max_frames, batch_size, device)
     metadata = {**state.metadata, "pca": {"num_descriptors": fit.num_descriptors, "data": training_set.describe(), "command": command}}
     written = save_train_state(out, replace(state, model_state={k: v.cpu() for k, v in model.state_dict().items()}, metadata=metadata))
+    return replace(fit, checkpoint=written)
+
+
+def _fit_model_checkpoint_pca(checkpoint, training_set, out, max_frames, batch_size, device, command) -> PcaFit:
+    """:func:`fit_pca` of a model checkpoint."""
+    try:
+        loaded = load_checkpoint(checkpoint)
+    except CheckpointError as error:
+        raise TrainStateError(f"{checkpoint} is neither a SALSA training state nor a model checkpoint: {error}") from None
+    preprocess = TrainPreprocessConfig.model_validate(loaded.metadata.preprocess)
+    fit = fit_model_pca(loaded.model, training_set, preprocess, max_frames, batch_size, device)
+    record = {"num_descriptors": fit.num_descriptors, "data": training_set.describe(), "command": command}
+    metadata = replace(
+        loaded.metadata,
+        command=" && ".join(c for c in (loaded.metadata.command, command) if c),
+        evaluation={},
+        pca_fitted=True,
+        extra={**loaded.metadata.extra, "pca": record},
+    )
+    written = save_checkpoint(out, loaded.model.cpu().half(), metadata)
     return replace(fit, checkpoint=written)
