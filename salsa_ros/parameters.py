@@ -264,9 +264,10 @@ def parameters_yaml(
         source: the pipeline YAML file ``pipeline`` was read from, named in the header.
         file_name: where the file is written, named in the header's usage line.
     """
-    values = {spec.name: spec.default for spec in node_specs()} | config_values(pipeline, pipeline_specs())
+    node_params, pipeline_params = node_specs(), pipeline_specs()
+    values = {spec.name: spec.default for spec in node_params} | config_values(pipeline, pipeline_params)
     nested: dict[str, Any] = {}
-    for spec in node_specs() + pipeline_specs():
+    for spec in node_params + pipeline_params:
         level = nested
         for key in spec.path[:-1]:
             level = level.setdefault(key, {})

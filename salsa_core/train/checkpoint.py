@@ -15,6 +15,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from salsa_core.descriptor.checkpoint import CheckpointError, LoadedCheckpoint, load_checkpoint
 from salsa_core.descriptor.model import SalsaModel, SalsaModelConfig
 
 logger = logging.getLogger(__name__)
@@ -100,6 +101,25 @@ def is_train_state(path: str | Path) -> bool:
     except Exception:  # torch raises several types for missing, foreign or corrupt files; the loaders say why
         return False
     return isinstance(payload, dict) and payload.get("format") == TRAIN_STATE_FORMAT
+
+
+def load_model_weights(path: str | Path) -> LoadedCheckpoint:
+    """The model checkpoint at ``path``, for a command that takes a training state or model weights
+    and found no training state there.
+
+    Raises:
+        FileNotFoundError: no such file.
+        TrainStateError: not a model checkpoint either (the loader's reason included).
+    """
+    try:
+        return load_checkpoint(path)
+    except CheckpointError as error:
+        raise TrainStateError(f"{path} is neither a SALSA training state nor a model checkpoint: {error}") from None
+
+
+def chain_commands(*commands: str) -> str:
+    """The command lines that made a checkpoint, in order, joined by `` && `` (empty ones left out)."""
+    return " && ".join(command for command in commands if command)
 
 
 def load_train_state(path: str | Path, map_location: str | torch.device = "cpu") -> TrainState:

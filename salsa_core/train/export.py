@@ -22,11 +22,24 @@ from pathlib import Path
 import torch
 
 from salsa_core.descriptor.checkpoint import CheckpointError, CheckpointMetadata, load_checkpoint, save_checkpoint
-from salsa_core.train.checkpoint import TrainState, TrainStateError, is_train_state, load_train_state, load_trained_model
+from salsa_core.train.checkpoint import (
+    TrainState,
+    TrainStateError,
+    chain_commands,
+    is_train_state,
+    load_model_weights,
+    load_train_state,
+    load_trained_model,
+)
 
 logger = logging.getLogger(__name__)
 
 _FIGURES = ("R@1_5m", "R@5_5m", "R@1_20m", "R@5_20m", "MRR", "F1max")
+
+
+def _set_name(results: Path) -> str:
+    """The set a ``retrieval.json`` belongs to: the name of its folder (``salsa evaluate --out DIR``)."""
+    return Path(results).resolve().parent.name
 
 
 def evaluation_figures(results: Path) -> dict[str, float]:
@@ -49,7 +62,7 @@ def evaluation_figures(results: Path) -> dict[str, float]:
     for row in data["rows"]:
         for name in _FIGURES:
             if name in row:
-                figures[f"{results.resolve().parent.name}/{row['descriptor']}/{name}"] = float(row[name])
+                figures[f"{_set_name(results)}/{row['descriptor']}/{name}"] = float(row[name])
     return figures
 
 
@@ -62,7 +75,7 @@ def _all_figures(evaluations: Sequence[Path]) -> dict[str, float]:
     figures: dict[str, float] = {}
     seen: dict[str, Path] = {}
     for path in evaluations:
-        name = Path(path).resolve().parent.name
+        name = _set_name(path)
         if name in seen:
             raise ValueError(f"{path} and {seen[name]} both lie in a folder named {name!r}; give each salsa evaluate run its own --out folder name")
         seen[name] = Path(path)
@@ -174,7 +187,7 @@ def export_weights(train_state: str | Path, out: str | Path, evaluations: Sequen
     commands = [*lineage.commands, state.metadata.get("command", ""), pca.get("command", ""), command]
     metadata = CheckpointMetadata(
         trained_on=trained_on,
-        command=" && ".join(c for c in commands if c),
+        command=chain_commands(*commands),
         evaluation=figures,
         pca_fitted=True,
         preprocess=dict(state.train_config.get("preprocess", {})),
@@ -193,17 +206,13 @@ def export_weights(train_state: str | Path, out: str | Path, evaluations: Sequen
 
 def _reevaluated(weights: str | Path, out: str | Path, figures: dict[str, float], command: str) -> Path:
     """The model checkpoint ``weights`` written to ``out`` with ``figures`` as its evaluation."""
-    try:
-        loaded = load_checkpoint(weights)
-    except CheckpointError as error:
-        raise TrainStateError(f"{weights} is neither a SALSA training state nor a model checkpoint: {error}") from None
+    loaded = load_model_weights(weights)
     if not figures:
         raise ValueError(f"{weights} is a model checkpoint: give the --evaluation results that replace its figures")
-    metadata = loaded.metadata
     metadata = replace(
-        metadata,
+        loaded.metadata,
         evaluation=figures,
-        command=" && ".join(c for c in (metadata.command, command) if c),
-        extra={**metadata.extra, "evaluated": datetime.now(timezone.utc).isoformat(timespec="seconds")},
+        command=chain_commands(loaded.metadata.command, command),
+        extra={**loaded.metadata.extra, "evaluated": datetime.now(timezone.utc).isoformat(timespec="seconds")},
     )
     return save_checkpoint(out, loaded.model.half(), metadata)

@@ -11,9 +11,9 @@ import torch
 from torch import nn
 
 from salsa_core.config.train import TrainConfig, TrainPreprocessConfig
-from salsa_core.descriptor.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from salsa_core.descriptor.checkpoint import save_checkpoint
 from salsa_core.train.batches import describe_frames
-from salsa_core.train.checkpoint import TrainStateError, is_train_state, load_trained_model, save_train_state
+from salsa_core.train.checkpoint import chain_commands, is_train_state, load_model_weights, load_trained_model, save_train_state
 from salsa_core.train.datasets import TrainingSet
 
 logger = logging.getLogger(__name__)
@@ -106,16 +106,13 @@ def fit_pca(
 
 def _fit_model_checkpoint_pca(checkpoint, training_set, out, max_frames, batch_size, device, command) -> PcaFit:
     """:func:`fit_pca` of a model checkpoint."""
-    try:
-        loaded = load_checkpoint(checkpoint)
-    except CheckpointError as error:
-        raise TrainStateError(f"{checkpoint} is neither a SALSA training state nor a model checkpoint: {error}") from None
+    loaded = load_model_weights(checkpoint)
     preprocess = TrainPreprocessConfig.model_validate(loaded.metadata.preprocess)
     fit = fit_model_pca(loaded.model, training_set, preprocess, max_frames, batch_size, device)
     record = {"num_descriptors": fit.num_descriptors, "data": training_set.describe(), "command": command}
     metadata = replace(
         loaded.metadata,
-        command=" && ".join(c for c in (loaded.metadata.command, command) if c),
+        command=chain_commands(loaded.metadata.command, command),
         evaluation={},
         pca_fitted=True,
         extra={**loaded.metadata.extra, "pca": record},

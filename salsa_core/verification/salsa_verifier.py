@@ -98,7 +98,7 @@ def score_through_views(scorer: SpectralGV, query: SalsaDescriptor, yaws: Sequen
         correspondences.append(result.num_correspondences)
         for i in indices:
             views[i] = view
-    return ViewScores(views, SpectralGVResult(scores, distances, min(correspondences, default=0), scorer.config.nearest_score_ratio, scorer.config.nearest_max_offset_m))
+    return ViewScores(views, scorer.result(scores, distances, min(correspondences, default=0)))
 
 
 class SalsaVerifier:

@@ -163,6 +163,10 @@ class SpectralGV:
     def __init__(self, config: SpectralGVConfig | None = None):
         self.config = config or SpectralGVConfig()
 
+    def result(self, scores: np.ndarray, distances_m: np.ndarray, num_correspondences: int) -> SpectralGVResult:
+        """A result of this scorer: the given (B,) scores, (B,) distances (m) and N, with its ranking settings."""
+        return SpectralGVResult(scores, distances_m, num_correspondences, self.config.nearest_score_ratio, self.config.nearest_max_offset_m)
+
     def score(
         self,
         query_keypoints: np.ndarray,
@@ -191,7 +195,7 @@ class SpectralGV:
         keep = uniform_subsample(len(query_keypoints), config.num_points, rng)
         n = int(keep.shape[0])
         if n == 0:
-            return SpectralGVResult(scores, distances, 0, config.nearest_score_ratio, config.nearest_max_offset_m)
+            return self.result(scores, distances, 0)
         query_points = torch.from_numpy(np.asarray(query_keypoints, dtype=np.float32)[keep])
         features = normalize_features(query_features[keep])
         query_distances = _scaled_distances(query_points[None], config.distance_m)[0]  # (N, N)
@@ -214,5 +218,5 @@ class SpectralGV:
             for (index, matched_points), value, weights in zip(block, block_scores.tolist(), vectors.numpy()):
                 scores[index] = value
                 distances[index] = _sensor_distance(query_points.numpy(), matched_points, weights, config.pose_weight_ratio)
-        return SpectralGVResult(scores, distances, n, config.nearest_score_ratio, config.nearest_max_offset_m)
+        return self.result(scores, distances, n)
 
