@@ -116,6 +116,33 @@ def test_evaluate_a_simulated_drive_with_scan_context(tmp_path):
         assert (tmp_path / figure).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_evaluate_verify_runs_the_pipelines_verifier_on_every_query_scan(tmp_path):
+    common = ["evaluate", "--sim-preset", "corridor", *TINY_SIM, "--descriptor", "scan_context", "--map-duration", 50, "--verify"]
+    result = salsa(*common, "--out", tmp_path / "default")
+    assert result.exit_code == 0, result.output
+    assert "| scan_context verified |" in result.output and "database.top_k = 5" in result.output
+    written = json.loads((tmp_path / "default" / "retrieval.json").read_text())
+    (verified,) = written["verified"]
+    with (tmp_path / "default" / "verified.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert len(rows) == verified["query_scans"] == 136 - 50  # every scan after the first 50 s, revisit or not
+    assert sum(float(r["nearest_map_m"]) <= 5.0 for r in rows) == verified["revisits"] == written["rows"][0]["queries"]
+    # 16 x 256 beams leave fewer than icp_gates.min_correspondences (500) ICP inliers: nothing passes.
+    assert verified["accepted"] == 0 and {r["first_rejection"] for r in rows} == {"min_correspondences"}
+
+    gates = tmp_path / "gates.yaml"
+    gates.write_text("icp_gates:\n  min_correspondences: 100\n")
+    lowered = salsa(*common, "--config", gates, "--out", tmp_path / "lowered")
+    assert lowered.exit_code == 0, lowered.output
+    (verified,) = json.loads((tmp_path / "lowered" / "retrieval.json").read_text())["verified"]
+    with (tmp_path / "lowered" / "verified.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    first_accepted = [r for r in rows if r["accepted_scan"] != "-1"]
+    assert verified["accepted"] >= len(first_accepted) > 0  # the config's gates reach the verifier
+    assert verified["wrong"] >= sum(r["wrong"] == "1" for r in first_accepted)
+    assert round(verified["closed"] * verified["revisits"]) >= sum(r["wrong"] == "0" and float(r["nearest_map_m"]) <= 5.0 for r in first_accepted)
+
+
 def test_evaluate_a_bag_with_its_reference_matches_the_simulation(sim_dir, tmp_path):
     direct = salsa("evaluate", "--sim-preset", "corridor", *TINY_SIM, "--descriptor", "scan_context", "--map-duration", 50, "--out", tmp_path / "sim")
     bagged = salsa("evaluate", sim_dir / "bag", "--reference", sim_dir / "ground_truth.tum", "--descriptor", "scan_context", "--map-duration", 50, "--out", tmp_path / "bag")

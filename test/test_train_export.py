@@ -178,3 +178,15 @@ def test_export_follows_a_chain_of_fine_tuning_runs_to_the_first(fitted, tmp_pat
     assert meta4.trained_on.startswith("toy3 (8 scans)") and f"starting from {exported} ({meta.trained_on})" in meta4.trained_on
     assert meta4.command.startswith(meta.command + " && salsa train --config stage4.yaml")
     assert meta4.extra["earlier_train_configs"] == [*meta.extra["earlier_train_configs"], meta.extra["train_config"]]
+
+
+def test_verified_loop_figures_are_read_with_the_retrieval_ones(tmp_path):
+    results = _retrieval_json(tmp_path / "world101", 90.0)
+    data = json.loads(results.read_text())
+    data["verified"] = [{"sequence": "w", "descriptor": "salsa verified", "query_scans": 300, "revisits": 159, "closed": 0.95, "accepted": 151, "wrong": 0,
+                         "pose_error_median_m": 0.05, "pose_error_median_deg": 0.1}]
+    results.write_text(json.dumps(data))
+    figures = evaluation_figures(results)
+    assert figures["world101/salsa verified/closed"] == 0.95 and figures["world101/salsa verified/wrong"] == 0.0
+    assert figures["world101/salsa verified/revisits"] == 159.0 and figures["world101/salsa verified/accepted"] == 151.0
+    assert "world101/salsa/R@1_5m" in figures

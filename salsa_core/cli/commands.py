@@ -425,21 +425,32 @@ def run_evaluate(
     map_duration_s: float,
     exclusion_s: float,
     out: Path | None,
+    verify: bool = False,
 ) -> dict:
     """Recall@1/5 at 5 and 20 m, MRR and F1max of each descriptor on ``sequence``; prints the
     table and, when ``out`` is given, writes ``out/retrieval.json``, ``out/retrieval.csv``,
     ``out/queries.csv`` (one row per query and descriptor), ``out/recall_curve.png`` and
-    ``out/precision_recall.png``."""
-    from salsa_core.factories import make_extractor
+    ``out/precision_recall.png``. With ``verify`` also the loops the pipeline's verifier
+    accepts per query scan (salsa_core.eval.verified_loops): a second table, ``verified`` in
+    retrieval.json and ``out/verified.csv``."""
+    from salsa_core.eval.retrieval import split_by_time
+    from salsa_core.eval.verified_loops import VERIFIED_QUERY_FIELDS, format_verified_table, verify_map_queries
+    from salsa_core.factories import make_extractor, make_verifier
     from salsa_core.train.evaluate import SpectralGVReranking, evaluate_descriptors, format_table
 
     overrides: dict[str, Any] = {"salsa": {"checkpoint": str(checkpoint)}} if checkpoint is not None else {}
     base = load_config(config_path, overrides)
-    evaluations, notes = [], []
+    evaluations, verified, notes = [], [], []
     options = {"map_duration_s": map_duration_s, "exclusion_s": exclusion_s}
     for name in descriptors:
-        extractor = make_extractor(base.model_copy(update={"descriptor": name}))
-        per_scan = _descriptors(sequence, extractor, salsa=name == "salsa", keep_local=rerank)
+        config = base.model_copy(update={"descriptor": name})
+        extractor = make_extractor(config)
+        per_scan = _descriptors(sequence, extractor, salsa=name == "salsa", keep_local=rerank or verify)
+        if verify:
+            verified.append(verify_map_queries(
+                per_scan, sequence, split_by_time(sequence.stamps, map_duration_s), make_verifier(config),
+                f"{name} verified", database=config.database, keyframes=config.keyframes,
+            ))
         if name == "salsa":
             notes.append(salsa_weights_note(extractor))
             evaluations.append(evaluate_descriptors(per_scan, sequence, name, **options))
@@ -469,6 +480,13 @@ def run_evaluate(
     typer.echo(f"{sequence.name}: {len(sequence)} scans, map = first {map_duration_s:g} s, F1max exclusion window {exclusion_s:g} s")
     typer.echo(table)
     typer.echo("(R@k_Xm: Recall@k, a map scan within X m among the top k; MRR at 5 m; F1max of sequential top-1 retrieval; all in %)")
+    if verified:
+        typer.echo(format_verified_table(verified))
+        typer.echo(
+            f"(the pipeline's verifier on its database.top_k = {base.database.top_k} candidates of every query scan, the map "
+            "as another session: revisits = query scans with a map scan within 5 m, closed = those with an accepted loop "
+            "within 2 m / 5 deg of the true relative pose, in %; wrong = accepted loops beyond that; pose error medians of the right ones)"
+        )
     for note in notes:
         typer.echo(f"note: {note}")
     results = {
@@ -479,9 +497,13 @@ def run_evaluate(
         "rows": [e.row() for e in evaluations],
         "notes": notes,
     }
+    if verified:
+        results["verified"] = [v.row() for v in verified]
     if out is not None:
         _write_results(Path(out), results, evaluations, sequence, map_duration_s)
-        typer.echo(f"results in {out}/ (retrieval.json, retrieval.csv, queries.csv, recall_curve.png, precision_recall.png)")
+        if verified:
+            _write_csv(Path(out) / "verified.csv", [row for v in verified for row in v.query_rows()], list(VERIFIED_QUERY_FIELDS))
+        typer.echo(f"results in {out}/ (retrieval.json, retrieval.csv, queries.csv{', verified.csv' if verified else ''}, recall_curve.png, precision_recall.png)")
     return results
 
 

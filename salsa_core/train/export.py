@@ -35,6 +35,8 @@ from salsa_core.train.checkpoint import (
 logger = logging.getLogger(__name__)
 
 _FIGURES = ("R@1_5m", "R@5_5m", "R@1_20m", "R@5_20m", "MRR", "F1max")
+_VERIFIED_FIGURES = ("revisits", "closed", "accepted", "wrong")
+"""Of ``salsa evaluate --verify``'s rows (salsa_core.eval.verified_loops.VerifiedLoops.row)."""
 
 
 def _set_name(results: Path) -> str:
@@ -63,6 +65,9 @@ def evaluation_figures(results: Path) -> dict[str, float]:
         for name in _FIGURES:
             if name in row:
                 figures[f"{_set_name(results)}/{row['descriptor']}/{name}"] = float(row[name])
+    for row in data.get("verified", []):
+        for name in _VERIFIED_FIGURES:
+            figures[f"{_set_name(results)}/{row['descriptor']}/{name}"] = float(row[name])
     return figures
 
 
