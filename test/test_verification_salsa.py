@@ -201,3 +201,25 @@ def test_a_candidate_is_verified_through_the_query_view_it_was_retrieved_through
     (through_seen,) = SalsaVerifier().verify(query, [(match, candidate(50, 3, yaw_rad=0.0))])
     assert not through_seen.accepted
     assert through_seen.scores["sgv_score"] < through_turned.scores["sgv_score"]
+
+
+def test_icp_from_the_view_yaw_takes_over_where_ransac_fails_and_the_icp_gates_still_decide(world):
+    """Local features that match nothing (every query feature random): RANSAC fails its gates.
+    With ``icp_when_ransac_fails`` ICP from the retrieval view's yaw aligns the same place, and
+    refuses another place by the ICP gates."""
+    rng = np.random.default_rng(21)
+    query, match, T_match_query = _revisit(world, rng, 15.0, 2.0, 1.0)
+    pair = [(match, candidate(50, 3, yaw_rad=0.0))]
+    (refused,) = SalsaVerifier().verify(query, pair)
+    assert refused.failure.gate in ("min_inliers", "min_inlier_ratio")
+    fallback = SalsaVerifier(gates=SalsaGatesConfig(icp_when_ransac_fails=True))
+    (decision,) = fallback.verify(query, pair)
+    assert decision.accepted, decision.reason
+    translation_m, rotation_deg = _pose_error(decision.T_match_query, T_match_query)
+    assert translation_m < 0.1 and rotation_deg < 0.5
+    assert decision.scores["icp_from_yaw"] == 1.0 and "inliers" in decision.scores and "overlap" in decision.scores
+
+    elsewhere = box_scene(np.random.default_rng(99))
+    other = keyframe(7, observe(elsewhere, np.eye(4), rng), match.descriptor)
+    (wrong_place,) = fallback.verify(query, [(other, candidate(50, 7, yaw_rad=0.0))])
+    assert not wrong_place.accepted and wrong_place.failure.gate in ("min_overlap", "max_rmse_m", "min_correspondences")

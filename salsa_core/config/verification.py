@@ -90,3 +90,9 @@ class SalsaGatesConfig(Section):
     max_accepted: int = Field(1, ge=1, le=100, description="accepted candidates kept per query (in SpectralGV ranking order); further ones are rejected")
     min_inliers: int = Field(30, ge=3, description="minimum RANSAC inliers")
     min_inlier_ratio: float = Field(0.1, ge=0.0, le=1.0, description="minimum RANSAC inlier ratio (inliers / mutual nearest-neighbour correspondences)")
+    icp_when_ransac_fails: bool = Field(
+        False,
+        description="a candidate that fails min_inliers or min_inlier_ratio is aligned by ICP from the yaw of the query view it was "
+        "retrieved through instead (as the Scan Context baseline aligns its candidates, from icp.initial_correspondence_m), and "
+        "the icp_gates decide; False = such a candidate is rejected",
+    )

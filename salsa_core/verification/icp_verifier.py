@@ -52,11 +52,23 @@ class IcpVerifier:
         if not candidates:
             return []
         fixed = LazyTarget(query.points, self.icp)
-        decisions = [self._verify_one(fixed, match, candidate, prior) for (match, candidate), prior in zip(candidates, priors)]
+        decisions = [self.verify_candidate(fixed, match, candidate, prior) for (match, candidate), prior in zip(candidates, priors)]
         return ambiguity_check(decisions, [match for match, _ in candidates], priors, self.gates)
 
-    def _verify_one(self, query_target: LazyTarget, match: Keyframe, candidate: LoopCandidate, prior: np.ndarray | None) -> LoopDecision:
-        scores: dict[str, float] = {}
+    def verify_candidate(
+        self, query_target: LazyTarget, match: Keyframe, candidate: LoopCandidate, prior: np.ndarray | None, scores: dict[str, float] | None = None
+    ) -> LoopDecision:
+        """ICP from the yaw seeds and the gates for one candidate (no ambiguity check).
+
+        Args:
+            query_target: the query's points, prepared once per query.
+            match: the candidate's keyframe.
+            candidate: its retrieval entry (``match.yaw_rad`` seeds ICP).
+            prior: the odometry-implied ``T_match_query``, or None.
+            scores: numbers measured before (e.g. by another verifier's stages), kept in the
+                decision's scores.
+        """
+        scores = dict(scores or {})
         failure = prediction_failure(prior, self.gates, scores)
         if failure is not None:
             return LoopDecision(candidate, False, None, scores, failure)
@@ -64,7 +76,7 @@ class IcpVerifier:
         fixed = query_target.get()
         if fixed is None or len(moving) == 0:
             failure = GateFailure("min_correspondences", 0.0, float(self.gates.min_correspondences))
-            return LoopDecision(candidate, False, None, {"icp_correspondences": 0.0}, failure)
+            return LoopDecision(candidate, False, None, {**scores, "icp_correspondences": 0.0}, failure)
         best_yaw, best = 0.0, None
         for yaw in self.yaw_seeds(candidate):
             trial = refine_match_pose(fixed, moving, make_transform(yaw_matrix(yaw)), self.icp, self.gates.inlier_distance_m)

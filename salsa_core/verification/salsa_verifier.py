@@ -2,7 +2,8 @@
 
 Order of the gates (the first that fails is recorded, with every score measured so far):
 ``min_sgv_score``, ``max_pose_candidates`` (re-ranked position), ``min_inliers`` and
-``min_inlier_ratio`` (RANSAC), then the post-ICP ``icp_gates`` (``min_correspondences``,
+``min_inlier_ratio`` (RANSAC; with ``icp_when_ransac_fails`` a candidate failing them is aligned by
+ICP from its view's yaw instead, as the baseline verifier does, and goes on to the next gates), then the post-ICP ``icp_gates`` (``min_correspondences``,
 ``min_overlap``, ``max_rmse_m``) and the odometry agreement (``max_correction_m``,
 ``max_correction_deg``) where an odometry-implied pose is given. Then across the query's
 candidates: ``max_ambiguity_m`` (accepted candidates must agree on where the query is) and
@@ -28,6 +29,7 @@ from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
 from salsa_core.types import GateFailure, Keyframe, LoopCandidate, LoopDecision
 from salsa_core.verification.gates import alignment_failure, ambiguity_check, odometry_failure, per_candidate_odometry, prediction_failure
 from salsa_core.verification.icp import LazyTarget, prepare_source, refine_match_pose
+from salsa_core.verification.icp_verifier import IcpVerifier
 from salsa_core.verification.matching import mutual_nearest_neighbours, normalize_features
 from salsa_core.verification.sampling import uniform_subsample
 from salsa_core.verification.ransac import RansacResult, ransac_pose
@@ -117,6 +119,7 @@ class SalsaVerifier:
         self.icp = icp or IcpConfig()
         self.icp_gates = icp_gates or IcpGatesConfig()
         self.gates = gates or SalsaGatesConfig()
+        self._yaw_icp = IcpVerifier(self.icp, self.icp_gates)
 
     def verify(
         self,
@@ -193,12 +196,15 @@ class SalsaVerifier:
             ransac_iterations=float(ransac.iterations),
         )
         T_ransac = ransac.T_target_source
+        ransac_failure = None
         if T_ransac is None or ransac.num_inliers < self.gates.min_inliers:
-            failure = GateFailure("min_inliers", float(ransac.num_inliers), float(self.gates.min_inliers))
-            return LoopDecision(candidate, False, T_ransac, scores, failure)
-        if ransac.inlier_ratio < self.gates.min_inlier_ratio:
-            failure = GateFailure("min_inlier_ratio", ransac.inlier_ratio, self.gates.min_inlier_ratio)
-            return LoopDecision(candidate, False, T_ransac, scores, failure)
+            ransac_failure = GateFailure("min_inliers", float(ransac.num_inliers), float(self.gates.min_inliers))
+        elif ransac.inlier_ratio < self.gates.min_inlier_ratio:
+            ransac_failure = GateFailure("min_inlier_ratio", ransac.inlier_ratio, self.gates.min_inlier_ratio)
+        if ransac_failure is not None:
+            if not self.gates.icp_when_ransac_fails:
+                return LoopDecision(candidate, False, T_ransac, scores, ransac_failure)
+            return self._yaw_icp.verify_candidate(query_target, match_keyframe, candidate, prior, {**scores, "icp_from_yaw": 1.0})
         moving = prepare_source(match_keyframe.points, self.icp)
         fixed = query_target.get()
         if fixed is None or len(moving) == 0:
