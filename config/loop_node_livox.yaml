@@ -92,6 +92,10 @@
       max_correction_m: 5.0
       max_correction_deg: 15.0
       max_ambiguity_m: 2.0
+      cross_session_confirmations: 2
+      cross_session_window_keyframes: 10
+      cross_session_agreement_m: 1.0
+      cross_session_agreement_deg: 3.0
       max_predicted_distance_m: 25.0
     spectral_gv:
       distance_m: 0.4

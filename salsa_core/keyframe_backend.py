@@ -21,6 +21,7 @@ import numpy as np
 from salsa_core.config import PipelineConfig
 from salsa_core.database import DescriptorDatabase
 from salsa_core.factories import make_extractor, make_verifier
+from salsa_core.verification.session_loops import CrossSessionConfirmation
 from salsa_core.geometry import invert_transform
 from salsa_core.pose_graph import PoseGraph
 from salsa_core.session import SessionData, write_session
@@ -92,6 +93,7 @@ class KeyframeBackend:
             self._keyframes: dict[int, Keyframe] = {}
             self._T_map_odom = np.eye(4)
             self._pending: list[LoopDecision] = []
+            self._confirmation = CrossSessionConfirmation(self.config.icp_gates)
             self._accepted = 0
             self._rejected = 0
             self._latency = {stage: deque(maxlen=LATENCY_WINDOW) for stage in KEYFRAME_STAGES}
@@ -127,7 +129,7 @@ class KeyframeBackend:
             t0 = time.perf_counter()
             pairs = [(self._keyframes[c.match_id], c) for c in candidates]
             predicted = [self._predicted_relative(estimates, c.match_id, keyframe) for c in candidates]
-            decisions = self._verifier.verify(keyframe, pairs, predicted)
+            decisions = self._confirmation.check(keyframe, self._verifier.verify(keyframe, pairs, predicted), self._keyframes)
             self._record("verification", t0)
 
         t0 = time.perf_counter()

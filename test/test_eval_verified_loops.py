@@ -59,15 +59,20 @@ def test_true_poses_close_every_revisit_and_offset_ones_are_all_wrong():
     right = verify_map_queries(positions_as_descriptors(sequence), sequence, split, verifier, "scripted")
     assert [q.id for q in verifier.queries] == list(split.query_indices)  # every query scan, in order
     assert len(right.queries) == 10 and right.num_revisits == 10  # 1-2 m from the outbound scans
-    assert right.num_closed == 10 and right.closed_fraction == 1.0
-    assert right.num_accepted == 10 and right.num_wrong == 0
-    assert all(q.accepted_distance_m[0] == pytest.approx(np.hypot(2.0, 1.0)) and q.pose_error_m[0] < 1e-9 for q in right.queries)
+    # The first query's loop waits for a second one to confirm it (icp_gates.cross_session_confirmations: 2).
+    assert right.queries[0].first_rejection == "cross_session_confirmations" and not len(right.queries[0].accepted_scans)
+    assert right.num_closed == 9 and right.closed_fraction == 0.9
+    assert right.num_accepted == 9 and right.num_wrong == 0
+    assert all(q.accepted_distance_m[0] == pytest.approx(np.hypot(2.0, 1.0)) and q.pose_error_m[0] < 1e-9 for q in right.queries[1:])
+    at_once = verify_map_queries(positions_as_descriptors(sequence), sequence, split, ScriptedVerifier(), "scripted", gates=IcpGatesConfig(cross_session_confirmations=1))
+    assert at_once.num_closed == at_once.num_accepted == 10
 
+    # Loops 3 m off, all alike, confirm each other: only the pose check finds them wrong.
     wrong = verify_map_queries(positions_as_descriptors(sequence), sequence, split, ScriptedVerifier(offset_m=3.0), "offset")
-    assert wrong.num_accepted == wrong.num_wrong == 10 and wrong.num_closed == 0
-    assert all(q.pose_error_m[0] == pytest.approx(3.0) for q in wrong.queries)
+    assert wrong.num_accepted == wrong.num_wrong == 9 and wrong.num_closed == 0
+    assert all(q.pose_error_m[0] == pytest.approx(3.0) for q in wrong.queries[1:])
     row = wrong.row()
-    assert row["wrong"] == 10 and row["closed"] == 0.0 and row["pose_error_median_m"] == 0.0  # no right loop to take a median of
+    assert row["wrong"] == 9 and row["closed"] == 0.0 and row["pose_error_median_m"] == 0.0  # no right loop to take a median of
 
 
 def test_rejections_name_the_first_candidates_gate_and_rows_cover_every_query():
@@ -85,7 +90,7 @@ def test_queries_far_from_the_map_count_their_wrong_loops_but_are_no_revisits():
     sequence = out_and_back(lateral_m=30.0)  # the way back 30 m away: no revisit at all
     result = verify_map_queries(positions_as_descriptors(sequence), sequence, split_by_time(sequence.stamps, 10.0), ScriptedVerifier(offset_m=3.0), "far")
     assert result.num_revisits == 0 and result.closed_fraction == 0.0
-    assert result.num_accepted == result.num_wrong == 10
+    assert result.num_accepted == result.num_wrong == 9
     assert all(q.nearest_map_m >= 30.0 for q in result.queries)
 
 

@@ -449,7 +449,7 @@ def run_evaluate(
         if verify:
             verified.append(verify_map_queries(
                 per_scan, sequence, split_by_time(sequence.stamps, map_duration_s), make_verifier(config),
-                f"{name} verified", database=config.database, keyframes=config.keyframes,
+                f"{name} verified", database=config.database, keyframes=config.keyframes, gates=config.icp_gates,
             ))
         if name == "salsa":
             notes.append(salsa_weights_note(extractor))

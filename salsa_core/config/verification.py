@@ -41,6 +41,17 @@ class IcpGatesConfig(Section):
     max_correction_m: float | None = Field(5.0, gt=0.0, description="reject when the loop implies a translation correction of the odometry-implied pose larger than this (m): the drift the caller trusts its prediction to (about 1% of an unclosed 500 m loop); None = no check. Applied only to candidates given an odometry-implied pose")
     max_correction_deg: float | None = Field(15.0, gt=0.0, le=180.0, description="reject when the loop implies a rotation correction of the odometry larger than this (deg; heading drift stays small, a flipped alignment in symmetric places does not); None = no check. Applied only to candidates given an odometry-implied pose")
     max_ambiguity_m: float | None = Field(2.0, gt=0.0, description="reject all of a query's accepted candidates when the query poses they imply lie farther apart than this (repeated geometry) (m); None = no check")
+    cross_session_confirmations: int = Field(
+        2,
+        ge=1,
+        le=100,
+        description="a verified loop to another session (no odometry prior) is accepted only when this many loops of the query "
+        "session's last cross_session_window_keyframes keyframes to that session, itself included, place the query alike "
+        "(salsa_core.verification.session_loops); 1 = accept every verified loop",
+    )
+    cross_session_window_keyframes: int = Field(10, ge=1, le=1000, description="earlier query keyframes (by id) whose loops to the other session may confirm a new one (keyframes)")
+    cross_session_agreement_m: float = Field(1.0, gt=0.0, le=100.0, description="two loops agree when one's placement of its query, carried along the query session's odometry, lands within this of the other's (m)")
+    cross_session_agreement_deg: float = Field(3.0, gt=0.0, le=180.0, description="and within this rotation (deg)")
     max_predicted_distance_m: float | None = Field(
         25.0,
         gt=0.0,

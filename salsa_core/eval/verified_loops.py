@@ -5,7 +5,9 @@ the pipeline's own verifier (``make_verifier``: SpectralGV, RANSAC, ICP and the 
 ICP and the gates for Scan Context) on the candidates the pipeline's database returns
 (``database.top_k`` of them), and scores the loops it accepts by their relative pose against the
 ground truth. The map is another session, as when the node loads a saved map: no odometry prior,
-so the odometry-agreement gates do not apply. Every query scan is verified, also those without a
+so the odometry-agreement gates do not apply, and a loop is accepted only once the loops of nearby
+query scans confirm it (salsa_core.verification.session_loops, with the ground truth as the query
+session's odometry; the query scans are its keyframes). Every query scan is verified, also those without a
 map scan nearby, since a loop accepted there is as harmful as any other.
 
 A loop is wrong when its ``T_match_query`` is off the ground truth's by more than
@@ -27,12 +29,14 @@ from tqdm import tqdm
 
 from salsa_core.config.database import DatabaseConfig
 from salsa_core.config.keyframes import KeyframeConfig
+from salsa_core.config.verification import IcpGatesConfig
 from salsa_core.database import DescriptorDatabase
 from salsa_core.eval.loops import loop_pose_errors
 from salsa_core.eval.retrieval import MapQuerySplit
 from salsa_core.keyframes import KeyframeSelector
 from salsa_core.types import Keyframe, PlaceDescriptor
 from salsa_core.verification.base import Verifier
+from salsa_core.verification.session_loops import CrossSessionConfirmation
 
 if TYPE_CHECKING:
     from salsa_core.train.datasets import ScanSequence
@@ -172,6 +176,7 @@ def verify_map_queries(
     *,
     database: DatabaseConfig | None = None,
     keyframes: KeyframeConfig | None = None,
+    gates: IcpGatesConfig | None = None,
     revisit_radius_m: float = 5.0,
     tolerance_m: float = 2.0,
     tolerance_deg: float = 5.0,
@@ -187,6 +192,7 @@ def verify_map_queries(
         descriptor: name shown in the table.
         database: retrieval settings (``top_k`` candidates per query); None = defaults.
         keyframes: point subsampling of the keyframes; None = defaults.
+        gates: the ``cross_session_*`` confirmation of loops to the map; None = defaults.
         revisit_radius_m, tolerance_m, tolerance_deg: see :class:`VerifiedLoops`.
 
     Raises:
@@ -209,11 +215,12 @@ def verify_map_queries(
         store.add(int(scan), float(sequence.stamps[scan]), descriptors[scan], session=MAP_SESSION)
     nearest_m, _ = cKDTree(positions[split.map_indices]).query(positions[split.query_indices], k=1)
     ground_truth = {i: sequence.poses[i] for i in range(len(sequence))}
+    confirmation = CrossSessionConfirmation(gates)
     queries = []
     for scan, nearest in tqdm(zip(split.query_indices, nearest_m), total=len(nearest_m), desc=f"{descriptor} verify", unit="query", leave=False):
         query = _keyframe(selector, sequence, int(scan), descriptors[scan], 0)
         candidates = store.query(query.id, query.stamp, query.descriptor, session=0)
-        decisions = verifier.verify(query, [(map_keyframes[c.match_id], c) for c in candidates])
+        decisions = confirmation.check(query, verifier.verify(query, [(map_keyframes[c.match_id], c) for c in candidates]), map_keyframes)
         accepted = [d for d in decisions if d.accepted]
         errors = loop_pose_errors([(d.candidate, d.T_match_query) for d in accepted], ground_truth, tolerance_m=tolerance_m, tolerance_deg=tolerance_deg)
         scans = np.array([d.candidate.match_id for d in accepted], dtype=np.int64)

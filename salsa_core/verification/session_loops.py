@@ -1,0 +1,100 @@
+"""Loops to another session, accepted once the query session's recent keyframes confirm them.
+
+Across sessions there is no odometry prior, so a loop's only check is its own registration, and a
+look-alike place elsewhere on the map (a repeated street, an identical bay) can pass it. The first
+loop that joins a session also moves that session rigidly (salsa_core.pose_graph), so one wrong loop
+misplaces all of it. A verified loop to another session is therefore accepted only when at least
+``cross_session_confirmations`` loops to that session from the query session's last
+``cross_session_window_keyframes`` keyframes (this one included, accepted or held back) agree on
+where the query session lies.
+
+Each loop places its query in the other session's odometry frame:
+``T_other_query = T_other_match @ T_match_query`` (``T_other_match`` is the match keyframe's
+``T_odom_sensor``). An earlier loop's placement carried along the query session's odometry,
+``T_other_earlier @ inv(T_odom_earlier) @ T_odom_query``, agrees with this one when the two differ by
+at most ``cross_session_agreement_m`` and ``cross_session_agreement_deg``. Loops of one query keyframe
+do not confirm each other (the ambiguity gate compares those).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from salsa_core.config.verification import IcpGatesConfig
+from salsa_core.geometry import invert_transform, rotation_angle
+from salsa_core.types import GateFailure, Keyframe, LoopDecision
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class _Placement:
+    """Where one verified loop puts its query keyframe in another session.
+
+    Attributes:
+        query_id: the query keyframe.
+        other_session: the match keyframe's session.
+        T_other_query: (4, 4) the query's pose in that session's odometry frame.
+        T_odom_query: (4, 4) the query's pose in its own session's odometry frame.
+    """
+
+    query_id: int
+    other_session: int
+    T_other_query: np.ndarray
+    T_odom_query: np.ndarray
+
+
+class CrossSessionConfirmation:
+    """Holds back loops to another session until recent keyframes confirm them (stateful: feed
+    the query keyframes of one session in time order).
+
+    Args:
+        gates: the ``cross_session_*`` fields are read.
+    """
+
+    def __init__(self, gates: IcpGatesConfig | None = None):
+        self.gates = gates or IcpGatesConfig()
+        self._placements: list[_Placement] = []
+
+    def check(self, query: Keyframe, decisions: Sequence[LoopDecision], keyframes: Mapping[int, Keyframe]) -> list[LoopDecision]:
+        """The decisions, with unconfirmed accepted loops to other sessions turned into
+        rejections (gate ``cross_session_confirmations``: the agreeing loops counted, this one
+        included, against the number required). Loops within the query's session pass as they are.
+
+        Args:
+            query: the query keyframe (``T_odom_sensor`` in its session's odometry frame).
+            decisions: the verifier's decisions for it.
+            keyframes: keyframe id -> keyframe, holding every decision's match.
+        """
+        self._placements = [p for p in self._placements if 0 <= query.id - p.query_id <= self.gates.cross_session_window_keyframes]
+        earlier = list(self._placements)
+        result = []
+        for decision in decisions:
+            match = keyframes[decision.candidate.match_id]
+            if not decision.accepted or match.session == query.session:
+                result.append(decision)
+                continue
+            placement = _Placement(query.id, match.session, np.asarray(match.T_odom_sensor) @ decision.T_match_query, np.asarray(query.T_odom_sensor))
+            self._placements.append(placement)
+            agreeing = 1 + sum(self._agree(p, placement) for p in earlier if p.other_session == match.session and p.query_id != query.id)
+            required = self.gates.cross_session_confirmations
+            scores = {**decision.scores, "cross_session_agreeing": float(agreeing)}
+            if agreeing >= required:
+                result.append(replace(decision, scores=scores))
+            else:
+                failure = GateFailure("cross_session_confirmations", float(agreeing), float(required))
+                result.append(replace(decision, accepted=False, scores=scores, failure=failure))
+                logger.debug("loop %d -> %d held back: %d of %d agreeing placements", query.id, match.id, agreeing, required)
+        return result
+
+    def _agree(self, earlier: _Placement, current: _Placement) -> bool:
+        carried = earlier.T_other_query @ invert_transform(earlier.T_odom_query) @ current.T_odom_query
+        delta = invert_transform(carried) @ current.T_other_query
+        return bool(
+            np.linalg.norm(delta[:3, 3]) <= self.gates.cross_session_agreement_m
+            and np.degrees(rotation_angle(delta)) <= self.gates.cross_session_agreement_deg
+        )
