@@ -15,7 +15,8 @@ that joins a floating session to an anchored one re-initialises the floating ses
 estimates (and its weak prior) are moved rigidly so that this loop holds exactly, and iSAM2 is
 rebuilt. A robust kernel alone could not do this: the initial residual of such a loop is huge,
 so the kernel would down-weight it to nothing. A wrong first joining loop therefore misplaces the
-session; verify inter-session loops strictly. Loops between two floating sessions are added
+session; the keyframe backend therefore accepts an inter-session loop only once nearby keyframes'
+loops confirm it (salsa_core.verification.session_loops). Loops between two floating sessions are added
 without re-initialisation.
 
 REP-105: only ``T_map_odom`` (per session) changes when a loop closes; odometry poses never do.
