@@ -197,6 +197,9 @@ def test_saved_session_relocalises_a_second_drive(short_drive, tmp_path, worker)
 
     cross = [d for d in second_run.decisions if d.accepted and d.candidate.match_id in first_run.keyframe_stamps]
     assert len(cross) >= 3, "the second drive must relocalise against the saved session"
+    held = [d for d in second_run.decisions if d.failure is not None and d.failure.gate == "cross_session_confirmations"]
+    assert held and held[0].candidate.query_id <= min(d.candidate.query_id for d in cross), "the first loop to the saved map waits for a confirmation"
+    assert all(d.scores["cross_session_agreeing"] >= 2 for d in cross)
     new_ids = sorted(set(second_run.keyframe_stamps) - set(first_run.keyframe_stamps))
     assert new_ids and min(new_ids) > max(first_run.keyframe_stamps), "keyframe ids stay unique across sessions"
 
