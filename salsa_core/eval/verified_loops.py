@@ -33,6 +33,7 @@ from salsa_core.config.verification import IcpGatesConfig
 from salsa_core.database import DescriptorDatabase
 from salsa_core.eval.loops import loop_pose_errors
 from salsa_core.eval.retrieval import MapQuerySplit
+from salsa_core.eval.text_table import text_table
 from salsa_core.keyframes import KeyframeSelector
 from salsa_core.types import Keyframe, PlaceDescriptor
 from salsa_core.verification.base import Verifier
@@ -46,6 +47,9 @@ logger = logging.getLogger(__name__)
 MAP_SESSION = 1
 """Session index of the map keyframes (the queries are session 0)."""
 
+VERIFIED_TABLE_FIELDS = (
+    "sequence", "descriptor", "query_scans", "revisits", "closed", "accepted", "wrong", "pose_error_median_m", "pose_error_median_deg",
+)
 VERIFIED_QUERY_FIELDS = (
     "descriptor", "query_scan", "nearest_map_m", "candidates", "accepted_scan", "accepted_distance_m",
     "pose_error_m", "pose_error_deg", "wrong", "first_rejection",
@@ -245,10 +249,4 @@ def verify_map_queries(
 
 def format_verified_table(results: Sequence[VerifiedLoops]) -> str:
     """A plain-text table, one row per descriptor, ``closed`` in percent."""
-    header = ["sequence", "descriptor", "query_scans", "revisits", "closed", "accepted", "wrong", "pose_error_median_m", "pose_error_median_deg"]
-    lines = [" | ".join(header)]
-    for result in results:
-        row = result.row()
-        cells = [f"{100 * row[k]:.1f}" if k == "closed" else (f"{row[k]:.3f}" if isinstance(row[k], float) else str(row[k])) for k in header]
-        lines.append(" | ".join(cells))
-    return "\n".join(lines)
+    return text_table([result.row() for result in results], VERIFIED_TABLE_FIELDS, percent={"closed"})

@@ -27,6 +27,7 @@ from salsa_core.eval.retrieval import (
     sequential_retrieval,
     split_by_time,
 )
+from salsa_core.eval.text_table import text_table
 from salsa_core.train.batches import describe_frames
 from salsa_core.train.datasets import ScanSequence, TrainingSet
 from salsa_core.types import PlaceDescriptor
@@ -160,9 +161,4 @@ class SpectralGVReranking:
 def format_table(evaluations: Sequence[DescriptorEvaluation]) -> str:
     """A plain-text table, one row per evaluation, percentages for the fractions."""
     header = ["sequence", "descriptor", "queries", "R@1_5m", "R@5_5m", "R@1_20m", "R@5_20m", "MRR", "F1max"]
-    lines = [" | ".join(header)]
-    for evaluation in evaluations:
-        row = evaluation.row()
-        cells = [str(row[k]) if isinstance(row[k], (str, int)) else f"{100 * row[k]:.1f}" for k in header]
-        lines.append(" | ".join(cells))
-    return "\n".join(lines)
+    return text_table([evaluation.row() for evaluation in evaluations], header, percent=header[3:])
