@@ -156,9 +156,12 @@ class KeyframeBackend:
             )
 
     def _predicted_relative(self, estimates: dict[int, np.ndarray], match_id: int, query: Keyframe) -> np.ndarray | None:
-        """T_match_query (4, 4) implied by the current estimate (None across sessions: no odometry link)."""
+        """T_match_query (4, 4) implied by the current estimate; None across sessions until a loop
+        has tied both to the map frame (no odometry link between them before)."""
         match = self._keyframes[match_id]
-        if match.session != query.session or match_id not in estimates or query.id not in estimates:
+        if match_id not in estimates or query.id not in estimates:
+            return None
+        if match.session != query.session and not (self._graph.is_anchored(match.session) and self._graph.is_anchored(query.session)):
             return None
         return invert_transform(estimates[match_id]) @ estimates[query.id]
 

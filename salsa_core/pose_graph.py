@@ -259,6 +259,11 @@ class PoseGraph:
         """The loop factors currently in the graph, in the order they were added."""
         return tuple(self._loops.values())
 
+    def is_anchored(self, session: int) -> bool:
+        """Whether ``session`` is tied to the map frame (by the graph's first prior or a loop
+        to an anchored session); False for a session without keyframes."""
+        return bool(self._anchored.get(session, False))
+
     def estimates(self, session: int = 0) -> dict[int, np.ndarray]:
         """Optimised ``T_map_sensor`` (4, 4) float64 of every keyframe of ``session``, by id."""
         values = self._isam.calculateEstimate()

@@ -33,11 +33,13 @@ class ScriptedVerifier:
 
     def __init__(self, offset_m: float = 0.0, reject: bool = False):
         self.offset_m, self.reject = offset_m, reject
-        self.queries = []
+        self.queries, self.priors = [], []
 
     def verify(self, query, candidates, T_match_query_odom=None):
         self.queries.append(query)
-        assert T_match_query_odom is None and all(match.session == 1 for match, _ in candidates) and query.session == 0
+        self.priors.append(T_match_query_odom)
+        assert all(match.session == 1 for match, _ in candidates) and query.session == 0
+        self.candidates_of_last = candidates[0]
         decisions = []
         for position, (match, candidate) in enumerate(candidates):
             if self.reject or position > 0:
@@ -64,6 +66,10 @@ def test_true_poses_close_every_revisit_and_offset_ones_are_all_wrong():
     assert right.num_closed == 9 and right.closed_fraction == 0.9
     assert right.num_accepted == 9 and right.num_wrong == 0
     assert all(q.accepted_distance_m[0] == pytest.approx(np.hypot(2.0, 1.0)) and q.pose_error_m[0] < 1e-9 for q in right.queries[1:])
+    # No prior until the second query's loop joins the sessions; then the one that loop implies.
+    assert verifier.priors[0] is None and verifier.priors[1] is None
+    (match, _), prior = verifier.candidates_of_last, verifier.priors[-1][0]
+    np.testing.assert_allclose(prior, invert_transform(match.T_odom_sensor) @ verifier.queries[-1].T_odom_sensor, atol=1e-9)
     at_once = verify_map_queries(positions_as_descriptors(sequence), sequence, split, ScriptedVerifier(), "scripted", gates=IcpGatesConfig(cross_session_confirmations=1))
     assert at_once.num_closed == at_once.num_accepted == 10
 

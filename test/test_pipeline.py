@@ -200,6 +200,11 @@ def test_saved_session_relocalises_a_second_drive(short_drive, tmp_path, worker)
     held = [d for d in second_run.decisions if d.failure is not None and d.failure.gate == "cross_session_confirmations"]
     assert held and held[0].candidate.query_id <= min(d.candidate.query_id for d in cross), "the first loop to the saved map waits for a confirmation"
     assert all(d.scores["cross_session_agreeing"] >= 2 for d in cross)
+    # Once a loop has tied the new session to the map frame, its candidates get the graph's prediction.
+    joined = cross[0].candidate.query_id
+    assert not any("correction_m" in d.scores for d in cross if d.candidate.query_id == joined)
+    later = [d for d in cross if d.candidate.query_id > joined]
+    assert later and all("correction_m" in d.scores for d in later)
     new_ids = sorted(set(second_run.keyframe_stamps) - set(first_run.keyframe_stamps))
     assert new_ids and min(new_ids) > max(first_run.keyframe_stamps), "keyframe ids stay unique across sessions"
 

@@ -193,8 +193,10 @@ def test_second_session_floats_until_its_first_loop(scenario, config):
         graph.add_keyframe(k, T, session=1)
     np.testing.assert_allclose(graph.T_map_odom, np.eye(4), atol=1e-6)  # not tied to the map yet
     np.testing.assert_allclose(graph.estimates(session=1)[10], odom1[10], atol=1e-6)
+    assert graph.is_anchored(0) and not graph.is_anchored(1) and not graph.is_anchored(7)
     measured = invert_transform(scenario.truth[start + 20]) @ scenario.truth[start + 20]
     joining = graph.add_loop(20, start + 20, measured, query_session=1, match_session=0)
+    assert graph.is_anchored(1)
     np.testing.assert_allclose(graph.T_map_odom, T_map_odom1, atol=1e-4)
     np.testing.assert_allclose(graph.correction(session=1), T_map_odom1, atol=1e-4)
     for k, T in graph.estimates(session=1).items():
@@ -206,6 +208,7 @@ def test_second_session_floats_until_its_first_loop(scenario, config):
     np.testing.assert_allclose(merged.correction(session=6), T_map_odom1, atol=1e-4)
     merged.add_keyframe(0, np.eye(4))  # live session 0: floats at its odometry until its first loop
     np.testing.assert_allclose(merged.T_map_odom, np.eye(4), atol=1e-6)
+    assert merged.is_anchored(5) and merged.is_anchored(6) and not merged.is_anchored(0)
     merged.add_loop(0, 3, invert_transform(scenario.truth[3]) @ scenario.truth[5], match_session=5)
     np.testing.assert_allclose(merged.T_map_sensor(0), scenario.truth[5], atol=1e-4)
     # without its joining loop session 1 stays where the loop put it (its weak prior moved along)

@@ -4,10 +4,13 @@ Retrieval figures say whether a scan of the right place is among a query's candi
 the pipeline's own verifier (``make_verifier``: SpectralGV, RANSAC, ICP and the gates for SALSA;
 ICP and the gates for Scan Context) on the candidates the pipeline's database returns
 (``database.top_k`` of them), and scores the loops it accepts by their relative pose against the
-ground truth. The map is another session, as when the node loads a saved map: no odometry prior,
-so the odometry-agreement gates do not apply, and a loop is accepted only once the loops of nearby
-query scans confirm it (salsa_core.verification.session_loops, with the ground truth as the query
-session's odometry; the query scans are its keyframes). Every query scan is verified, also those without a
+ground truth. The map is another session, as when the node loads a saved map, and the query scans
+are the live session's keyframes, with the ground truth as their odometry. Until a loop joins the
+two, there is no odometry prior, so the odometry-agreement gates do not apply, and a loop is
+accepted only once the loops of nearby query scans confirm it (salsa_core.verification.session_loops).
+From the first accepted loop on, the candidates get the prior that loop implies (the query session
+placed in the map frame by it, carried along the odometry), as the pipeline's pose graph gives it
+once both sessions are in the map frame; here the odometry does not drift. Every query scan is verified, also those without a
 map scan nearby, since a loop accepted there is as harmful as any other.
 
 A loop is wrong when its ``T_match_query`` is off the ground truth's by more than
@@ -34,6 +37,7 @@ from salsa_core.database import DescriptorDatabase
 from salsa_core.eval.loops import loop_pose_errors
 from salsa_core.eval.retrieval import MapQuerySplit
 from salsa_core.eval.text_table import text_table
+from salsa_core.geometry import invert_transform
 from salsa_core.keyframes import KeyframeSelector
 from salsa_core.types import Keyframe, PlaceDescriptor
 from salsa_core.verification.base import Verifier
@@ -220,12 +224,18 @@ def verify_map_queries(
     nearest_m, _ = cKDTree(positions[split.map_indices]).query(positions[split.query_indices], k=1)
     ground_truth = {i: sequence.poses[i] for i in range(len(sequence))}
     confirmation = CrossSessionConfirmation(gates)
+    T_map_odom: np.ndarray | None = None  # the query session in the map frame, once a loop has joined them
     queries = []
     for scan, nearest in tqdm(zip(split.query_indices, nearest_m), total=len(nearest_m), desc=f"{descriptor} verify", unit="query", leave=False):
         query = _keyframe(selector, sequence, int(scan), descriptors[scan], 0)
         candidates = store.query(query.id, query.stamp, query.descriptor, session=0)
-        decisions = confirmation.check(query, verifier.verify(query, [(map_keyframes[c.match_id], c) for c in candidates]), map_keyframes)
+        pairs = [(map_keyframes[c.match_id], c) for c in candidates]
+        priors = None if T_map_odom is None else [invert_transform(match.T_odom_sensor) @ T_map_odom @ query.T_odom_sensor for match, _ in pairs]
+        decisions = confirmation.check(query, verifier.verify(query, pairs, priors), map_keyframes)
         accepted = [d for d in decisions if d.accepted]
+        if accepted and T_map_odom is None:
+            first = accepted[0]
+            T_map_odom = map_keyframes[first.candidate.match_id].T_odom_sensor @ first.T_match_query @ invert_transform(query.T_odom_sensor)
         errors = loop_pose_errors([(d.candidate, d.T_match_query) for d in accepted], ground_truth, tolerance_m=tolerance_m, tolerance_deg=tolerance_deg)
         scans = np.array([d.candidate.match_id for d in accepted], dtype=np.int64)
         first = decisions[0] if decisions else None
