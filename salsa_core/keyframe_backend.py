@@ -21,11 +21,11 @@ import numpy as np
 from salsa_core.config import PipelineConfig
 from salsa_core.database import DescriptorDatabase
 from salsa_core.factories import make_extractor, make_verifier
-from salsa_core.verification.session_loops import CrossSessionConfirmation
 from salsa_core.geometry import invert_transform
 from salsa_core.pose_graph import PoseGraph
 from salsa_core.session import SessionData, write_session
 from salsa_core.types import Keyframe, LoopDecision
+from salsa_core.verification.session_loops import CrossSessionConfirmation
 
 logger = logging.getLogger(__name__)
 
