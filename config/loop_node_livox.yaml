@@ -122,7 +122,7 @@
       max_accepted: 1
       min_inliers: 30
       min_inlier_ratio: 0.1
-      icp_when_ransac_fails: false
+      icp_when_ransac_fails: true
     pose_graph:
       odom_sigma_rot_rad: 0.01
       odom_sigma_trans_m: 0.05

@@ -15,3 +15,9 @@ salsa:
   crop_radius_m: 100.0
   max_voxels: 2500
   ground_height_m: -1.5
+# A 70 deg sweep gives RANSAC on SALSA's local features too few inliers in many true revisits; those
+# candidates are aligned by ICP from the retrieval view's yaw instead (chosen on world 104:
+# `salsa evaluate --verify` closed 80.1% of its revisits with it and no wrong loop; 73.8% without it
+# in a run before loops to a joined map got the graph's prediction; figures in the README).
+salsa_gates:
+  icp_when_ransac_fails: true
