@@ -144,7 +144,10 @@ def test_map_file_loads_a_saved_session(node_process, tmp_path: Path):
         probe.close()
         process.send_signal(signal.SIGINT)
         process.wait(timeout=60)
-    parameters = {"map_file": str(session), "diagnostics_period_s": 0.2, "qos_reliability": "reliable", "qos_depth": 50}
+    # The second run is half a metre long: one keyframe, whose loop to the map has no later keyframe to
+    # confirm it (icp_gates.cross_session_confirmations; test_pipeline checks the confirmation itself).
+    parameters = {"map_file": str(session), "diagnostics_period_s": 0.2, "qos_reliability": "reliable", "qos_depth": 50,
+                  "icp_gates.cross_session_confirmations": 1}
     relocalising = spawn_loop_node(parameters, DOMAIN_ID, subprocess.DEVNULL)
     probe = NodeProbe(DOMAIN_ID)
     try:
