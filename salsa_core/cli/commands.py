@@ -482,10 +482,12 @@ def run_evaluate(
     typer.echo("(R@k_Xm: Recall@k, a map scan within X m among the top k; MRR at 5 m; F1max of sequential top-1 retrieval; all in %)")
     if verified:
         typer.echo(format_verified_table(verified))
+        first = verified[0]
         typer.echo(
             f"(the pipeline's verifier on its database.top_k = {base.database.top_k} candidates of every query scan, the map "
-            "as another session: revisits = query scans with a map scan within 5 m, closed = those with an accepted loop "
-            "within 2 m / 5 deg of the true relative pose, in %; wrong = accepted loops beyond that; pose error medians of the right ones)"
+            f"as another session: revisits = query scans with a map scan within {first.revisit_radius_m:g} m, closed = those with an "
+            f"accepted loop within {first.tolerance_m:g} m / {first.tolerance_deg:g} deg of the true relative pose, in %; "
+            "wrong = accepted loops beyond that; pose error medians of the right ones)"
         )
     for note in notes:
         typer.echo(f"note: {note}")

@@ -4,7 +4,7 @@ error of their measured relative poses."""
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -120,6 +120,11 @@ class LoopPoseErrors:
     tolerance_m: float
     tolerance_deg: float
 
+    @property
+    def is_wrong(self) -> np.ndarray:
+        """(L,) bool per loop: beyond ``tolerance_m`` or ``tolerance_deg``."""
+        return (self.translation_m > self.tolerance_m) | (self.rotation_deg > self.tolerance_deg)
+
     def summary(self) -> dict:
         """Median and max errors (m, deg) and the wrong count; zeros when there is no loop."""
         t, r = self.translation_m, self.rotation_deg
@@ -154,7 +159,8 @@ def loop_pose_errors(
         translation.append(float(np.linalg.norm(delta[:3, 3])))
         rotation.append(float(np.degrees(rotation_angle(delta))))
     t, r = np.array(translation, dtype=np.float64), np.array(rotation, dtype=np.float64)
-    return LoopPoseErrors(t, r, int(np.sum((t > tolerance_m) | (r > tolerance_deg))), tolerance_m, tolerance_deg)
+    errors = LoopPoseErrors(t, r, 0, tolerance_m, tolerance_deg)
+    return replace(errors, num_wrong=int(errors.is_wrong.sum()))
 
 
 def revisit_errors(

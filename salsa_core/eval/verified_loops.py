@@ -72,6 +72,7 @@ class VerifiedQuery:
         accepted_distance_m: (A,) ground-truth distance query - accepted scan (m).
         pose_error_m, pose_error_deg: (A,) error of each accepted ``T_match_query`` against the
             ground truth's (m, deg).
+        wrong: (A,) bool, the error beyond the tolerance (``LoopPoseErrors.is_wrong``).
         first_rejection: the gate that rejected the verifier's first-ranked candidate, '' when it
             was accepted or there was no candidate.
     """
@@ -83,6 +84,7 @@ class VerifiedQuery:
     accepted_distance_m: np.ndarray
     pose_error_m: np.ndarray
     pose_error_deg: np.ndarray
+    wrong: np.ndarray
     first_rejection: str
 
 
@@ -105,9 +107,6 @@ class VerifiedLoops:
     tolerance_m: float
     tolerance_deg: float
 
-    def _wrong(self, query: VerifiedQuery) -> np.ndarray:
-        return (query.pose_error_m > self.tolerance_m) | (query.pose_error_deg > self.tolerance_deg)
-
     @property
     def num_revisits(self) -> int:
         return sum(q.nearest_map_m <= self.revisit_radius_m for q in self.queries)
@@ -115,7 +114,7 @@ class VerifiedLoops:
     @property
     def num_closed(self) -> int:
         """Revisit queries with at least one accepted loop whose pose is right."""
-        return sum(q.nearest_map_m <= self.revisit_radius_m and bool(np.any(~self._wrong(q))) for q in self.queries)
+        return sum(q.nearest_map_m <= self.revisit_radius_m and bool(np.any(~q.wrong)) for q in self.queries)
 
     @property
     def num_accepted(self) -> int:
@@ -123,7 +122,7 @@ class VerifiedLoops:
 
     @property
     def num_wrong(self) -> int:
-        return sum(int(self._wrong(q).sum()) for q in self.queries)
+        return sum(int(q.wrong.sum()) for q in self.queries)
 
     @property
     def closed_fraction(self) -> float:
@@ -132,8 +131,8 @@ class VerifiedLoops:
 
     def row(self) -> dict[str, float | int | str]:
         """One table row; ``closed`` is a fraction, pose errors are medians over the right loops."""
-        right_m = [e for q in self.queries for e, w in zip(q.pose_error_m, self._wrong(q)) if not w]
-        right_deg = [e for q in self.queries for e, w in zip(q.pose_error_deg, self._wrong(q)) if not w]
+        right_m = [e for q in self.queries for e, w in zip(q.pose_error_m, q.wrong) if not w]
+        right_deg = [e for q in self.queries for e, w in zip(q.pose_error_deg, q.wrong) if not w]
         return {
             "sequence": self.sequence,
             "descriptor": self.descriptor,
@@ -161,7 +160,7 @@ class VerifiedLoops:
                 "accepted_distance_m": round(float(q.accepted_distance_m[0]), 3) if accepted else "",
                 "pose_error_m": round(float(q.pose_error_m[0]), 3) if accepted else "",
                 "pose_error_deg": round(float(q.pose_error_deg[0]), 3) if accepted else "",
-                "wrong": int(self._wrong(q)[0]) if accepted else "",
+                "wrong": int(q.wrong[0]) if accepted else "",
                 "first_rejection": q.first_rejection,
             })
         return rows
@@ -234,8 +233,8 @@ def verify_map_queries(
         decisions = confirmation.check(query, verifier.verify(query, pairs, priors), map_keyframes)
         accepted = [d for d in decisions if d.accepted]
         if accepted and T_map_odom is None:
-            first = accepted[0]
-            T_map_odom = map_keyframes[first.candidate.match_id].T_odom_sensor @ first.T_match_query @ invert_transform(query.T_odom_sensor)
+            joining = accepted[0]
+            T_map_odom = map_keyframes[joining.candidate.match_id].T_odom_sensor @ joining.T_match_query @ invert_transform(query.T_odom_sensor)
         errors = loop_pose_errors([(d.candidate, d.T_match_query) for d in accepted], ground_truth, tolerance_m=tolerance_m, tolerance_deg=tolerance_deg)
         scans = np.array([d.candidate.match_id for d in accepted], dtype=np.int64)
         first = decisions[0] if decisions else None
@@ -247,6 +246,7 @@ def verify_map_queries(
             accepted_distance_m=np.linalg.norm(positions[scans] - positions[scan], axis=1),
             pose_error_m=errors.translation_m,
             pose_error_deg=errors.rotation_deg,
+            wrong=errors.is_wrong,
             first_rejection=first.failure.gate if first is not None and first.failure is not None else "",
         ))
     result = VerifiedLoops(descriptor, sequence.name, queries, float(revisit_radius_m), float(tolerance_m), float(tolerance_deg))
