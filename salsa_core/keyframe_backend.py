@@ -129,7 +129,9 @@ class KeyframeBackend:
             t0 = time.perf_counter()
             pairs = [(self._keyframes[c.match_id], c) for c in candidates]
             predicted = [self._predicted_relative(estimates, c.match_id, keyframe) for c in candidates]
-            decisions = self._confirmation.check(keyframe, self._verifier.verify(keyframe, pairs, predicted), self._keyframes)
+            decisions = self._verifier.verify(keyframe, pairs, predicted)
+            priors = {c.match_id: T for c, T in zip(candidates, predicted) if T is not None}
+            decisions = self._confirmation.check(keyframe, decisions, self._keyframes, priors)
             self._record("verification", t0)
 
         t0 = time.perf_counter()

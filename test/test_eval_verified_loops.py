@@ -31,8 +31,8 @@ class ScriptedVerifier:
     """Accepts the first candidate with the true relative pose (from the keyframes' poses, which
     are the ground truth), moved by ``offset_m`` along x; or rejects every candidate."""
 
-    def __init__(self, offset_m: float = 0.0, reject: bool = False):
-        self.offset_m, self.reject = offset_m, reject
+    def __init__(self, offset_m: float = 0.0, reject: bool = False, reject_queries: frozenset[int] = frozenset()):
+        self.offset_m, self.reject, self.reject_queries = offset_m, reject, reject_queries
         self.queries, self.priors = [], []
 
     def verify(self, query, candidates, T_match_query_odom=None):
@@ -42,7 +42,7 @@ class ScriptedVerifier:
         self.candidates_of_last = candidates[0]
         decisions = []
         for position, (match, candidate) in enumerate(candidates):
-            if self.reject or position > 0:
+            if self.reject or position > 0 or query.id in self.reject_queries:
                 decisions.append(LoopDecision(candidate, False, None, {}, GateFailure("min_overlap", 0.1, 0.5)))
                 continue
             T = invert_transform(match.T_odom_sensor) @ query.T_odom_sensor @ make_transform(np.eye(3), [self.offset_m, 0.0, 0.0])
@@ -79,6 +79,19 @@ def test_true_poses_close_every_revisit_and_offset_ones_are_all_wrong():
     assert all(q.pose_error_m[0] == pytest.approx(3.0) for q in wrong.queries[1:])
     row = wrong.row()
     assert row["wrong"] == 9 and row["closed"] == 0.0 and row["pose_error_median_m"] == 0.0  # no right loop to take a median of
+
+
+def test_after_the_join_a_loop_that_agrees_with_the_prior_needs_no_neighbour_to_confirm_it():
+    sequence = out_and_back()
+    split = split_by_time(sequence.stamps, 10.0)
+    gates = IcpGatesConfig(cross_session_window_keyframes=1)  # only the previous query scan's loops confirm
+    # Queries 10 and 11 join the sessions; from then on every other query scan finds no loop, so
+    # no neighbour is left to confirm the loops of 13, 15, 17 and 19: the prior alone does.
+    verifier = ScriptedVerifier(reject_queries=frozenset({12, 14, 16, 18}))
+    result = verify_map_queries(positions_as_descriptors(sequence), sequence, split, verifier, "sparse", gates=gates)
+    closed = [q.query_scan for q in result.queries if len(q.accepted_scans)]
+    assert closed == [11, 13, 15, 17, 19] and result.num_wrong == 0
+    assert all(q.first_rejection == "min_overlap" for q in result.queries if q.query_scan in (12, 14, 16, 18))
 
 
 def test_rejections_name_the_first_candidates_gate_and_rows_cover_every_query():

@@ -1,5 +1,5 @@
-"""Loops to another session wait for a second loop from a nearby keyframe that places the query
-session alike; loops within a session pass untouched."""
+"""Loops to another session wait for a second loop from a nearby keyframe, or the caller's
+prediction, that places the query session alike; loops within a session pass untouched."""
 
 import numpy as np
 import pytest
@@ -77,3 +77,22 @@ def test_same_session_loops_and_rejections_pass_untouched_and_one_confirmation_a
     at_once = CrossSessionConfirmation(IcpGatesConfig(cross_session_confirmations=1))
     (decision,) = at_once.check(query, [loop(query, keyframes[2])], keyframes)
     assert decision.accepted
+
+
+@pytest.mark.parametrize("prior_offset_m, accepted", [(0.3, True), (2.0, False)])
+def test_an_agreeing_prediction_confirms_a_loop_on_its_own_and_a_disagreeing_one_does_not(prior_offset_m, accepted):
+    keyframes, gate = map_keyframes(), CrossSessionConfirmation()
+    query, match = live(200, 1.0), keyframes[2]
+    T_map_predicted = make_transform(np.eye(3), [prior_offset_m, 0.0, 0.0]) @ T_MAP_LIVE
+    prior = invert_transform(match.T_odom_sensor) @ T_map_predicted @ query.T_odom_sensor
+    (decision,) = gate.check(query, [loop(query, match)], keyframes, {match.id: prior})
+    assert decision.accepted is accepted
+    assert decision.scores["cross_session_agreeing"] == (2.0 if accepted else 1.0)
+
+
+def test_a_prediction_for_another_candidate_confirms_nothing():
+    keyframes, gate = map_keyframes(), CrossSessionConfirmation()
+    query = live(200, 1.0)
+    prior = invert_transform(keyframes[3].T_odom_sensor) @ T_MAP_LIVE @ query.T_odom_sensor
+    (decision,) = gate.check(query, [loop(query, keyframes[2])], keyframes, {3: prior})
+    assert not decision.accepted

@@ -46,7 +46,8 @@ class IcpGatesConfig(Section):
         ge=1,
         le=100,
         description="a verified loop to another session (no odometry prior) is accepted only when this many loops of the query "
-        "session's last cross_session_window_keyframes keyframes to that session, itself included, place the query alike "
+        "session's last cross_session_window_keyframes keyframes to that session, itself included, place the query alike; "
+        "once earlier loops have joined the sessions, a pose-graph prediction the loop agrees with counts as one of them "
         "(salsa_core.verification.session_loops); 1 = accept every verified loop",
     )
     cross_session_window_keyframes: int = Field(10, ge=1, le=1000, description="earlier query keyframes (by id) whose loops to the other session may confirm a new one (keyframes)")

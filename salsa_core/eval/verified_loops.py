@@ -10,7 +10,8 @@ two, there is no odometry prior, so the odometry-agreement gates do not apply, a
 accepted only once the loops of nearby query scans confirm it (salsa_core.verification.session_loops).
 From the first accepted loop on, the candidates get the prior that loop implies (the query session
 placed in the map frame by it, carried along the odometry), as the pipeline's pose graph gives it
-once both sessions are in the map frame; here the odometry does not drift. Every query scan is verified, also those without a
+once both sessions are in the map frame, and a loop that agrees with that prior counts it as a
+confirmation; here the odometry does not drift. Every query scan is verified, also those without a
 map scan nearby, since a loop accepted there is as harmful as any other.
 
 A loop is wrong when its ``T_match_query`` is off the ground truth's by more than
@@ -230,7 +231,8 @@ def verify_map_queries(
         candidates = store.query(query.id, query.stamp, query.descriptor, session=0)
         pairs = [(map_keyframes[c.match_id], c) for c in candidates]
         priors = None if T_map_odom is None else [invert_transform(match.T_odom_sensor) @ T_map_odom @ query.T_odom_sensor for match, _ in pairs]
-        decisions = confirmation.check(query, verifier.verify(query, pairs, priors), map_keyframes)
+        predicted = {} if priors is None else {c.match_id: T for (_, c), T in zip(pairs, priors)}
+        decisions = confirmation.check(query, verifier.verify(query, pairs, priors), map_keyframes, predicted)
         accepted = [d for d in decisions if d.accepted]
         if accepted and T_map_odom is None:
             joining = accepted[0]

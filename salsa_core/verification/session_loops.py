@@ -14,6 +14,10 @@ Each loop places its query in the other session's odometry frame:
 ``T_other_earlier @ inv(T_odom_earlier) @ T_odom_query``, agrees with this one when the two differ by
 at most ``cross_session_agreement_m`` and ``cross_session_agreement_deg``. Loops of one query keyframe
 do not confirm each other (the ambiguity gate compares those).
+
+Once earlier loops have joined the two sessions, the caller's prediction of the loop's relative pose
+(the pose graph's, built from those loops and the odometry) counts as one more agreeing placement
+when the loop lies within the same tolerances of it.
 """
 
 from __future__ import annotations
@@ -60,15 +64,24 @@ class CrossSessionConfirmation:
         self.gates = gates or IcpGatesConfig()
         self._placements: list[_Placement] = []
 
-    def check(self, query: Keyframe, decisions: Sequence[LoopDecision], keyframes: Mapping[int, Keyframe]) -> list[LoopDecision]:
+    def check(
+        self,
+        query: Keyframe,
+        decisions: Sequence[LoopDecision],
+        keyframes: Mapping[int, Keyframe],
+        predicted: Mapping[int, np.ndarray] | None = None,
+    ) -> list[LoopDecision]:
         """The decisions, with unconfirmed accepted loops to other sessions turned into
         rejections (gate ``cross_session_confirmations``: the agreeing loops counted, this one
-        included, against the number required). Loops within the query's session pass as they are.
+        and an agreeing prediction included, against the number required). Loops within the
+        query's session pass as they are.
 
         Args:
             query: the query keyframe (``T_odom_sensor`` in its session's odometry frame).
             decisions: the verifier's decisions for it.
             keyframes: keyframe id -> keyframe, holding every decision's match.
+            predicted: match keyframe id -> (4, 4) ``T_match_query`` the caller predicts from
+                earlier loops between the two sessions; candidates without one are absent.
         """
         self._placements = [p for p in self._placements if 0 <= query.id - p.query_id <= self.gates.cross_session_window_keyframes]
         earlier = list(self._placements)
@@ -81,6 +94,9 @@ class CrossSessionConfirmation:
             placement = _Placement(query.id, match.session, np.asarray(match.T_odom_sensor) @ decision.T_match_query, np.asarray(query.T_odom_sensor))
             self._placements.append(placement)
             agreeing = 1 + sum(self._agree(p, placement) for p in earlier if p.other_session == match.session and p.query_id != query.id)
+            prior = (predicted or {}).get(decision.candidate.match_id)
+            if prior is not None and self._within(invert_transform(prior) @ decision.T_match_query):
+                agreeing += 1
             required = self.gates.cross_session_confirmations
             scores = {**decision.scores, "cross_session_agreeing": float(agreeing)}
             if agreeing >= required:
@@ -93,7 +109,10 @@ class CrossSessionConfirmation:
 
     def _agree(self, earlier: _Placement, current: _Placement) -> bool:
         carried = earlier.T_other_query @ invert_transform(earlier.T_odom_query) @ current.T_odom_query
-        delta = invert_transform(carried) @ current.T_other_query
+        return self._within(invert_transform(carried) @ current.T_other_query)
+
+    def _within(self, delta: np.ndarray) -> bool:
+        """Whether the (4, 4) difference of two placements is within the agreement tolerances."""
         return bool(
             np.linalg.norm(delta[:3, 3]) <= self.gates.cross_session_agreement_m
             and np.degrees(rotation_angle(delta)) <= self.gates.cross_session_agreement_deg
