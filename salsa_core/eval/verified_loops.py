@@ -8,13 +8,10 @@ ground truth. The map is another session, as when the node loads a saved map, an
 are the live session's keyframes, with the ground truth as their odometry. Until a loop joins the
 two, there is no odometry prior, so the odometry-agreement gates do not apply, and a loop is
 accepted only once the loops of nearby query scans confirm it (salsa_core.verification.session_loops).
-From the first accepted loop on, the candidates get the prior that the latest accepted loop implies
-(the query session placed in the map frame by it, carried along the odometry), as the pipeline's
-pose graph gives it once both sessions are in the map frame, and a loop that agrees with that prior
-counts it as a confirmation; here the odometry does not drift. The latest loop stands in for the
-graph's estimate near the query: a small rotation error of one loop (1.5 deg for Scan Context's
-first on the demo world) would misplace scans hundreds of metres on by more than the agreement
-tolerance, where the graph weighs the later loops too. Every query scan is verified, also those without a
+From the first accepted loop on, the candidates get the prior that loop implies (the query session
+placed in the map frame by it, carried along the odometry), as the pipeline's pose graph gives it
+once both sessions are in the map frame, and a loop that agrees with that prior counts it as a
+confirmation; here the odometry does not drift. Every query scan is verified, also those without a
 map scan nearby, since a loop accepted there is as harmful as any other.
 
 A loop is wrong when its ``T_match_query`` is off the ground truth's by more than
@@ -227,7 +224,7 @@ def verify_map_queries(
     nearest_m, _ = cKDTree(positions[split.map_indices]).query(positions[split.query_indices], k=1)
     ground_truth = {i: sequence.poses[i] for i in range(len(sequence))}
     confirmation = CrossSessionConfirmation(gates)
-    T_map_odom: np.ndarray | None = None  # the query session in the map frame, as the latest accepted loop places it
+    T_map_odom: np.ndarray | None = None  # the query session in the map frame, once a loop has joined them
     queries = []
     for scan, nearest in tqdm(zip(split.query_indices, nearest_m), total=len(nearest_m), desc=f"{descriptor} verify", unit="query", leave=False):
         query = _keyframe(selector, sequence, int(scan), descriptors[scan], 0)
@@ -237,9 +234,9 @@ def verify_map_queries(
         predicted = {} if priors is None else {c.match_id: T for (_, c), T in zip(pairs, priors)}
         decisions = confirmation.check(query, verifier.verify(query, pairs, priors), map_keyframes, predicted)
         accepted = [d for d in decisions if d.accepted]
-        if accepted:
-            latest = accepted[0]
-            T_map_odom = map_keyframes[latest.candidate.match_id].T_odom_sensor @ latest.T_match_query @ invert_transform(query.T_odom_sensor)
+        if accepted and T_map_odom is None:
+            joining = accepted[0]
+            T_map_odom = map_keyframes[joining.candidate.match_id].T_odom_sensor @ joining.T_match_query @ invert_transform(query.T_odom_sensor)
         errors = loop_pose_errors([(d.candidate, d.T_match_query) for d in accepted], ground_truth, tolerance_m=tolerance_m, tolerance_deg=tolerance_deg)
         scans = np.array([d.candidate.match_id for d in accepted], dtype=np.int64)
         first = decisions[0] if decisions else None
