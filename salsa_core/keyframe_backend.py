@@ -21,7 +21,6 @@ import numpy as np
 from salsa_core.config import PipelineConfig
 from salsa_core.database import DescriptorDatabase
 from salsa_core.factories import make_extractor, make_verifier
-from salsa_core.geometry import invert_transform
 from salsa_core.pose_graph import PoseGraph
 from salsa_core.session import SessionData, write_session
 from salsa_core.types import Keyframe, LoopDecision
@@ -122,13 +121,15 @@ class KeyframeBackend:
         with self._lock:
             self._graph.add_keyframe(keyframe.id, keyframe.T_odom_sensor, session=keyframe.session)
             self._keyframes[keyframe.id] = keyframe
-            estimates = self._estimates()
+            predicted = [
+                self._graph.predicted_relative(keyframe.id, c.match_id, query_session=keyframe.session, match_session=self._keyframes[c.match_id].session)
+                for c in candidates
+            ]
 
         decisions: list[LoopDecision] = []
         if candidates:
             t0 = time.perf_counter()
             pairs = [(self._keyframes[c.match_id], c) for c in candidates]
-            predicted = [self._predicted_relative(estimates, c.match_id, keyframe) for c in candidates]
             decisions = self._verifier.verify(keyframe, pairs, predicted)
             priors = {c.match_id: T for c, T in zip(candidates, predicted) if T is not None}
             decisions = self._confirmation.check(keyframe, decisions, self._keyframes, priors)
@@ -156,16 +157,6 @@ class KeyframeBackend:
                 keyframe.id, best.candidate.match_id,
                 ", ".join(f"{k}={v:.3g}" for k, v in best.scores.items()),
             )
-
-    def _predicted_relative(self, estimates: dict[int, np.ndarray], match_id: int, query: Keyframe) -> np.ndarray | None:
-        """T_match_query (4, 4) implied by the current estimate; None across sessions until a loop
-        has tied both to the map frame (no odometry link between them before)."""
-        match = self._keyframes[match_id]
-        if match_id not in estimates or query.id not in estimates:
-            return None
-        if match.session != query.session and not (self._graph.is_anchored(match.session) and self._graph.is_anchored(query.session)):
-            return None
-        return invert_transform(estimates[match_id]) @ estimates[query.id]
 
     def _estimates(self) -> dict[int, np.ndarray]:
         """T_map_sensor (4, 4) per keyframe id over every session (ids are unique across sessions)."""

@@ -276,6 +276,18 @@ class PoseGraph:
             raise PoseGraphError(f"keyframe {keyframe_id} of session {session} is not in the graph")
         return self._isam.calculateEstimatePose3(key.gtsam_key).matrix()
 
+    def predicted_relative(self, query_id: int, match_id: int, *, query_session: int = 0, match_session: int = 0) -> np.ndarray | None:
+        """(4, 4) float64 ``T_match_query`` implied by the current estimate: the odometry-implied
+        pose a loop between the two keyframes is checked against. None when either keyframe is not
+        in the graph, and across sessions until a loop has tied both to the map frame (no odometry
+        links them before)."""
+        query, match = NodeKey(query_session, query_id), NodeKey(match_session, match_id)
+        if query not in self._odometry or match not in self._odometry:
+            return None
+        if query_session != match_session and not (self.is_anchored(query_session) and self.is_anchored(match_session)):
+            return None
+        return invert_transform(self.T_map_sensor(match_id, match_session)) @ self.T_map_sensor(query_id, query_session)
+
     def correction(self, session: int) -> np.ndarray:
         """(4, 4) float64 ``T_map_odom`` of ``session``: its latest keyframe's optimised pose
         composed with the inverse of that keyframe's odometry pose."""

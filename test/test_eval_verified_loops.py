@@ -31,21 +31,22 @@ class ScriptedVerifier:
     """Accepts the first candidate with the true relative pose (from the keyframes' poses, which
     are the ground truth), moved by ``offset_m`` along x; or rejects every candidate."""
 
-    def __init__(self, offset_m: float = 0.0, reject: bool = False, reject_queries: frozenset[int] = frozenset()):
-        self.offset_m, self.reject, self.reject_queries = offset_m, reject, reject_queries
-        self.queries, self.priors = [], []
+    def __init__(self, offset_m: float = 0.0, reject: bool = False, reject_queries: frozenset[int] = frozenset(), offset_queries: frozenset[int] | None = None):
+        self.offset_m, self.reject, self.reject_queries, self.offset_queries = offset_m, reject, reject_queries, offset_queries
+        self.queries, self.priors, self.first_candidates = [], [], {}  # query id -> its first (match keyframe, candidate)
 
     def verify(self, query, candidates, T_match_query_odom=None):
         self.queries.append(query)
         self.priors.append(T_match_query_odom)
         assert all(match.session == 1 for match, _ in candidates) and query.session == 0
-        self.candidates_of_last = candidates[0]
+        self.first_candidates[query.id] = candidates[0]
         decisions = []
         for position, (match, candidate) in enumerate(candidates):
             if self.reject or position > 0 or query.id in self.reject_queries:
                 decisions.append(LoopDecision(candidate, False, None, {}, GateFailure("min_overlap", 0.1, 0.5)))
                 continue
-            T = invert_transform(match.T_odom_sensor) @ query.T_odom_sensor @ make_transform(np.eye(3), [self.offset_m, 0.0, 0.0])
+            offset_m = self.offset_m if self.offset_queries is None or query.id in self.offset_queries else 0.0
+            T = invert_transform(match.T_odom_sensor) @ query.T_odom_sensor @ make_transform(np.eye(3), [offset_m, 0.0, 0.0])
             decisions.append(LoopDecision(candidate, True, T, {}, None))
         return decisions
 
@@ -66,9 +67,10 @@ def test_true_poses_close_every_revisit_and_offset_ones_are_all_wrong():
     assert right.num_closed == 9 and right.closed_fraction == 0.9
     assert right.num_accepted == 9 and right.num_wrong == 0
     assert all(q.accepted_distance_m[0] == pytest.approx(np.hypot(2.0, 1.0)) and q.pose_error_m[0] < 1e-9 for q in right.queries[1:])
-    # No prior until the second query's loop joins the sessions; then the one that loop implies.
-    assert verifier.priors[0] is None and verifier.priors[1] is None
-    (match, _), prior = verifier.candidates_of_last, verifier.priors[-1][0]
+    # No prior until the second query's loop joins the sessions; then the pose graph's.
+    assert all(T is None for T in verifier.priors[0] + verifier.priors[1])
+    assert all(T is not None for T in verifier.priors[2])
+    (match, _), prior = verifier.first_candidates[verifier.queries[-1].id], verifier.priors[-1][0]
     np.testing.assert_allclose(prior, invert_transform(match.T_odom_sensor) @ verifier.queries[-1].T_odom_sensor, atol=1e-9)
     at_once = verify_map_queries(positions_as_descriptors(sequence), sequence, split, ScriptedVerifier(), "scripted", gates=IcpGatesConfig(cross_session_confirmations=1))
     assert at_once.num_closed == at_once.num_accepted == 10
@@ -92,6 +94,22 @@ def test_after_the_join_a_loop_that_agrees_with_the_prior_needs_no_neighbour_to_
     closed = [q.query_scan for q in result.queries if len(q.accepted_scans)]
     assert closed == [11, 13, 15, 17, 19] and result.num_wrong == 0
     assert all(q.first_rejection == "min_overlap" for q in result.queries if q.query_scan in (12, 14, 16, 18))
+
+
+def test_the_prior_is_the_pose_graphs_which_weighs_every_accepted_loop():
+    sequence = out_and_back()
+    # The joining loops (queries 10, 11) are 0.5 m off, all later ones exact.
+    verifier = ScriptedVerifier(offset_m=0.5, offset_queries=frozenset({10, 11}))
+    result = verify_map_queries(positions_as_descriptors(sequence), sequence, split_by_time(sequence.stamps, 10.0), verifier, "joined off")
+    assert result.num_closed == 9 and result.num_wrong == 0
+
+    def prior_error_m(position):
+        query, (match, _) = verifier.queries[position], verifier.first_candidates[verifier.queries[position].id]
+        truth = invert_transform(match.T_odom_sensor) @ query.T_odom_sensor
+        return np.linalg.norm((invert_transform(truth) @ verifier.priors[position][0])[:3, 3])
+
+    assert prior_error_m(2) == pytest.approx(0.5, abs=0.05)  # right after the join: where the joining loop put it
+    assert prior_error_m(9) < 0.05  # the exact loops since have pulled the estimate back
 
 
 def test_rejections_name_the_first_candidates_gate_and_rows_cover_every_query():

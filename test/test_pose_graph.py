@@ -194,9 +194,15 @@ def test_second_session_floats_until_its_first_loop(scenario, config):
     np.testing.assert_allclose(graph.T_map_odom, np.eye(4), atol=1e-6)  # not tied to the map yet
     np.testing.assert_allclose(graph.estimates(session=1)[10], odom1[10], atol=1e-6)
     assert graph.is_anchored(0) and not graph.is_anchored(1) and not graph.is_anchored(7)
+    assert graph.predicted_relative(20, start + 20, query_session=1, match_session=0) is None  # no link yet
+    assert graph.predicted_relative(20, 999, query_session=1, match_session=0) is None  # not in the graph
+    within = graph.predicted_relative(20, 10, query_session=1, match_session=1)
+    np.testing.assert_allclose(within, invert_transform(odom1[10]) @ odom1[20], atol=1e-6)
     measured = invert_transform(scenario.truth[start + 20]) @ scenario.truth[start + 20]
     joining = graph.add_loop(20, start + 20, measured, query_session=1, match_session=0)
     assert graph.is_anchored(1)
+    across = graph.predicted_relative(25, start + 10, query_session=1, match_session=0)
+    np.testing.assert_allclose(across, invert_transform(scenario.truth[start + 10]) @ scenario.truth[start + 25], atol=1e-4)
     np.testing.assert_allclose(graph.T_map_odom, T_map_odom1, atol=1e-4)
     np.testing.assert_allclose(graph.correction(session=1), T_map_odom1, atol=1e-4)
     for k, T in graph.estimates(session=1).items():

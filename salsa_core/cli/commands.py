@@ -450,6 +450,7 @@ def run_evaluate(
             verified.append(verify_map_queries(
                 per_scan, sequence, split_by_time(sequence.stamps, map_duration_s), make_verifier(config),
                 f"{name} verified", database=config.database, keyframes=config.keyframes, gates=config.icp_gates,
+                pose_graph=config.pose_graph,
             ))
         if name == "salsa":
             notes.append(salsa_weights_note(extractor))

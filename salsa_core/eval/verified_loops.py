@@ -8,10 +8,10 @@ ground truth. The map is another session, as when the node loads a saved map, an
 are the live session's keyframes, with the ground truth as their odometry. Until a loop joins the
 two, there is no odometry prior, so the odometry-agreement gates do not apply, and a loop is
 accepted only once the loops of nearby query scans confirm it (salsa_core.verification.session_loops).
-From the first accepted loop on, the candidates get the prior that loop implies (the query session
-placed in the map frame by it, carried along the odometry), as the pipeline's pose graph gives it
-once both sessions are in the map frame, and a loop that agrees with that prior counts it as a
-confirmation; here the odometry does not drift. Every query scan is verified, also those without a
+The query scans and their best accepted loops go into the pipeline's pose graph
+(salsa_core.pose_graph) as in the keyframe backend, the map scans as an anchored session: from the
+first accepted loop on, the candidates get the graph's predicted relative pose, and a loop that
+agrees with it counts it as a confirmation; here the odometry does not drift. Every query scan is verified, also those without a
 map scan nearby, since a loop accepted there is as harmful as any other.
 
 A loop is wrong when its ``T_match_query`` is off the ground truth's by more than
@@ -33,13 +33,14 @@ from tqdm import tqdm
 
 from salsa_core.config.database import DatabaseConfig
 from salsa_core.config.keyframes import KeyframeConfig
+from salsa_core.config.pose_graph import PoseGraphConfig
 from salsa_core.config.verification import IcpGatesConfig
 from salsa_core.database import DescriptorDatabase
 from salsa_core.eval.loops import loop_pose_errors
 from salsa_core.eval.retrieval import MapQuerySplit
 from salsa_core.eval.text_table import text_table
-from salsa_core.geometry import invert_transform
 from salsa_core.keyframes import KeyframeSelector
+from salsa_core.pose_graph import PoseGraph
 from salsa_core.types import Keyframe, PlaceDescriptor
 from salsa_core.verification.base import Verifier
 from salsa_core.verification.session_loops import CrossSessionConfirmation
@@ -185,6 +186,7 @@ def verify_map_queries(
     database: DatabaseConfig | None = None,
     keyframes: KeyframeConfig | None = None,
     gates: IcpGatesConfig | None = None,
+    pose_graph: PoseGraphConfig | None = None,
     revisit_radius_m: float = 5.0,
     tolerance_m: float = 2.0,
     tolerance_deg: float = 5.0,
@@ -201,6 +203,7 @@ def verify_map_queries(
         database: retrieval settings (``top_k`` candidates per query); None = defaults.
         keyframes: point subsampling of the keyframes; None = defaults.
         gates: the ``cross_session_*`` confirmation of loops to the map; None = defaults.
+        pose_graph: the graph whose estimate gives the candidates their prior; None = defaults.
         revisit_radius_m, tolerance_m, tolerance_deg: see :class:`VerifiedLoops`.
 
     Raises:
@@ -218,25 +221,27 @@ def verify_map_queries(
     positions = sequence.poses[:, :3, 3]
     store = DescriptorDatabase(database_config)
     map_keyframes: dict[int, Keyframe] = {}
+    graph = PoseGraph(pose_graph or PoseGraphConfig())
     for scan in tqdm(split.map_indices, desc=f"{descriptor} map keyframes", unit="scan", leave=False):
         map_keyframes[int(scan)] = _keyframe(selector, sequence, int(scan), descriptors[scan], MAP_SESSION)
+        graph.add_keyframe(int(scan), map_keyframes[int(scan)].T_odom_sensor, session=MAP_SESSION)
         store.add(int(scan), float(sequence.stamps[scan]), descriptors[scan], session=MAP_SESSION)
     nearest_m, _ = cKDTree(positions[split.map_indices]).query(positions[split.query_indices], k=1)
     ground_truth = {i: sequence.poses[i] for i in range(len(sequence))}
     confirmation = CrossSessionConfirmation(gates)
-    T_map_odom: np.ndarray | None = None  # the query session in the map frame, once a loop has joined them
     queries = []
     for scan, nearest in tqdm(zip(split.query_indices, nearest_m), total=len(nearest_m), desc=f"{descriptor} verify", unit="query", leave=False):
         query = _keyframe(selector, sequence, int(scan), descriptors[scan], 0)
         candidates = store.query(query.id, query.stamp, query.descriptor, session=0)
+        graph.add_keyframe(query.id, query.T_odom_sensor, session=0)
         pairs = [(map_keyframes[c.match_id], c) for c in candidates]
-        priors = None if T_map_odom is None else [invert_transform(match.T_odom_sensor) @ T_map_odom @ query.T_odom_sensor for match, _ in pairs]
-        predicted = {} if priors is None else {c.match_id: T for (_, c), T in zip(pairs, priors)}
+        priors = [graph.predicted_relative(query.id, c.match_id, match_session=MAP_SESSION) for c in candidates]
+        predicted = {c.match_id: T for c, T in zip(candidates, priors) if T is not None}
         decisions = confirmation.check(query, verifier.verify(query, pairs, priors), map_keyframes, predicted)
         accepted = [d for d in decisions if d.accepted]
-        if accepted and T_map_odom is None:
-            joining = accepted[0]
-            T_map_odom = map_keyframes[joining.candidate.match_id].T_odom_sensor @ joining.T_match_query @ invert_transform(query.T_odom_sensor)
+        if accepted:  # the best one joins the graph, as in the keyframe backend
+            graph.add_loop(query.id, accepted[0].candidate.match_id, accepted[0].T_match_query, query_session=0, match_session=MAP_SESSION)
+        graph.optimize()
         errors = loop_pose_errors([(d.candidate, d.T_match_query) for d in accepted], ground_truth, tolerance_m=tolerance_m, tolerance_deg=tolerance_deg)
         scans = np.array([d.candidate.match_id for d in accepted], dtype=np.int64)
         first = decisions[0] if decisions else None
