@@ -4,7 +4,7 @@ error of their measured relative poses."""
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -110,13 +110,11 @@ class LoopPoseErrors:
 
     Attributes:
         translation_m, rotation_deg: (L,) error per loop with a measured pose, in input order.
-        num_wrong: loops beyond ``tolerance_m`` or ``tolerance_deg``.
         tolerance_m, tolerance_deg: the tolerances used.
     """
 
     translation_m: np.ndarray
     rotation_deg: np.ndarray
-    num_wrong: int
     tolerance_m: float
     tolerance_deg: float
 
@@ -124,6 +122,11 @@ class LoopPoseErrors:
     def is_wrong(self) -> np.ndarray:
         """(L,) bool per loop: beyond ``tolerance_m`` or ``tolerance_deg``."""
         return (self.translation_m > self.tolerance_m) | (self.rotation_deg > self.tolerance_deg)
+
+    @property
+    def num_wrong(self) -> int:
+        """Loops beyond ``tolerance_m`` or ``tolerance_deg``."""
+        return int(self.is_wrong.sum())
 
     def summary(self) -> dict:
         """Median and max errors (m, deg) and the wrong count; zeros when there is no loop."""
@@ -159,8 +162,7 @@ def loop_pose_errors(
         translation.append(float(np.linalg.norm(delta[:3, 3])))
         rotation.append(float(np.degrees(rotation_angle(delta))))
     t, r = np.array(translation, dtype=np.float64), np.array(rotation, dtype=np.float64)
-    errors = LoopPoseErrors(t, r, 0, tolerance_m, tolerance_deg)
-    return replace(errors, num_wrong=int(errors.is_wrong.sum()))
+    return LoopPoseErrors(t, r, tolerance_m, tolerance_deg)
 
 
 def revisit_errors(
