@@ -117,9 +117,7 @@ class PoseGraph:
 
     def __init__(self, config: PoseGraphConfig) -> None:
         self.config = config
-        self._odom_noise = gtsam.noiseModel.Diagonal.Sigmas(
-            np.array([config.odom_sigma_rot_rad] * 3 + [config.odom_sigma_trans_m] * 3)
-        )
+        self._odom_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array(config.odom_sigmas))
         self._default_loop_information = np.diag(
             1.0 / np.array([config.loop_sigma_rot_rad] * 3 + [config.loop_sigma_trans_m] * 3) ** 2
         )

@@ -77,9 +77,9 @@ def trained(tmp_path_factory, toy_kitti):
 def test_help_lists_every_command():
     result = salsa("--help")
     assert result.exit_code == 0
-    for command in ("simulate", "replay", "demo", "evaluate", "train", "fit-pca", "export-weights", "play"):
+    for command in ("simulate", "replay", "demo", "evaluate", "train", "fit-pca", "export-weights", "odometry-noise", "play"):
         assert command in result.output
-    for command in ("simulate", "replay", "demo", "evaluate", "train", "fit-pca", "export-weights"):
+    for command in ("simulate", "replay", "demo", "evaluate", "train", "fit-pca", "export-weights", "odometry-noise"):
         assert salsa(command, "--help").exit_code == 0
 
 
@@ -87,6 +87,14 @@ def test_simulate_writes_a_bag_and_ground_truth(sim_dir):
     assert (sim_dir / "bag" / "metadata.yaml").is_file()
     assert len(read_tum(sim_dir / "ground_truth.tum")) == 136 + 1  # every sweep start, and the last sweep's end
     assert yaml.safe_load((sim_dir / "simulation.yaml").read_text())["sensor"]["beams"] == 16
+
+
+def test_simulate_takes_a_sensor_preset(tmp_path):
+    result = salsa("simulate", "--out", tmp_path, "--preset", "corridor", "--sensor", "livox_avia", "--set", "max_scans=3", "--set", "sensor.points_per_scan=500")
+    assert result.exit_code == 0, result.output
+    sensor = yaml.safe_load((tmp_path / "simulation.yaml").read_text())["sensor"]
+    assert sensor["model"] == "rosette" and sensor["fov_deg"] == pytest.approx(70.4)
+    assert salsa("simulate", "--out", tmp_path, "--sensor", "hdl999").exit_code == 2
 
 
 def test_replay_writes_the_trajectories_and_the_trajectory_figure(sim_dir, tmp_path):
@@ -268,6 +276,31 @@ def test_bag_options_map_onto_the_data_recipe(tmp_path):
     assert [s.name for s in same_stem.data[1:]] == ["run1_bag", "run2_bag"]
     with pytest.raises(ValueError, match="one reference per bag"):
         training_config(config, [tmp_path / "a", tmp_path / "b"], [tmp_path / "ref.tum"])
+
+
+def test_odometry_noise_prints_each_pose_graph_sigma_per_step_and_over_a_stretch(tmp_path):
+    from salsa_core.config.pose_graph import PoseGraphConfig
+    from salsa_core.geometry import make_transform, yaw_matrix
+
+    rng = np.random.default_rng(0)
+    truth, odometry = [np.eye(4)], [np.eye(4)]
+    for _ in range(200):
+        step = make_transform(yaw_matrix(rng.normal(0.0, 0.05)), [2.0, 0.0, 0.0])
+        truth.append(truth[-1] @ step)
+        odometry.append(odometry[-1] @ step @ make_transform(yaw_matrix(rng.normal(0.0, 0.004)), [0.0, rng.normal(0.0, 0.05), 0.0]))
+    stamps = np.arange(len(truth)) * 0.2
+    write_tum(tmp_path / "gt.tum", [StampedPose(t, T) for t, T in zip(stamps, truth)])
+    write_tum(tmp_path / "odom.tum", [StampedPose(t, T) for t, T in zip(stamps, odometry)])
+    result = salsa("odometry-noise", tmp_path / "odom.tum", "--reference", tmp_path / "gt.tum", "--spacing", 1.99, "--drift-length", 39.99)
+    assert result.exit_code == 0, result.output
+    assert "199 steps of 1.99 m, 9 stretches of 39.99 m" in result.output
+    rows = {line.split()[0]: [float(v) for v in line.split()[1:]] for line in result.output.splitlines() if line.strip().startswith("odom_sigma_")}
+    assert set(rows) == {name for name in PoseGraphConfig.model_fields if name.startswith("odom_sigma_")}
+    assert rows["odom_sigma_rot_z_rad"][0] == pytest.approx(0.004, rel=0.2)
+    assert rows["odom_sigma_trans_y_m"][0] == pytest.approx(0.05, rel=0.2)
+    assert rows["odom_sigma_rot_x_rad"][0] < 1e-4 and rows["odom_sigma_trans_x_m"][0] < 1e-2
+    unpaired = salsa("odometry-noise", tmp_path / "odom.tum", tmp_path / "odom.tum", "--reference", tmp_path / "gt.tum")
+    assert unpaired.exit_code == 2 and "give one --reference per odometry file" in unpaired.output
 
 
 def test_overrides_parse_dotted_keys_and_yaml_values():

@@ -51,6 +51,12 @@ def test_tum_round_trip(tmp_path):
         np.testing.assert_allclose(back.T_parent_child, original.T_parent_child, atol=1e-9)
 
 
+def test_tum_of_numpy_stamps_reads_back(tmp_path):
+    stamps = 1_700_000_000.0 + 0.1 * np.arange(3)  # np.float64 items, whose repr is np.float64(...)
+    path = write_tum(tmp_path / "traj.tum", [StampedPose(t, T) for t, T in zip(stamps, _poses())])
+    assert [pose.stamp for pose in read_tum(path)] == stamps.tolist()
+
+
 def test_tum_skips_comments_and_blank_lines(tmp_path):
     path = tmp_path / "t.tum"
     path.write_text("# timestamp tx ty tz qx qy qz qw\n\n1.0 1 2 3 0 0 0 1\n  \n2.0 4 5 6 0 0 0 2\n")

@@ -103,6 +103,23 @@ def test_true_loops_remove_the_drift(scenario, config):
     assert after < 0.5
 
 
+@pytest.mark.parametrize("stiff_axis, loose_axis", [("y", "z"), ("z", "y")])
+def test_odometry_sigmas_act_per_axis(stiff_axis, loose_axis):
+    """A loop that disagrees with the odometry by 0.2 m along y and along z moves the keyframe
+    along the axis whose odometry sigma is loose and hardly along the stiff one."""
+    sigmas = {f"odom_sigma_trans_{stiff_axis}_m": 0.001, f"odom_sigma_trans_{loose_axis}_m": 1.0}
+    graph = PoseGraph(PoseGraphConfig(robust_kernel="gaussian", **sigmas))
+    graph.add_keyframe(0, np.eye(4))
+    graph.add_keyframe(1, make_transform(None, [2.0, 0.0, 0.0]))
+    graph.add_keyframe(2, make_transform(None, [4.0, 0.0, 0.0]))
+    graph.add_loop(2, 0, make_transform(None, [4.0, 0.2, 0.2]))
+    graph.optimize()
+    moved = graph.estimates()[2][:3, 3] - [4.0, 0.0, 0.0]
+    axis = {"y": 1, "z": 2}
+    assert abs(moved[axis[stiff_axis]]) < 0.01
+    assert moved[axis[loose_axis]] > 0.19
+
+
 def test_robust_kernel_survives_false_loops(scenario, config):
     graph = build(config, scenario, false_loops=True)
     robust = ate(graph.estimates(), scenario.truth)

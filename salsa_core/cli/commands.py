@@ -134,6 +134,46 @@ def print_summary(summary: dict, out: Path) -> None:
     typer.echo(f"  results in {out}/ (summary.json, trajectory.png, loops.csv, result_bag/)")
 
 
+def run_odometry_noise(odometries: Sequence[Path], references: Sequence[Path], spacing_m: float, drift_length_m: float, max_time_diff_s: float):
+    """Measure the odometry error of each odometry TUM file against its reference TUM file, pooled."""
+    import numpy as np
+
+    from salsa_core.eval.odometry_noise import Drive, measure_odometry_noise
+    from salsa_core.io.trajectory import read_tum
+
+    if not odometries or len(odometries) != len(references):
+        raise CommandError(
+            f"give one --reference per odometry file, in order (got {len(odometries)} odometry, {len(references)} --reference)"
+        )
+    drives = []
+    for odometry, reference in zip(odometries, references):
+        estimate, truth = read_tum(odometry), read_tum(reference)
+        drives.append(Drive(
+            np.array([p.stamp for p in truth]), np.array([p.T_parent_child for p in truth]),
+            np.array([p.stamp for p in estimate]), np.array([p.T_parent_child for p in estimate]), name=str(odometry),
+        ))
+    return measure_odometry_noise(drives, spacing_m, drift_length_m, max_time_diff_s)
+
+
+def print_odometry_noise(noise) -> None:
+    """Per axis: the error over one keyframe step, over the drift length, and the random-walk sigma."""
+    from salsa_core.eval.odometry_noise import AXES
+
+    step, drift = noise.step, noise.drift
+    typer.echo(
+        f"odometry error per axis of the sensor frame: {step.num_stretches} steps of {step.length_m:g} m, "
+        f"{drift.num_stretches} stretches of {drift.length_m:g} m of reference path"
+    )
+    typer.echo(f"  {'pose_graph field':<22}{'step RMS':>10}{'step median':>13}{f'{drift.length_m:g} m RMS':>11}{'random walk':>13}")
+    for axis, step_rms, step_median, drift_rms, walk in zip(AXES, step.rms, step.median_abs, drift.rms, noise.random_walk_sigmas):
+        name = f"odom_sigma_{axis}_{'rad' if axis.startswith('rot') else 'm'}"
+        typer.echo(f"  {name:<22}{step_rms:>10.4g}{step_median:>13.4g}{drift_rms:>11.4g}{walk:>13.4g}")
+    typer.echo(
+        f"  (rad, m; random walk = the per-step sigma whose chain of {drift.length_m / step.length_m:g} steps spreads the "
+        f"{drift.length_m:g} m RMS: above the step RMS where the drift is systematic, below it where the error is jitter)"
+    )
+
+
 def simulation_config(preset: str, seed: int | None, overrides: dict[str, Any] | None = None, sensor: str | None = None):
     """The preset's SimulationConfig with ``seed`` (world, route and noise), the sensor preset
     ``sensor`` and ``overrides`` applied."""
@@ -147,11 +187,11 @@ def simulation_config(preset: str, seed: int | None, overrides: dict[str, Any] |
     return simulation_for(preset, seed, sensor, overrides)
 
 
-def run_simulate(out: Path, preset: str, seed: int | None, storage: str, overrides: dict[str, Any] | None = None):
-    """Simulate the preset and write its bag, ground truth and revisits into ``out``."""
+def run_simulate(out: Path, preset: str, seed: int | None, storage: str, overrides: dict[str, Any] | None = None, sensor: str | None = None):
+    """Simulate the preset (with the sensor preset ``sensor``) and write its bag, ground truth and revisits into ``out``."""
     from salsa_core.sim import simulate_sequence, write_sequence
 
-    sequence = simulate_sequence(simulation_config(preset, seed, overrides))
+    sequence = simulate_sequence(simulation_config(preset, seed, overrides, sensor))
     outputs = write_sequence(sequence, out, storage=storage, overwrite=True)
     typer.echo(f"simulated {len(sequence.stamps)} scans: bag {outputs.bag}, ground truth {outputs.ground_truth_tum}")
     return outputs

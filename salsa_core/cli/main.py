@@ -44,6 +44,7 @@ def simulate(
     preset: str = typer.Option("demo", help="scenario preset: demo, corridor, ..."),
     seed: Optional[int] = typer.Option(None, help="world and route seed (default: the preset's)"),
     storage: str = typer.Option("mcap", help="bag storage: mcap or sqlite3"),
+    sensor: Optional[str] = typer.Option(None, help="sensor preset (vlp16, hdl32, hdl64, os1_64, os1_128, livox_avia); default the preset's"),
     overrides: Optional[List[str]] = typer.Option(
         None, "--set", metavar="KEY=VALUE", help="override a SimulationConfig field, dotted keys, YAML values (repeatable), e.g. --set max_scans=50 --set sensor.columns=256"
     ),
@@ -51,7 +52,7 @@ def simulate(
     """Simulate a LiDAR drive and write it as a ROS 2 bag with ground truth."""
     from salsa_core.cli.commands import parse_overrides, run_simulate
 
-    _guard(lambda: run_simulate(out, preset, seed, storage, parse_overrides(overrides)))
+    _guard(lambda: run_simulate(out, preset, seed, storage, parse_overrides(overrides), sensor))
 
 
 @app.command()
@@ -138,6 +139,20 @@ def train(
     from salsa_core.cli.commands import run_train
 
     _guard(lambda: run_train(config, out, resume, bags or [], references or [], topic, init_weights))
+
+
+@app.command("odometry-noise")
+def odometry_noise(
+    odometries: List[Path] = typer.Argument(..., metavar="ODOMETRY.tum...", help="odometry trajectories (salsa replay writes RUN/odometry.tum)"),
+    references: List[Path] = typer.Option(..., "--reference", help="reference TUM trajectory of each odometry file, in order (repeatable)"),
+    spacing: float = typer.Option(2.0, min=0.01, help="reference path per step (m): the keyframe spacing, keyframes.min_distance_m"),
+    drift_length: float = typer.Option(100.0, min=0.01, help="the longer stretch (m), about the path between two passes of a place"),
+    max_time_diff: float = typer.Option(0.01, min=0.0, help="stamp tolerance when pairing poses (s)"),
+) -> None:
+    """Measure the odometry's per-axis error over keyframe steps and longer stretches (the pose graph's odometry sigmas)."""
+    from salsa_core.cli.commands import print_odometry_noise, run_odometry_noise
+
+    print_odometry_noise(_guard(lambda: run_odometry_noise(odometries, references, spacing, drift_length, max_time_diff)))
 
 
 @app.command("fit-pca")

@@ -1,4 +1,8 @@
-"""GTSAM pose-graph settings. Sigmas are per axis; rotation sigmas apply to each rotation-vector axis."""
+"""GTSAM pose-graph settings. Sigmas are per axis of the GTSAM tangent space (rotation vector, then
+translation, in the keyframe's sensor frame); the loop and prior sigmas apply to every axis alike.
+
+`salsa odometry-noise` measures a replay's odometry error per axis against a reference trajectory
+(README, "Odometry sigmas")."""
 
 from __future__ import annotations
 
@@ -10,8 +14,12 @@ from salsa_core.config.base import Section
 
 
 class PoseGraphConfig(Section):
-    odom_sigma_rot_rad: float = Field(0.01, gt=0.0, description="odometry factor rotation sigma between consecutive keyframes (rad)")
-    odom_sigma_trans_m: float = Field(0.05, gt=0.0, description="odometry factor translation sigma between consecutive keyframes (m)")
+    odom_sigma_rot_x_rad: float = Field(0.01, gt=0.0, description="odometry factor sigma between consecutive keyframes: rotation about the keyframe's sensor x axis (rad; roll for x forward)")
+    odom_sigma_rot_y_rad: float = Field(0.01, gt=0.0, description="odometry factor sigma: rotation about the sensor y axis (rad; pitch for y left)")
+    odom_sigma_rot_z_rad: float = Field(0.01, gt=0.0, description="odometry factor sigma: rotation about the sensor z axis (rad; yaw for z up)")
+    odom_sigma_trans_x_m: float = Field(0.05, gt=0.0, description="odometry factor sigma: translation along the keyframe's sensor x axis (m; forward)")
+    odom_sigma_trans_y_m: float = Field(0.05, gt=0.0, description="odometry factor sigma: translation along the sensor y axis (m)")
+    odom_sigma_trans_z_m: float = Field(0.05, gt=0.0, description="odometry factor sigma: translation along the sensor z axis (m)")
     loop_sigma_rot_rad: float = Field(0.02, gt=0.0, description="loop factor rotation sigma when add_loop gets no sigmas or information (rad)")
     loop_sigma_trans_m: float = Field(0.1, gt=0.0, description="loop factor translation sigma when add_loop gets no sigmas or information (m)")
     prior_sigma: float = Field(1e-6, gt=0.0, description="prior on the first keyframe of the graph, which fixes the map frame (rad and m)")
@@ -22,3 +30,11 @@ class PoseGraphConfig(Section):
     relinearize_threshold: float = Field(0.01, gt=0.0, description="iSAM2 relinearises a variable whose update exceeds this (rad and m, tangent space)")
     relinearize_skip: int = Field(1, ge=1, le=100, description="iSAM2 checks relinearisation every N updates")
     extra_iterations: int = Field(2, ge=0, le=100, description="extra iSAM2 updates run by optimize() (after loops are added or removed)")
+
+    @property
+    def odom_sigmas(self) -> tuple[float, float, float, float, float, float]:
+        """The odometry factor's sigmas in GTSAM tangent order: rotation x, y, z (rad), then translation x, y, z (m)."""
+        return (
+            self.odom_sigma_rot_x_rad, self.odom_sigma_rot_y_rad, self.odom_sigma_rot_z_rad,
+            self.odom_sigma_trans_x_m, self.odom_sigma_trans_y_m, self.odom_sigma_trans_z_m,
+        )

@@ -107,7 +107,7 @@ def write_tum(path: str | Path, poses: Sequence[StampedPose]) -> Path:
     """Write ``poses`` as a TUM trajectory (full float precision); returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    lines = [f"{pose.stamp!r} {_format(pose_to_xyzquat(pose.T_parent_child))}" for pose in poses]
+    lines = [f"{float(pose.stamp)!r} {_format(pose_to_xyzquat(pose.T_parent_child))}" for pose in poses]
     path.write_text("".join(line + "\n" for line in lines))
     return path
 
