@@ -124,12 +124,12 @@
       min_inlier_ratio: 0.1
       icp_when_ransac_fails: true
     pose_graph:
-      odom_sigma_rot_x_rad: 0.01
-      odom_sigma_rot_y_rad: 0.01
-      odom_sigma_rot_z_rad: 0.01
-      odom_sigma_trans_x_m: 0.05
-      odom_sigma_trans_y_m: 0.05
-      odom_sigma_trans_z_m: 0.05
+      odom_sigma_rot_x_rad: 0.0053
+      odom_sigma_rot_y_rad: 0.005
+      odom_sigma_rot_z_rad: 0.0055
+      odom_sigma_trans_x_m: 0.11
+      odom_sigma_trans_y_m: 0.059
+      odom_sigma_trans_z_m: 0.26
       loop_sigma_rot_rad: 0.02
       loop_sigma_trans_m: 0.1
       prior_sigma: 1.0e-06

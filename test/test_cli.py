@@ -294,8 +294,12 @@ def test_odometry_noise_prints_each_pose_graph_sigma_per_step_and_over_a_stretch
     result = salsa("odometry-noise", tmp_path / "odom.tum", "--reference", tmp_path / "gt.tum", "--spacing", 1.99, "--drift-length", 39.99)
     assert result.exit_code == 0, result.output
     assert "199 steps of 1.99 m, 9 stretches of 39.99 m" in result.output
-    rows = {line.split()[0]: [float(v) for v in line.split()[1:]] for line in result.output.splitlines() if line.strip().startswith("odom_sigma_")}
+    table, suggested = result.output.split("pose_graph:")
+    rows = {line.split()[0]: [float(v) for v in line.split()[1:]] for line in table.splitlines() if line.strip().startswith("odom_sigma_")}
     assert set(rows) == {name for name in PoseGraphConfig.model_fields if name.startswith("odom_sigma_")}
+    sigmas = PoseGraphConfig(**yaml.safe_load(suggested))  # the suggestion is a valid pose_graph section
+    for name, (step_rms, _, _, random_walk) in rows.items():
+        assert getattr(sigmas, name) == pytest.approx(max(step_rms, random_walk, 1e-6), rel=0.05), name  # 2 digits
     assert rows["odom_sigma_rot_z_rad"][0] == pytest.approx(0.004, rel=0.2)
     assert rows["odom_sigma_trans_y_m"][0] == pytest.approx(0.05, rel=0.2)
     assert rows["odom_sigma_rot_x_rad"][0] < 1e-4 and rows["odom_sigma_trans_x_m"][0] < 1e-2

@@ -71,6 +71,9 @@ def test_a_steady_bias_drifts_more_than_its_step_rms_says_and_jitter_less():
     jittery = measure_odometry_noise([drives["jitter"]], SPACING_M, 20 * STEP_M - 0.01)
     assert jittery.step.rms[3] == pytest.approx(0.1, rel=1e-6)
     assert jittery.drift.rms[3] < 0.1 * jittery.step.rms[3]  # the turns keep it from cancelling exactly
+    # the suggestion claims no more precision than either scale shows
+    assert biased.suggested_sigmas[1] == biased.random_walk_sigmas[1]
+    assert jittery.suggested_sigmas[3] == jittery.step.rms[3]
 
 
 def test_drives_pool_and_bad_inputs_say_what_to_change():

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from salsa_core.config.pose_graph import PoseGraphConfig
+from salsa_core.config.pose_graph import ODOM_SIGMA_FIELDS, PoseGraphConfig
 from salsa_core.geometry import invert_transform, make_transform, rotation_angle, yaw_matrix
 from salsa_core.pose_graph import PoseGraph, PoseGraphError, PoseGraphFileError
 
@@ -81,7 +81,11 @@ def scenario() -> Scenario:
 
 @pytest.fixture(scope="module")
 def config() -> PoseGraphConfig:
-    return PoseGraphConfig()
+    """Odometry sigmas loose enough for the scenario's strong yaw bias (0.0015 rad per keyframe, about
+    4 deg per 100 m, twenty times KISS-ICP's on the simulated worlds): 0.01 rad and 0.05 m on every axis.
+    With the sigmas `salsa odometry-noise` suggests for this odometry (yaw 0.0063 rad) the loops leave
+    0.65 m of ATE instead of 0.48 m: a white-noise chain does not know that a bias adds up."""
+    return PoseGraphConfig(**dict(zip(ODOM_SIGMA_FIELDS, [0.01] * 3 + [0.05] * 3)))
 
 
 def test_odometry_only_graph_reproduces_odometry(scenario, config):

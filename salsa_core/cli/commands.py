@@ -17,6 +17,9 @@ logger = logging.getLogger(__name__)
 ROS_INSTALL_HINT = "install ros-jazzy-rclpy and ros-jazzy-sensor-msgs (apt) and source /opt/ros/jazzy/setup.bash"
 DESCRIPTOR_BATCH = 8
 """Scans per SALSA forward pass in ``salsa evaluate``."""
+MIN_SIGMA = 1e-6
+"""Smallest odometry sigma ``salsa odometry-noise`` suggests (rad or m): an axis without any error
+(planar odometry's z) stays valid for the config, which needs sigmas > 0."""
 
 
 class CommandError(ValueError):
@@ -157,7 +160,7 @@ def run_odometry_noise(odometries: Sequence[Path], references: Sequence[Path], s
 
 def print_odometry_noise(noise) -> None:
     """Per axis: the error over one keyframe step, over the drift length, and the random-walk sigma."""
-    from salsa_core.eval.odometry_noise import AXES
+    from salsa_core.config.pose_graph import ODOM_SIGMA_FIELDS
 
     step, drift = noise.step, noise.drift
     typer.echo(
@@ -165,13 +168,15 @@ def print_odometry_noise(noise) -> None:
         f"{drift.num_stretches} stretches of {drift.length_m:g} m of reference path"
     )
     typer.echo(f"  {'pose_graph field':<22}{'step RMS':>10}{'step median':>13}{f'{drift.length_m:g} m RMS':>11}{'random walk':>13}")
-    for axis, step_rms, step_median, drift_rms, walk in zip(AXES, step.rms, step.median_abs, drift.rms, noise.random_walk_sigmas):
-        name = f"odom_sigma_{axis}_{'rad' if axis.startswith('rot') else 'm'}"
+    for name, step_rms, step_median, drift_rms, walk in zip(ODOM_SIGMA_FIELDS, step.rms, step.median_abs, drift.rms, noise.random_walk_sigmas):
         typer.echo(f"  {name:<22}{step_rms:>10.4g}{step_median:>13.4g}{drift_rms:>11.4g}{walk:>13.4g}")
     typer.echo(
         f"  (rad, m; random walk = the per-step sigma whose chain of {drift.length_m / step.length_m:g} steps spreads the "
         f"{drift.length_m:g} m RMS: above the step RMS where the drift is systematic, below it where the error is jitter)"
     )
+    typer.echo("pose_graph:  # per axis the larger of the step RMS and the random walk (how the defaults were chosen)")
+    for name, sigma in zip(ODOM_SIGMA_FIELDS, noise.suggested_sigmas):
+        typer.echo(f"  {name}: {max(sigma, MIN_SIGMA):.2g}")
 
 
 def simulation_config(preset: str, seed: int | None, overrides: dict[str, Any] | None = None, sensor: str | None = None):

@@ -10,7 +10,7 @@ Over one keyframe step (``spacing_m``) the per-axis RMS is the white-noise sigma
 factor. A chain of N such factors spreads sqrt(N) times that; odometry whose error is systematic
 (a slow tilt) drifts more over a long stretch, jittery odometry (errors that cancel at the next
 step) less. ``OdometryNoise.random_walk_sigmas`` is the per-step sigma that matches the error over
-``drift_length_m`` instead.
+``drift_length_m`` instead, and ``suggested_sigmas`` the larger of the two per axis.
 """
 
 from __future__ import annotations
@@ -23,10 +23,6 @@ from scipy.spatial.transform import Rotation
 
 from salsa_core.eval.trajectory import associate, path_pairs
 from salsa_core.geometry import invert_transform
-
-AXES = ("rot_x", "rot_y", "rot_z", "trans_x", "trans_y", "trans_z")
-"""The six error components in GTSAM tangent order (rad, rad, rad, m, m, m)."""
-
 
 @dataclass(frozen=True)
 class Drive:
@@ -53,7 +49,7 @@ class AxisErrors:
     Attributes:
         length_m: reference path per stretch (m).
         num_stretches: stretches measured (every drive pooled).
-        rms: (6,) RMS per component, in ``AXES`` order (rad x3, m x3).
+        rms: (6,) RMS per component: rotation x, y, z (rad), translation x, y, z (m).
         median_abs: (6,) median absolute error per component.
     """
 
@@ -88,6 +84,12 @@ class OdometryNoise:
         """(6,) per-step sigmas whose white-noise chain spreads the measured drift over
         ``drift.length_m``: ``drift.rms / sqrt(drift.length_m / step.length_m)``."""
         return self.drift.rms / np.sqrt(self.drift.length_m / self.step.length_m)
+
+    @property
+    def suggested_sigmas(self) -> np.ndarray:
+        """(6,) per axis the larger of the step RMS and the random-walk sigma: an odometry factor
+        that claims no more precision than the odometry shows over one step or over the drift length."""
+        return np.maximum(self.step.rms, self.random_walk_sigmas)
 
 
 def stretch_errors(reference: np.ndarray, estimate: np.ndarray, pairs: np.ndarray) -> np.ndarray:
