@@ -24,6 +24,7 @@ from scipy.spatial.transform import Rotation
 from salsa_core.eval.trajectory import associate, path_pairs
 from salsa_core.geometry import invert_transform
 
+
 @dataclass(frozen=True)
 class Drive:
     """One drive's odometry and reference trajectory, on one clock.
