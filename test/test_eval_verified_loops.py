@@ -29,10 +29,11 @@ def out_and_back(count: int = 20, spacing_m: float = 4.0, lateral_m: float = 1.0
 
 class ScriptedVerifier:
     """Accepts the first candidate with the true relative pose (from the keyframes' poses, which
-    are the ground truth), moved by ``offset_m`` along x; or rejects every candidate."""
+    are the ground truth), moved by ``offset_m`` along x (on ``offset_queries``, default every query);
+    every candidate of ``reject_queries`` is rejected."""
 
-    def __init__(self, offset_m: float = 0.0, reject: bool = False, reject_queries: frozenset[int] = frozenset(), offset_queries: frozenset[int] | None = None):
-        self.offset_m, self.reject, self.reject_queries, self.offset_queries = offset_m, reject, reject_queries, offset_queries
+    def __init__(self, offset_m: float = 0.0, reject_queries: frozenset[int] = frozenset(), offset_queries: frozenset[int] | None = None):
+        self.offset_m, self.reject_queries, self.offset_queries = offset_m, reject_queries, offset_queries
         self.queries, self.priors, self.first_candidates = [], [], {}  # query id -> its first (match keyframe, candidate)
 
     def verify(self, query, candidates, T_match_query_odom=None):
@@ -42,7 +43,7 @@ class ScriptedVerifier:
         self.first_candidates[query.id] = candidates[0]
         decisions = []
         for position, (match, candidate) in enumerate(candidates):
-            if self.reject or position > 0 or query.id in self.reject_queries:
+            if position > 0 or query.id in self.reject_queries:
                 decisions.append(LoopDecision(candidate, False, None, {}, GateFailure("min_overlap", 0.1, 0.5)))
                 continue
             offset_m = self.offset_m if self.offset_queries is None or query.id in self.offset_queries else 0.0
@@ -114,7 +115,7 @@ def test_the_prior_is_the_pose_graphs_which_weighs_every_accepted_loop():
 
 def test_rejections_name_the_first_candidates_gate_and_rows_cover_every_query():
     sequence = out_and_back()
-    result = verify_map_queries(positions_as_descriptors(sequence), sequence, split_by_time(sequence.stamps, 10.0), ScriptedVerifier(reject=True), "rejecting")
+    result = verify_map_queries(positions_as_descriptors(sequence), sequence, split_by_time(sequence.stamps, 10.0), ScriptedVerifier(reject_queries=frozenset(range(len(sequence.stamps)))), "rejecting")
     assert result.num_accepted == 0 and result.num_closed == 0 and result.num_revisits == 10
     rows = result.query_rows()
     assert [r["query_scan"] for r in rows] == list(range(10, 20))
