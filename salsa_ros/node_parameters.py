@@ -3,7 +3,8 @@
 At start every parameter is declared with its type, range and description (values from
 ``--params-file`` / ``-p`` override the defaults) and the whole set is validated by the pydantic
 models; afterwards ``ros2 param set`` goes through the same validation and is refused with the
-model's message when it fails.
+model's message when it fails. Overrides that name no parameter of this node (a misspelt or renamed
+one) are logged as a warning, because rclpy ignores them silently.
 """
 
 from __future__ import annotations
@@ -18,6 +19,10 @@ from rclpy.parameter import Parameter
 from salsa_core.config import ConfigError, PipelineConfig
 from salsa_ros.node_config import NodeConfig
 from salsa_ros.parameters import RosValue, build_config, node_specs, pipeline_specs
+
+
+ROS_OWN_PARAMETERS = ("use_sim_time", "start_type_description_service")
+"""Parameters rclpy declares on every node."""
 
 
 def _reason(error: Exception, name: str) -> str:
@@ -45,6 +50,7 @@ class NodeParameters:
         self._pipeline_specs = pipeline_specs()
         self._kinds = {spec.name: spec.kind for spec in self._node_specs + self._pipeline_specs}
         self._values = self._declare_all()
+        self._warn_unknown_overrides()
         self.node: NodeConfig = self._build_node(self._values, "the node parameters")
         self.pipeline: PipelineConfig = self._build_pipeline(self._values, "the node parameters")
         ros_node.add_pre_set_parameters_callback(self._coerce_integers)
@@ -72,6 +78,19 @@ class NodeParameters:
         if errors:
             raise ConfigError("invalid loop_node parameters:\n" + "\n".join(errors))
         return values
+
+    def _warn_unknown_overrides(self) -> None:
+        # rclpy keeps the --params-file / -p values in a private dict; without it nothing is checked
+        overrides = getattr(self._ros_node, "_parameter_overrides", {})
+        unknown = sorted(
+            name for name in overrides
+            if name not in self._kinds and name not in ROS_OWN_PARAMETERS and not name.startswith("qos_overrides.")
+        )
+        if unknown:
+            self._ros_node.get_logger().warning(
+                f"ignoring {len(unknown)} parameter(s) that loop_node does not have: {', '.join(unknown)} "
+                "(misspelt or renamed? config/loop_node.yaml lists every parameter)"
+            )
 
     def _build_node(self, values: dict[str, RosValue], source: str) -> NodeConfig:
         return build_config(NodeConfig, self._node_specs, values, source)

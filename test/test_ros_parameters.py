@@ -218,6 +218,25 @@ def test_livox_params_file_gives_the_node_the_livox_pipeline(context):
         node.destroy_node()
 
 
+def test_overrides_the_node_does_not_have_are_named_in_a_warning(context, monkeypatch):
+    node = _node(context, "-p", "pose_graph.odom_sigma_rot_rad:=0.02", "-p", "odometry.voxel_size_m:=0.5")
+    warnings = []
+    monkeypatch.setattr(node.get_logger(), "warning", lambda message, **_: warnings.append(message))
+    try:
+        params = NodeParameters(node)
+        assert params.pipeline.odometry.voxel_size_m == 0.5
+        assert len(warnings) == 1 and "pose_graph.odom_sigma_rot_rad" in warnings[0] and "voxel_size_m" not in warnings[0]
+    finally:
+        node.destroy_node()
+    quiet = _node(context, "--params-file", str(ROOT / "config" / "loop_node.yaml"), "-p", "use_sim_time:=true")
+    monkeypatch.setattr(quiet.get_logger(), "warning", lambda message, **_: warnings.append(message))
+    try:
+        NodeParameters(quiet)
+        assert len(warnings) == 1
+    finally:
+        quiet.destroy_node()
+
+
 @pytest.mark.parametrize(
     "override, message",
     [
