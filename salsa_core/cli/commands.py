@@ -6,11 +6,14 @@ import logging
 import shlex
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 
 from salsa_core.config import PipelineConfig, load_config
+
+if TYPE_CHECKING:
+    from salsa_core.eval.odometry_noise import OdometryNoise
 
 logger = logging.getLogger(__name__)
 
@@ -137,7 +140,9 @@ def print_summary(summary: dict, out: Path) -> None:
     typer.echo(f"  results in {out}/ (summary.json, trajectory.png, loops.csv, result_bag/)")
 
 
-def run_odometry_noise(odometries: Sequence[Path], references: Sequence[Path], spacing_m: float, drift_length_m: float, max_time_diff_s: float):
+def run_odometry_noise(
+    odometries: Sequence[Path], references: Sequence[Path], spacing_m: float, drift_length_m: float, max_time_diff_s: float
+) -> OdometryNoise:
     """Measure the odometry error of each odometry TUM file against its reference TUM file, pooled."""
     import numpy as np
 
@@ -158,7 +163,7 @@ def run_odometry_noise(odometries: Sequence[Path], references: Sequence[Path], s
     return measure_odometry_noise(drives, spacing_m, drift_length_m, max_time_diff_s)
 
 
-def print_odometry_noise(noise) -> None:
+def print_odometry_noise(noise: OdometryNoise) -> None:
     """Per axis: the error over one keyframe step, over the drift length, and the random-walk sigma."""
     from salsa_core.config.pose_graph import ODOM_SIGMA_FIELDS
 
