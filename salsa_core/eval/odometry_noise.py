@@ -21,8 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from salsa_core.eval.trajectory import associate, path_pairs
-from salsa_core.geometry import invert_transform
+from salsa_core.eval.trajectory import associate, path_pairs, relative_motions
 
 
 @dataclass(frozen=True)
@@ -100,14 +99,11 @@ def stretch_errors(reference: np.ndarray, estimate: np.ndarray, pairs: np.ndarra
         reference, estimate: (N, 4, 4) associated ``T_world_sensor`` poses (one per stamp).
         pairs: (K, 2) int64 pose indices (i, j).
     """
-    errors = np.zeros((pairs.shape[0], 6))
-    for row, (i, j) in enumerate(pairs):
-        dQ = invert_transform(reference[i]) @ reference[j]
-        dP = invert_transform(estimate[i]) @ estimate[j]
-        E = invert_transform(dP) @ dQ
-        errors[row, :3] = Rotation.from_matrix(E[:3, :3]).as_rotvec()
-        errors[row, 3:] = E[:3, 3]
-    return errors
+    i, j = pairs[:, 0], pairs[:, 1]
+    E = relative_motions(relative_motions(estimate[i], estimate[j]), relative_motions(reference[i], reference[j]))
+    if not len(E):
+        return np.zeros((0, 6))
+    return np.hstack([Rotation.from_matrix(E[:, :3, :3]).as_rotvec(), E[:, :3, 3]])
 
 
 def drive_errors(drive: Drive, length_m: float, max_time_diff_s: float = 0.01) -> np.ndarray:

@@ -39,7 +39,7 @@ def _check_pair(reference: np.ndarray, estimate: np.ndarray) -> tuple[np.ndarray
     return reference, estimate
 
 
-def _relative(poses_i: np.ndarray, poses_j: np.ndarray) -> np.ndarray:
+def relative_motions(poses_i: np.ndarray, poses_j: np.ndarray) -> np.ndarray:
     """(K, 4, 4) ``inv(T_i) @ T_j`` for rigid (K, 4, 4) poses."""
     return np.stack([invert_transform(a) @ b for a, b in zip(poses_i, poses_j)]) if len(poses_i) else np.zeros((0, 4, 4))
 
@@ -199,7 +199,7 @@ def relative_pose_error(
     else:
         raise ValueError(f"delta_unit must be 'm' or 'f', got {delta_unit!r}")
     i, j = pairs[:, 0], pairs[:, 1]
-    errors = _relative(_relative(reference[i], reference[j]), _relative(estimate[i], estimate[j]))
+    errors = relative_motions(relative_motions(reference[i], reference[j]), relative_motions(estimate[i], estimate[j]))
     return RelativeError(ErrorStatistics.of(np.linalg.norm(errors[:, :3, 3], axis=1)), pairs)
 
 
