@@ -223,3 +223,21 @@ def test_icp_from_the_view_yaw_takes_over_where_ransac_fails_and_the_icp_gates_s
     other = keyframe(7, observe(elsewhere, np.eye(4), rng), match.descriptor)
     (wrong_place,) = fallback.verify(query, [(other, candidate(50, 7, yaw_rad=0.0))])
     assert not wrong_place.accepted and wrong_place.failure.gate in ("min_overlap", "max_rmse_m", "min_correspondences")
+
+
+def test_a_candidate_the_odometry_places_too_far_takes_no_place_in_the_ranking(world):
+    """A look-alike as good as the true match (here its copy) but predicted 100 m away is refused
+    before SpectralGV: with one pose candidate (``max_pose_candidates: 1``) the true match listed
+    after it is still the one verified, and the look-alike comes last, unscored."""
+    rng = np.random.default_rng(11)
+    query, match, T_match_query = _revisit(world, rng, 40.0, 4.0, 0.5)
+    look_alike = keyframe(7, match.points, match.descriptor, T_odom_sensor=planar_pose(100.0, 0.0, 0.0))
+    verifier = SalsaVerifier(gates=SalsaGatesConfig(max_pose_candidates=1))
+    far = planar_pose(100.0, 0.0, 0.0)
+    decisions = verifier.verify(query, [(look_alike, candidate(50, 7, rank=0)), (match, candidate(50, 3, rank=1))], [far, T_match_query])
+    assert [d.candidate.match_id for d in decisions] == [3, 7]
+    assert decisions[0].accepted, decisions[0].reason
+    assert decisions[0].scores["sgv_rank"] == 0.0
+    refused = decisions[1]
+    assert refused.failure.gate == "max_predicted_distance_m" and refused.failure.value == pytest.approx(100.0)
+    assert "sgv_score" not in refused.scores

@@ -56,7 +56,8 @@ class IcpGatesConfig(Section):
     max_predicted_distance_m: float | None = Field(
         25.0,
         gt=0.0,
-        description="reject, before any registration, a candidate whose odometry-implied distance from the query exceeds this (m): "
+        description="reject, before any registration (and before SpectralGV ranks the SALSA verifier's candidates), a candidate "
+        "whose odometry-implied distance from the query exceeds this (m): "
         "with max_correction_m of trusted drift it cannot be a place within max_predicted_distance_m - max_correction_m of the query "
         "(20 m by default); saves the registration of far-away look-alikes. None = no check. Applied only to candidates given an odometry-implied pose",
     )

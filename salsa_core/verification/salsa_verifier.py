@@ -1,6 +1,9 @@
 """The SALSA verifier: SpectralGV re-ranking -> RANSAC on local features -> ICP -> gates.
 
 Order of the gates (the first that fails is recorded, with every score measured so far):
+``max_predicted_distance_m`` where an odometry-implied pose is given (before SpectralGV: such a
+candidate is neither scored nor ranked, so a far look-alike neither anchors the nearest-first
+ranking nor takes one of the ``max_pose_candidates`` places; it follows the ranked candidates),
 ``min_sgv_score``, ``max_pose_candidates`` (re-ranked position), ``min_inliers`` and
 ``min_inlier_ratio`` (RANSAC; with ``icp_when_ransac_fails`` a candidate failing them is aligned by
 ICP from its view's yaw instead, as the baseline verifier does, and goes on to the next gates), then the post-ICP ``icp_gates`` (``min_correspondences``,
@@ -127,7 +130,8 @@ class SalsaVerifier:
         candidates: Sequence[tuple[Keyframe, LoopCandidate]],
         T_match_query_odom: Sequence[np.ndarray | None] | None = None,
     ) -> list[LoopDecision]:
-        """See salsa_core.verification.base.Verifier; decisions come in SpectralGV order.
+        """See salsa_core.verification.base.Verifier; decisions come in SpectralGV order, the
+        candidates refused by ``max_predicted_distance_m`` last (in their given order).
 
         Raises:
             TypeError: a keyframe does not carry a SalsaDescriptor.
@@ -137,21 +141,32 @@ class SalsaVerifier:
             return []
         query_descriptor = _salsa_descriptor(query)
         match_descriptors = [_salsa_descriptor(match) for match, _ in candidates]
-        scored = score_through_views(self.spectral_gv, query_descriptor, [c.match.yaw_rad for _, c in candidates], match_descriptors)
-        views, sgv = scored.views, scored.sgv
+        prior_scores: list[dict[str, float]] = [{} for _ in candidates]
+        too_far = [prediction_failure(prior, self.icp_gates, scores) for prior, scores in zip(priors, prior_scores)]
+        plausible = [index for index, failure in enumerate(too_far) if failure is None]
+        scored = score_through_views(
+            self.spectral_gv, query_descriptor, [candidates[i][1].match.yaw_rad for i in plausible], [match_descriptors[i] for i in plausible]
+        )
+        sgv = scored.sgv
         fixed = LazyTarget(query.points, self.icp)
-        order = sgv.ranking(np.array([match.T_odom_sensor[:3, 3] for match, _ in candidates]))
-        decisions = []
-        for position, index in enumerate(order):
+        ranked = sgv.ranking(np.array([candidates[i][0].T_odom_sensor[:3, 3] for i in plausible]).reshape(-1, 3))
+        decisions, order = [], []
+        for position, slot in enumerate(ranked):
+            index = plausible[slot]
             match, candidate = candidates[index]
-            scores = {"sgv_score": float(sgv.scores[index]), "sgv_rank": float(position)}
-            if np.isfinite(sgv.distances_m[index]):
-                scores["sgv_distance_m"] = float(sgv.distances_m[index])
-            failure = self._ranking_failure(scores["sgv_score"], position) or prediction_failure(priors[index], self.icp_gates, scores)
+            scores = {**prior_scores[index], "sgv_score": float(sgv.scores[slot]), "sgv_rank": float(position)}
+            if np.isfinite(sgv.distances_m[slot]):
+                scores["sgv_distance_m"] = float(sgv.distances_m[slot])
+            failure = self._ranking_failure(scores["sgv_score"], position)
             if failure is not None:
                 decisions.append(LoopDecision(candidate, False, None, scores, failure))
             else:
-                decisions.append(self._verify_pose(candidate, views[index], match_descriptors[index], fixed, match, priors[index], scores))
+                decisions.append(self._verify_pose(candidate, scored.views[slot], match_descriptors[index], fixed, match, priors[index], scores))
+            order.append(index)
+        for index, failure in enumerate(too_far):
+            if failure is not None:
+                decisions.append(LoopDecision(candidates[index][1], False, None, prior_scores[index], failure))
+                order.append(index)
         decisions = ambiguity_check(decisions, [candidates[i][0] for i in order], [priors[i] for i in order], self.icp_gates)
         decisions = self._limit_accepted(decisions)
         for decision in decisions:
