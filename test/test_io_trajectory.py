@@ -7,6 +7,7 @@ from scipy.spatial.transform import Rotation
 from salsa_core.io.trajectory import (
     StampedPose,
     TrajectoryError,
+    pose_arrays,
     pose_from_xyzquat,
     pose_to_xyzquat,
     read_kitti_poses,
@@ -55,6 +56,15 @@ def test_tum_of_numpy_stamps_reads_back(tmp_path):
     stamps = 1_700_000_000.0 + 0.1 * np.arange(3)  # np.float64 items, whose repr is np.float64(...)
     path = write_tum(tmp_path / "traj.tum", [StampedPose(t, T) for t, T in zip(stamps, _poses())])
     assert [pose.stamp for pose in read_tum(path)] == stamps.tolist()
+
+
+def test_pose_arrays_keep_the_order_and_shapes():
+    matrices = _poses(3)
+    arrays = pose_arrays([StampedPose(t, T) for t, T in zip([2.0, 0.5, 1.0], matrices)])
+    assert arrays.stamps.tolist() == [2.0, 0.5, 1.0] and arrays.stamps.dtype == np.float64
+    np.testing.assert_array_equal(arrays.poses, matrices)
+    empty = pose_arrays([])
+    assert empty.stamps.shape == (0,) and empty.poses.shape == (0, 4, 4)
 
 
 def test_tum_skips_comments_and_blank_lines(tmp_path):

@@ -100,18 +100,16 @@ def run_replay(
 def _aligned_reference_xyz(run, reference_poses):
     """Reference positions (K, 3) expressed in the odometry frame of the run's first scan, for the
     plot (the reference's world frame differs from the odometry frame by the first pose)."""
-    import numpy as np
-
     from salsa_core.eval.trajectory import associate
     from salsa_core.geometry import invert_transform
+    from salsa_core.io.trajectory import pose_arrays
 
-    stamps = np.array([p.stamp for p in reference_poses])
-    poses = np.array([p.T_parent_child for p in reference_poses])
-    pairs = associate(stamps, run.stamps[:1], 0.05)
+    reference = pose_arrays(reference_poses)
+    pairs = associate(reference.stamps, run.stamps[:1], 0.05)
     if pairs.reference_indices.size == 0:
         return None
-    T_odom_world = run.T_odom_sensor[0] @ invert_transform(poses[pairs.reference_indices[0]])
-    return (T_odom_world[:3, :3] @ poses[:, :3, 3].T).T + T_odom_world[:3, 3]
+    T_odom_world = run.T_odom_sensor[0] @ invert_transform(reference.poses[pairs.reference_indices[0]])
+    return (T_odom_world[:3, :3] @ reference.poses[:, :3, 3].T).T + T_odom_world[:3, 3]
 
 
 def print_summary(summary: dict, out: Path) -> None:
@@ -144,10 +142,8 @@ def run_odometry_noise(
     odometries: Sequence[Path], references: Sequence[Path], spacing_m: float, drift_length_m: float, max_time_diff_s: float
 ) -> OdometryNoise:
     """Measure the odometry error of each odometry TUM file against its reference TUM file, pooled."""
-    import numpy as np
-
     from salsa_core.eval.odometry_noise import Drive, measure_odometry_noise
-    from salsa_core.io.trajectory import read_tum
+    from salsa_core.io.trajectory import pose_arrays, read_tum
 
     if not odometries or len(odometries) != len(references):
         raise CommandError(
@@ -155,11 +151,8 @@ def run_odometry_noise(
         )
     drives = []
     for odometry, reference in zip(odometries, references):
-        estimate, truth = read_tum(odometry), read_tum(reference)
-        drives.append(Drive(
-            np.array([p.stamp for p in truth]), np.array([p.T_parent_child for p in truth]),
-            np.array([p.stamp for p in estimate]), np.array([p.T_parent_child for p in estimate]), name=str(odometry),
-        ))
+        estimate, truth = pose_arrays(read_tum(odometry)), pose_arrays(read_tum(reference))
+        drives.append(Drive(truth.stamps, truth.poses, estimate.stamps, estimate.poses, name=str(odometry)))
     return measure_odometry_noise(drives, spacing_m, drift_length_m, max_time_diff_s)
 
 

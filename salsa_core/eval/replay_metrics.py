@@ -12,7 +12,7 @@ import numpy as np
 
 from salsa_core.eval.loops import evaluate_loops, loop_pose_errors, revisit_errors
 from salsa_core.eval.trajectory import associate, evaluate_trajectory
-from salsa_core.io.trajectory import StampedPose
+from salsa_core.io.trajectory import StampedPose, pose_arrays
 from salsa_core.replay import ReplayRun
 
 logger = logging.getLogger(__name__)
@@ -82,8 +82,8 @@ def evaluate_replay(
             ``max_time_diff_s`` (check the clocks). Keyframes without a reference pose are left
             out of the loop figures, with a warning.
     """
-    ref_stamps = np.array([p.stamp for p in reference], dtype=np.float64)
-    ref_poses = np.array([p.T_parent_child for p in reference]).reshape(-1, 4, 4)
+    trajectory = pose_arrays(reference)
+    ref_stamps, ref_poses = trajectory.stamps, trajectory.poses
     order = np.argsort(ref_stamps, kind="stable")
     ref_stamps, ref_poses = ref_stamps[order], ref_poses[order]
     odometry = evaluate_trajectory(ref_stamps, ref_poses, run.stamps, run.T_odom_sensor, max_time_diff_s)

@@ -34,6 +34,26 @@ class StampedPose:
     T_parent_child: np.ndarray
 
 
+@dataclass(frozen=True)
+class PoseArrays:
+    """A trajectory as arrays.
+
+    Attributes:
+        stamps: (N,) float64 seconds.
+        poses: (N, 4, 4) float64 ``T_parent_child``, row k at ``stamps[k]``.
+    """
+
+    stamps: np.ndarray
+    poses: np.ndarray
+
+
+def pose_arrays(poses: Sequence[StampedPose]) -> PoseArrays:
+    """The stamps and poses of ``poses`` as arrays, in the given order (N may be 0)."""
+    stamps = np.array([float(pose.stamp) for pose in poses], dtype=np.float64)
+    matrices = np.array([pose.T_parent_child for pose in poses], dtype=np.float64).reshape(-1, 4, 4)
+    return PoseArrays(stamps, matrices)
+
+
 def pose_from_xyzquat(xyzquat: np.ndarray) -> np.ndarray:
     """(7,) ``x y z qx qy qz qw`` (metres, unit quaternion) -> (4, 4) float64 pose.
 

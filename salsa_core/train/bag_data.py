@@ -18,7 +18,7 @@ import numpy as np
 from salsa_core.config.odometry import OdometryConfig
 from salsa_core.config.train import TripletConfig
 from salsa_core.io.rosbag import read_pointclouds
-from salsa_core.io.trajectory import read_tum
+from salsa_core.io.trajectory import pose_arrays, read_tum
 from salsa_core.odometry import KissOdometry, OdometryError
 from salsa_core.train.datasets import ArraySequence, DatasetError, interpolate_poses
 from salsa_core.types import PointCloud
@@ -52,8 +52,8 @@ def reference_bag_sequence(
     """
     name = name or Path(bag).stem
     clouds = list(read_pointclouds(bag, topic, max_points=max_points))
-    poses = read_tum(reference)
-    reference_stamps = np.array([p.stamp for p in poses])
+    trajectory = pose_arrays(read_tum(reference))
+    reference_stamps = trajectory.stamps
     stamps = np.array([c.stamp for c in clouds])
     inside = (stamps >= reference_stamps.min()) & (stamps <= reference_stamps.max())
     if not inside.any():
@@ -61,7 +61,7 @@ def reference_bag_sequence(
     if not inside.all():
         logger.warning("%s: %d clouds outside the reference time range dropped", name, int((~inside).sum()))
     order = np.argsort(reference_stamps)
-    T = interpolate_poses(reference_stamps[order], np.stack([poses[i].T_parent_child for i in order]), stamps[inside])
+    T = interpolate_poses(reference_stamps[order], trajectory.poses[order], stamps[inside])
     kept = [c for c, keep in zip(clouds, inside) if keep]
     return ArraySequence.from_pointclouds(name, place or name, kept, T)
 
