@@ -1,5 +1,5 @@
 """The ament_python layout: `colcon build` installs loop_node where `ros2 run` looks for it, with
-package.xml, the ament index marker and the config files; the installed executable starts and
+package.xml, the ament index marker, the config files, the launch file and the RViz view; the installed executable starts and
 exits cleanly."""
 
 from __future__ import annotations
@@ -49,6 +49,8 @@ def test_layout_is_what_ros2_run_expects(colcon_install: Path):
     assert (colcon_install / "share" / "ament_index" / "resource_index" / "packages" / "salsa_ros").is_file()
     assert (colcon_install / "share" / "salsa_ros" / "package.xml").is_file()
     assert (colcon_install / "share" / "salsa_ros" / "config" / "loop_node.yaml").is_file()
+    assert (colcon_install / "share" / "salsa_ros" / "launch" / "loop_node.launch.py").is_file()  # where `ros2 launch salsa_ros` looks
+    assert (colcon_install / "share" / "salsa_ros" / "rviz" / "loop_node.rviz").is_file()
     env = _installed_env(colcon_install)
     lookup = subprocess.run(
         [sys.executable, "-c",
