@@ -9,8 +9,10 @@ from salsa_core.eval.trajectory import (
     associate,
     evaluate_trajectory,
     kitti_relative_error,
+    relative_motions,
     relative_pose_error,
 )
+from salsa_core.geometry import invert_transform
 
 
 def pose(yaw: float = 0.0, t=(0.0, 0.0, 0.0), rotvec=None) -> np.ndarray:
@@ -121,3 +123,15 @@ def test_evaluate_trajectory_associates_then_scores():
     assert metrics.kitti.t_rel_percent == pytest.approx(0.0, abs=1e-9)
     with pytest.raises(ValueError, match="same clock"):
         evaluate_trajectory(stamps, reference, stamps + 100.0, reference)
+
+
+def test_relative_motions_are_each_pairs_inverse_times_the_other():
+    rng = np.random.default_rng(3)
+    first = np.stack([pose(t=rng.normal(size=3) * 50, rotvec=rng.normal(size=3)) for _ in range(20)])
+    second = np.stack([pose(t=rng.normal(size=3) * 50, rotvec=rng.normal(size=3)) for _ in range(20)])
+    motions = relative_motions(first, second)
+    assert motions.shape == (20, 4, 4)
+    for a, b, motion in zip(first, second, motions):
+        np.testing.assert_allclose(motion, invert_transform(a) @ b, atol=1e-12)
+        np.testing.assert_allclose(a @ motion, b, atol=1e-9)
+    assert relative_motions(np.zeros((0, 4, 4)), np.zeros((0, 4, 4))).shape == (0, 4, 4)
