@@ -92,6 +92,7 @@
       max_correction_m: 5.0
       max_correction_deg: 15.0
       max_ambiguity_m: 2.0
+      max_accepted: 1
       cross_session_confirmations: 2
       cross_session_window_keyframes: 10
       cross_session_agreement_m: 1.0
@@ -119,7 +120,6 @@
     salsa_gates:
       min_sgv_score: 0.0
       max_pose_candidates: 3
-      max_accepted: 1
       min_inliers: 30
       min_inlier_ratio: 0.1
       icp_when_ransac_fails: false

@@ -24,6 +24,7 @@ from salsa_core.factories import make_extractor, make_verifier
 from salsa_core.pose_graph import PoseGraph
 from salsa_core.session import SessionData, write_session
 from salsa_core.types import Keyframe, LoopDecision
+from salsa_core.verification.gates import limit_accepted
 from salsa_core.verification.session_loops import CrossSessionConfirmation
 
 logger = logging.getLogger(__name__)
@@ -53,7 +54,8 @@ class BackendSummary:
 
     Attributes:
         keyframes: keyframes in the pose graph (all sessions).
-        loops_accepted / loops_rejected: verification outcomes so far.
+        loops_accepted / loops_rejected: loops added to the pose graph / candidates rejected (by
+            any gate, ``icp_gates.max_accepted`` included) so far.
         stage_ms: median latency (ms) per keyframe stage over the last LATENCY_WINDOW calls.
         database_bytes_per_keyframe: descriptor database memory per entry (B).
         T_map_odom: (4, 4) float64 map->odom correction after the latest optimisation.
@@ -133,15 +135,16 @@ class KeyframeBackend:
             decisions = self._verifier.verify(keyframe, pairs, predicted)
             priors = {c.match_id: T for c, T in zip(candidates, predicted) if T is not None}
             decisions = self._confirmation.check(keyframe, decisions, self._keyframes, priors)
+            decisions = limit_accepted(decisions, self.config.icp_gates.max_accepted)
             self._record("verification", t0)
 
         t0 = time.perf_counter()
+        loops = [d for d in decisions if d.accepted]
         with self._lock:
-            best = next((d for d in decisions if d.accepted), None)
-            if best is not None:
+            for loop in loops:
                 self._graph.add_loop(
-                    best.candidate.query_id, best.candidate.match_id, best.T_match_query,
-                    query_session=keyframe.session, match_session=self._keyframes[best.candidate.match_id].session,
+                    loop.candidate.query_id, loop.candidate.match_id, loop.T_match_query,
+                    query_session=keyframe.session, match_session=self._keyframes[loop.candidate.match_id].session,
                 )
             self._graph.optimize()
             self._T_map_odom = self._graph.T_map_odom
@@ -151,11 +154,11 @@ class KeyframeBackend:
         self._record("optimization", t0)
         keyframe.descriptor = keyframe.descriptor.for_storage()  # query-only views are not kept
         self._database.add(keyframe.id, keyframe.stamp, keyframe.descriptor, keyframe.session)
-        if best is not None:
+        for loop in loops:
             logger.info(
                 "loop closed: keyframe %d -> %d (%s)",
-                keyframe.id, best.candidate.match_id,
-                ", ".join(f"{k}={v:.3g}" for k, v in best.scores.items()),
+                keyframe.id, loop.candidate.match_id,
+                ", ".join(f"{k}={v:.3g}" for k, v in loop.scores.items()),
             )
 
     def _estimates(self) -> dict[int, np.ndarray]:

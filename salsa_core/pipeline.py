@@ -45,7 +45,8 @@ class PipelineStats:
         keyframes: keyframes in the pose graph (all sessions).
         queue_depth: keyframes waiting for the worker (not counting the one it works on).
         keyframes_dropped: keyframes dropped because the worker queue was full.
-        loops_accepted / loops_rejected: verification outcomes so far.
+        loops_accepted / loops_rejected: loops added to the pose graph / candidates rejected (by
+            any gate, ``icp_gates.max_accepted`` included) so far.
         stage_ms: median latency per stage over the last 100 calls (ms).
         database_bytes_per_keyframe: descriptor database memory per entry (B; the keyframes'
             points for verification are held beside it and not counted).

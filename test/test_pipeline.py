@@ -19,7 +19,7 @@ from salsa_core.geometry import invert_transform
 from salsa_core.pipeline import KeyframeWorkerError, LoopClosurePipeline
 from salsa_core.replay import replay
 from salsa_core.sim import simulate_sequence, simulation_preset
-from salsa_core.session import SessionFileError
+from salsa_core.session import SessionFileError, read_session
 
 SHORT_DRIVE = {"max_scans": 150, "sensor": {"columns": 512}}
 """The demo world's first 15 s (no revisit), cheap enough for the session and threading tests."""
@@ -194,6 +194,14 @@ def test_saved_session_relocalises_a_second_drive(short_drive, tmp_path, worker)
         assert set(second.keyframe_stamps()) == set(first_run.keyframe_stamps)
         second_run = replay(second, _clouds(second_drive, 3600.0), progress=False)
         poses = second.corrected_keyframe_poses()
+        second.save(tmp_path / "both.salsa")
+
+    # The loops reported accepted are the graph's loops, at most icp_gates.max_accepted per keyframe.
+    graph = read_session(tmp_path / "both.salsa").graph
+    accepted = sorted((d.candidate.query_id, d.candidate.match_id) for d in first_run.decisions + second_run.decisions if d.accepted)
+    assert sorted(zip(graph["loop_query_ids"].tolist(), graph["loop_match_ids"].tolist())) == accepted
+    per_keyframe = np.bincount([query for query, _ in accepted])
+    assert per_keyframe.max() <= second.config.icp_gates.max_accepted
 
     cross = [d for d in second_run.decisions if d.accepted and d.candidate.match_id in first_run.keyframe_stamps]
     assert len(cross) >= 3, "the second drive must relocalise against the saved session"

@@ -11,6 +11,7 @@ from salsa_core.factories import make_verifier
 from salsa_core.geometry import invert_transform, make_transform, rotation_angle, transform_points
 from salsa_core.types import DescriptorMatch
 from salsa_core.verification.base import Verifier
+from salsa_core.verification.gates import limit_accepted
 from salsa_core.verification.salsa_verifier import SalsaVerifier, match_keypoints
 
 
@@ -91,7 +92,7 @@ def test_true_match_is_re_ranked_first_and_distractors_are_rejected(world):
     assert [d.scores["sgv_rank"] for d in decisions] == [0.0, 1.0, 2.0, 3.0, 4.0]
     for rejected in decisions[1:]:
         assert not rejected.accepted
-        assert rejected.failure.gate in {"max_accepted", "max_pose_candidates", "min_inliers", "min_inlier_ratio"}
+        assert rejected.failure.gate in {"max_pose_candidates", "min_inliers", "min_inlier_ratio"}
         assert rejected.failure.value is not None and rejected.failure.threshold is not None
 
 
@@ -141,16 +142,17 @@ def test_odometry_agreement_gate_on_the_salsa_path(world):
     assert decision.failure.gate == "max_correction_m" and decision.failure.value == pytest.approx(3.0, abs=0.1)
 
 
-def test_max_accepted_limits_loops_per_query(world):
+def test_every_agreeing_candidate_is_accepted_and_the_limit_is_the_callers(world):
     rng = np.random.default_rng(10)
     query, match, _ = _revisit(world, rng, 10.0, 1.0, 0.3)
     twin = keyframe(4, match.points, match.descriptor)
     pairs = [(match, candidate(50, 3, rank=0)), (twin, candidate(50, 4, rank=1))]
     decisions = SalsaVerifier().verify(query, pairs)
-    assert [d.accepted for d in decisions] == [True, False]
-    assert decisions[1].failure.gate == "max_accepted" and decisions[1].failure.threshold == 1.0
-    both = SalsaVerifier(gates=SalsaGatesConfig(max_accepted=2)).verify(query, pairs)
-    assert all(d.accepted for d in both)
+    assert all(d.accepted for d in decisions)
+    limited = limit_accepted(decisions, 1)
+    assert [d.accepted for d in limited] == [True, False]
+    assert limited[1].failure.gate == "max_accepted" and limited[1].failure.threshold == 1.0
+    assert all(d.accepted for d in limit_accepted(decisions, 2))
 
 
 def test_non_salsa_descriptor_is_a_clear_error(world):

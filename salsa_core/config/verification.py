@@ -41,6 +41,13 @@ class IcpGatesConfig(Section):
     max_correction_m: float | None = Field(5.0, gt=0.0, description="reject when the loop implies a translation correction of the odometry-implied pose larger than this (m): the drift the caller trusts its prediction to (about 1% of an unclosed 500 m loop); None = no check. Applied only to candidates given an odometry-implied pose")
     max_correction_deg: float | None = Field(15.0, gt=0.0, le=180.0, description="reject when the loop implies a rotation correction of the odometry larger than this (deg; heading drift stays small, a flipped alignment in symmetric places does not); None = no check. Applied only to candidates given an odometry-implied pose")
     max_ambiguity_m: float | None = Field(2.0, gt=0.0, description="reject all of a query's accepted candidates when the query poses they imply lie farther apart than this (repeated geometry) (m); None = no check")
+    max_accepted: int = Field(
+        1,
+        ge=1,
+        le=100,
+        description="loops per keyframe that join the pose graph: the first this many accepted candidates in the verifier's order, "
+        "after the cross-session confirmation (count); further accepted ones are rejected with this gate",
+    )
     cross_session_confirmations: int = Field(
         2,
         ge=1,
@@ -100,7 +107,6 @@ class RansacConfig(Section):
 class SalsaGatesConfig(Section):
     min_sgv_score: float = Field(0.0, ge=0.0, description="minimum SpectralGV score")
     max_pose_candidates: int = Field(3, ge=1, le=100, description="only the best this many candidates after SpectralGV re-ranking get RANSAC + ICP (all of them, so that their agreement can be checked)")
-    max_accepted: int = Field(1, ge=1, le=100, description="accepted candidates kept per query (in SpectralGV ranking order); further ones are rejected")
     min_inliers: int = Field(30, ge=3, description="minimum RANSAC inliers")
     min_inlier_ratio: float = Field(0.1, ge=0.0, le=1.0, description="minimum RANSAC inlier ratio (inliers / mutual nearest-neighbour correspondences)")
     icp_when_ransac_fails: bool = Field(

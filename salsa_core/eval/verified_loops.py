@@ -8,7 +8,8 @@ ground truth. The map is another session, as when the node loads a saved map, an
 are the live session's keyframes, with the ground truth as their odometry. Until a loop joins the
 two, there is no odometry prior, so the odometry-agreement gates do not apply, and a loop is
 accepted only once the loops of nearby query scans confirm it (salsa_core.verification.session_loops).
-The query scans and their best accepted loops go into the pipeline's pose graph
+The query scans and their accepted loops (the first ``icp_gates.max_accepted`` of each,
+``limit_accepted``) go into the pipeline's pose graph
 (salsa_core.pose_graph) as in the keyframe backend, the map scans as an anchored session: from the
 first accepted loop on, the candidates get the graph's predicted relative pose, and a loop that
 agrees with it counts it as a confirmation; here the odometry does not drift. Every query scan is verified, also those without a
@@ -43,6 +44,7 @@ from salsa_core.keyframes import KeyframeSelector
 from salsa_core.pose_graph import PoseGraph
 from salsa_core.types import Keyframe, PlaceDescriptor
 from salsa_core.verification.base import Verifier
+from salsa_core.verification.gates import limit_accepted
 from salsa_core.verification.session_loops import CrossSessionConfirmation
 
 if TYPE_CHECKING:
@@ -202,7 +204,7 @@ def verify_map_queries(
         descriptor: name shown in the table.
         database: retrieval settings (``top_k`` candidates per query); None = defaults.
         keyframes: point subsampling of the keyframes; None = defaults.
-        gates: the ``cross_session_*`` confirmation of loops to the map; None = defaults.
+        gates: the ``cross_session_*`` confirmation of loops to the map and ``max_accepted``; None = defaults.
         pose_graph: the graph whose estimate gives the candidates their prior; None = defaults.
         revisit_radius_m, tolerance_m, tolerance_deg: see :class:`VerifiedLoops`.
 
@@ -228,6 +230,7 @@ def verify_map_queries(
         store.add(int(scan), float(sequence.stamps[scan]), descriptors[scan], session=MAP_SESSION)
     nearest_m, _ = cKDTree(positions[split.map_indices]).query(positions[split.query_indices], k=1)
     ground_truth = {i: sequence.poses[i] for i in range(len(sequence))}
+    gates = gates or IcpGatesConfig()
     confirmation = CrossSessionConfirmation(gates)
     queries = []
     for scan, nearest in tqdm(zip(split.query_indices, nearest_m), total=len(nearest_m), desc=f"{descriptor} verify", unit="query", leave=False):
@@ -237,10 +240,10 @@ def verify_map_queries(
         pairs = [(map_keyframes[c.match_id], c) for c in candidates]
         priors = [graph.predicted_relative(query.id, c.match_id, match_session=MAP_SESSION) for c in candidates]
         predicted = {c.match_id: T for c, T in zip(candidates, priors) if T is not None}
-        decisions = confirmation.check(query, verifier.verify(query, pairs, priors), map_keyframes, predicted)
+        decisions = limit_accepted(confirmation.check(query, verifier.verify(query, pairs, priors), map_keyframes, predicted), gates.max_accepted)
         accepted = [d for d in decisions if d.accepted]
-        if accepted:  # the best one joins the graph, as in the keyframe backend
-            graph.add_loop(query.id, accepted[0].candidate.match_id, accepted[0].T_match_query, query_session=0, match_session=MAP_SESSION)
+        for loop in accepted:  # as in the keyframe backend
+            graph.add_loop(query.id, loop.candidate.match_id, loop.T_match_query, query_session=0, match_session=MAP_SESSION)
         graph.optimize()
         errors = loop_pose_errors([(d.candidate, d.T_match_query) for d in accepted], ground_truth, tolerance_m=tolerance_m, tolerance_deg=tolerance_deg)
         scans = np.array([d.candidate.match_id for d in accepted], dtype=np.int64)

@@ -9,8 +9,9 @@ ranking nor takes one of the ``max_pose_candidates`` places; it follows the rank
 ICP from its view's yaw instead, as the baseline verifier does, and goes on to the next gates), then the post-ICP ``icp_gates`` (``min_correspondences``,
 ``min_overlap``, ``max_rmse_m``) and the odometry agreement (``max_correction_m``,
 ``max_correction_deg``) where an odometry-implied pose is given. Then across the query's
-candidates: ``max_ambiguity_m`` (accepted candidates must agree on where the query is) and
-``max_accepted`` (only the best that many stay accepted).
+candidates: ``max_ambiguity_m`` (accepted candidates must agree on where the query is). How many
+of the accepted ones join the pose graph (``icp_gates.max_accepted``) the caller decides
+(salsa_core.verification.gates.limit_accepted).
 
 Each candidate is scored and aligned with the query view it was retrieved through (the scan as
 seen, or turned: ``SalsaDescriptor.view``; a view's keypoints are in the query's sensor frame).
@@ -23,7 +24,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -168,7 +169,6 @@ class SalsaVerifier:
                 decisions.append(LoopDecision(candidates[index][1], False, None, prior_scores[index], failure))
                 order.append(index)
         decisions = ambiguity_check(decisions, [candidates[i][0] for i in order], [priors[i] for i in order], self.icp_gates)
-        decisions = self._limit_accepted(decisions)
         for decision in decisions:
             logger.debug("SALSA verification %d -> %d: %s", decision.candidate.query_id, decision.candidate.match_id, decision.reason)
         return decisions
@@ -180,17 +180,6 @@ class SalsaVerifier:
         if position >= self.gates.max_pose_candidates:
             return GateFailure("max_pose_candidates", float(position), float(self.gates.max_pose_candidates))
         return None
-
-    def _limit_accepted(self, decisions: list[LoopDecision]) -> list[LoopDecision]:
-        """Keep the first ``max_accepted`` accepted decisions (SpectralGV order); reject the rest."""
-        kept, limited = 0, []
-        for decision in decisions:
-            if decision.accepted and kept >= self.gates.max_accepted:
-                failure = GateFailure("max_accepted", float(kept), float(self.gates.max_accepted))
-                decision = replace(decision, accepted=False, failure=failure)
-            kept += decision.accepted
-            limited.append(decision)
-        return limited
 
     def _verify_pose(
         self,
