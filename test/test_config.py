@@ -55,7 +55,9 @@ def test_given_defaults_sit_under_the_file(tmp_path):
     ("yaml_text", "expected"),
     [
         ("odometry:\n  voxel_size_m: -1\n", ["odometry.voxel_size_m", "-1", "greater than"]),
-        ("odometry:\n  voxel_sise_m: 1\n", ["odometry.voxel_sise_m", "unknown key"]),
+        ("odometry:\n  voxel_sise_m: 1\n", ["odometry.voxel_sise_m", "unknown key", "did you mean odometry.voxel_size_m?"]),
+        ("salsa_gates:\n  max_accepted: 2\n", ["salsa_gates.max_accepted", "unknown key", "icp_gates.max_accepted has that name"]),
+        ("odometry:\n  flux_capacitor: 1\n", ["odometry.flux_capacitor", "unknown key", "check the spelling"]),
         ("database:\n  top_k: many\n", ["database.top_k", "'many'", "integer"]),
         ("pose_graph:\n  robust_kernel: tukey\n", ["pose_graph.robust_kernel", "tukey", "cauchy"]),
         ("- a\n- b\n", ["mapping"]),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import difflib
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -17,12 +18,39 @@ class ConfigError(ValueError):
     """A config file or override has a wrong key, type or value; the message says which and why."""
 
 
-def _describe(error: ValidationError, source: str) -> str:
+def _sections(model: type[BaseModel]) -> dict[str, type[BaseModel]]:
+    """The fields of ``model`` that are config sections themselves, by name."""
+    return {
+        name: field.annotation
+        for name, field in model.model_fields.items()
+        if isinstance(field.annotation, type) and issubclass(field.annotation, BaseModel)
+    }
+
+
+def _unknown_key_hint(model: type[BaseModel], loc: tuple) -> str:
+    """What to write instead of an unknown key at ``loc``: a close spelling in its own section,
+    else the sections of ``model`` that have a field of that name (a key that moved)."""
+    *parents, name = [str(part) for part in loc]
+    section = model
+    for part in parents:
+        section = _sections(section).get(part)
+        if section is None:
+            return "check the spelling against the defaults"
+    close = difflib.get_close_matches(name, list(section.model_fields), n=1)
+    if close:
+        return f"did you mean {'.'.join([*parents, close[0]])}?"
+    elsewhere = [f"{other}.{name}" for other, fields in _sections(model).items() if name in fields.model_fields]
+    if elsewhere:
+        return f"{' or '.join(elsewhere)} has that name"
+    return "check the spelling against the defaults"
+
+
+def _describe(error: ValidationError, source: str, model: type[BaseModel]) -> str:
     lines = [f"invalid configuration in {source}:"]
     for item in error.errors():
         key = ".".join(str(p) for p in item["loc"]) or "<root>"
         if item["type"] == "extra_forbidden":
-            lines.append(f"  {key}: unknown key (value {item.get('input')!r}); check the spelling against the defaults")
+            lines.append(f"  {key}: unknown key (value {item.get('input')!r}); {_unknown_key_hint(model, item['loc'])}")
         else:
             lines.append(f"  {key} = {item.get('input')!r}: {item['msg']}")
     return "\n".join(lines)
@@ -35,7 +63,7 @@ def validate_config(data: dict[str, Any] | None, model: type[M] = PipelineConfig
     try:
         return model.model_validate(data or {})
     except ValidationError as error:
-        raise ConfigError(_describe(error, source)) from None
+        raise ConfigError(_describe(error, source, model)) from None
 
 
 def deep_merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
