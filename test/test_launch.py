@@ -9,7 +9,6 @@ real ones."""
 
 from __future__ import annotations
 
-import ast
 import importlib.util
 import sys
 import types
@@ -70,19 +69,9 @@ def described(monkeypatch):
     return arguments, nodes
 
 
-def _console_scripts() -> set[str]:
-    """The console scripts setup.py declares (its entry_points literal)."""
-    tree = ast.parse((ROOT / "setup.py").read_text())
-    for node in ast.walk(tree):
-        if isinstance(node, ast.keyword) and node.arg == "entry_points":
-            scripts = ast.literal_eval(node.value)["console_scripts"]
-            return {script.split("=")[0].strip() for script in scripts}
-    raise AssertionError("setup.py declares no entry_points")
-
-
 @pytest.fixture
-def installed_share_files(monkeypatch) -> set[str]:
-    """Paths under share/salsa_ros that setup.py's data_files install, relative to it."""
+def setup_kwargs(monkeypatch) -> dict:
+    """The keyword arguments setup.py passes to setuptools.setup (run from the repository root)."""
     import setuptools
 
     captured = {}
@@ -90,8 +79,17 @@ def installed_share_files(monkeypatch) -> set[str]:
     monkeypatch.setattr(setuptools, "setup", lambda **kwargs: captured.update(kwargs))
     spec = importlib.util.spec_from_file_location("salsa_ros_setup", ROOT / "setup.py")
     spec.loader.exec_module(importlib.util.module_from_spec(spec))
+    return captured
+
+
+def _console_scripts(setup_kwargs: dict) -> set[str]:
+    return {script.split("=")[0].strip() for script in setup_kwargs["entry_points"]["console_scripts"]}
+
+
+def _installed_share_files(setup_kwargs: dict) -> set[str]:
+    """Paths under share/salsa_ros that the data_files install, relative to it."""
     installed = set()
-    for target, files in captured["data_files"]:
+    for target, files in setup_kwargs["data_files"]:
         if target.startswith("share/salsa_ros"):
             relative = target.removeprefix("share/salsa_ros").strip("/")
             installed.update(str(Path(relative) / Path(f).name) for f in files)
@@ -106,12 +104,12 @@ def _share_path(substitution) -> str:
     return str(Path(*rest))
 
 
-def test_the_launch_file_starts_the_installed_loop_node_with_an_installed_params_file(described, installed_share_files):
+def test_the_launch_file_starts_the_installed_loop_node_with_an_installed_params_file(described, setup_kwargs):
     arguments, nodes = described
     node = nodes["loop_node"]
     assert node["package"] == "salsa_ros" and node["name"] == "loop_node"
-    assert "loop_node" in _console_scripts()
-    installed = installed_share_files
+    assert "loop_node" in _console_scripts(setup_kwargs)
+    installed = _installed_share_files(setup_kwargs)
     params_default = _share_path(arguments["params_file"]["default_value"])
     assert params_default == "config/loop_node.yaml"
     assert {params_default, "config/loop_node_livox.yaml", "launch/loop_node.launch.py", "rviz/loop_node.rviz"} <= installed
