@@ -33,10 +33,17 @@ def make_transform(rotation: np.ndarray | None = None, translation: np.ndarray |
 
 
 def invert_transform(T_a_b: np.ndarray) -> np.ndarray:
-    """Inverse of a rigid (4, 4) transform: returns ``T_b_a`` (uses R^T, exact for rotations)."""
+    """Inverse of a rigid (4, 4) transform, or of each of a (..., 4, 4) stack: returns ``T_b_a``
+    (uses R^T, exact for rotations)."""
     T_a_b = np.asarray(T_a_b, dtype=np.float64)
-    R = T_a_b[:3, :3]
-    return make_transform(R.T, -R.T @ T_a_b[:3, 3])
+    if T_a_b.shape[-2:] != (4, 4):
+        raise ValueError(f"transforms must have shape (..., 4, 4), got {T_a_b.shape}")
+    R_t = np.swapaxes(T_a_b[..., :3, :3], -1, -2)
+    T_b_a = np.zeros_like(T_a_b)
+    T_b_a[..., :3, :3] = R_t
+    T_b_a[..., :3, 3] = -(R_t @ T_a_b[..., :3, 3:])[..., 0]
+    T_b_a[..., 3, 3] = 1.0
+    return T_b_a
 
 
 def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:

@@ -42,6 +42,16 @@ def test_invert_transform(random_transform):
     np.testing.assert_allclose(invert_transform(random_transform), np.linalg.inv(random_transform), atol=1e-12)
 
 
+def test_invert_transform_inverts_each_of_a_stack():
+    rng = np.random.default_rng(4)
+    stack = np.stack([make_transform(Rotation.random(random_state=k).as_matrix(), rng.normal(size=3) * 10) for k in range(12)]).reshape(3, 4, 4, 4)
+    inverses = invert_transform(stack)
+    assert inverses.shape == (3, 4, 4, 4)
+    np.testing.assert_allclose(inverses, np.linalg.inv(stack), atol=1e-12)
+    with pytest.raises(ValueError, match=r"\(\.\.\., 4, 4\)"):
+        invert_transform(np.eye(3))
+
+
 def test_transform_points_matches_homogeneous_product(random_transform):
     points = np.random.default_rng(2).normal(size=(50, 3))
     homogeneous = np.c_[points, np.ones(50)] @ random_transform.T

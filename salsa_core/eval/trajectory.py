@@ -40,16 +40,9 @@ def _check_pair(reference: np.ndarray, estimate: np.ndarray) -> tuple[np.ndarray
 
 
 def relative_motions(poses_i: np.ndarray, poses_j: np.ndarray) -> np.ndarray:
-    """(K, 4, 4) ``inv(T_i) @ T_j`` for rigid (K, 4, 4) poses, in one batched product (the inverse
-    from R^T, exact for rotations, as ``salsa_core.geometry.invert_transform``)."""
+    """(K, 4, 4) ``inv(T_i) @ T_j`` for rigid (K, 4, 4) poses, in one batched product."""
     poses_i = np.asarray(poses_i, dtype=np.float64).reshape(-1, 4, 4)
-    poses_j = np.asarray(poses_j, dtype=np.float64).reshape(-1, 4, 4)
-    rotations_t = poses_i[:, :3, :3].transpose(0, 2, 1)
-    inverses = np.zeros_like(poses_i)
-    inverses[:, :3, :3] = rotations_t
-    inverses[:, :3, 3] = -np.einsum("kab,kb->ka", rotations_t, poses_i[:, :3, 3])
-    inverses[:, 3, 3] = 1.0
-    return inverses @ poses_j
+    return invert_transform(poses_i) @ np.asarray(poses_j, dtype=np.float64).reshape(-1, 4, 4)
 
 
 @dataclass(frozen=True)
