@@ -24,8 +24,7 @@ from salsa_core.factories import make_extractor, make_verifier
 from salsa_core.pose_graph import PoseGraph
 from salsa_core.session import SessionData, write_session
 from salsa_core.types import Keyframe, LoopDecision
-from salsa_core.verification.gates import limit_accepted
-from salsa_core.verification.session_loops import CrossSessionConfirmation
+from salsa_core.verification.loop_acceptance import LoopAcceptance
 
 logger = logging.getLogger(__name__)
 
@@ -94,7 +93,7 @@ class KeyframeBackend:
             self._keyframes: dict[int, Keyframe] = {}
             self._T_map_odom = np.eye(4)
             self._pending: list[LoopDecision] = []
-            self._confirmation = CrossSessionConfirmation(self.config.icp_gates)
+            self._acceptance = LoopAcceptance(self._verifier, self.config.icp_gates)
             self._accepted = 0
             self._rejected = 0
             self._latency = {stage: deque(maxlen=LATENCY_WINDOW) for stage in KEYFRAME_STAGES}
@@ -132,10 +131,7 @@ class KeyframeBackend:
         if candidates:
             t0 = time.perf_counter()
             pairs = [(self._keyframes[c.match_id], c) for c in candidates]
-            decisions = self._verifier.verify(keyframe, pairs, predicted)
-            priors = {c.match_id: T for c, T in zip(candidates, predicted) if T is not None}
-            decisions = self._confirmation.check(keyframe, decisions, self._keyframes, priors)
-            decisions = limit_accepted(decisions, self.config.icp_gates.max_accepted)
+            decisions = self._acceptance.decide(keyframe, pairs, self._keyframes, predicted)
             self._record("verification", t0)
 
         t0 = time.perf_counter()

@@ -11,7 +11,7 @@ from salsa_core.factories import make_verifier
 from salsa_core.geometry import invert_transform, make_transform, rotation_angle, transform_points
 from salsa_core.types import DescriptorMatch
 from salsa_core.verification.base import Verifier
-from salsa_core.verification.gates import limit_accepted
+from salsa_core.verification.loop_acceptance import limit_accepted
 from salsa_core.verification.salsa_verifier import SalsaVerifier, match_keypoints
 
 

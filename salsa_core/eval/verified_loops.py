@@ -9,7 +9,7 @@ are the live session's keyframes, with the ground truth as their odometry. Until
 two, there is no odometry prior, so the odometry-agreement gates do not apply, and a loop is
 accepted only once the loops of nearby query scans confirm it (salsa_core.verification.session_loops).
 The query scans and their accepted loops (the first ``icp_gates.max_accepted`` of each,
-``limit_accepted``) go into the pipeline's pose graph
+salsa_core.verification.loop_acceptance) go into the pipeline's pose graph
 (salsa_core.pose_graph) as in the keyframe backend, the map scans as an anchored session: from the
 first accepted loop on, the candidates get the graph's predicted relative pose, and a loop that
 agrees with it counts it as a confirmation; here the odometry does not drift. Every query scan is verified, also those without a
@@ -44,8 +44,7 @@ from salsa_core.keyframes import KeyframeSelector
 from salsa_core.pose_graph import PoseGraph
 from salsa_core.types import Keyframe, PlaceDescriptor
 from salsa_core.verification.base import Verifier
-from salsa_core.verification.gates import limit_accepted
-from salsa_core.verification.session_loops import CrossSessionConfirmation
+from salsa_core.verification.loop_acceptance import LoopAcceptance
 
 if TYPE_CHECKING:
     from salsa_core.train.datasets import ScanSequence
@@ -231,7 +230,7 @@ def verify_map_queries(
     nearest_m, _ = cKDTree(positions[split.map_indices]).query(positions[split.query_indices], k=1)
     ground_truth = {i: sequence.poses[i] for i in range(len(sequence))}
     gates = gates or IcpGatesConfig()
-    confirmation = CrossSessionConfirmation(gates)
+    acceptance = LoopAcceptance(verifier, gates)
     queries = []
     for scan, nearest in tqdm(zip(split.query_indices, nearest_m), total=len(nearest_m), desc=f"{descriptor} verify", unit="query", leave=False):
         query = _keyframe(selector, sequence, int(scan), descriptors[scan], 0)
@@ -239,8 +238,7 @@ def verify_map_queries(
         graph.add_keyframe(query.id, query.T_odom_sensor, session=0)
         pairs = [(map_keyframes[c.match_id], c) for c in candidates]
         priors = [graph.predicted_relative(query.id, c.match_id, match_session=MAP_SESSION) for c in candidates]
-        predicted = {c.match_id: T for c, T in zip(candidates, priors) if T is not None}
-        decisions = limit_accepted(confirmation.check(query, verifier.verify(query, pairs, priors), map_keyframes, predicted), gates.max_accepted)
+        decisions = acceptance.decide(query, pairs, map_keyframes, priors)
         accepted = [d for d in decisions if d.accepted]
         for loop in accepted:  # as in the keyframe backend
             graph.add_loop(query.id, loop.candidate.match_id, loop.T_match_query, query_session=0, match_session=MAP_SESSION)

@@ -1,6 +1,5 @@
 """Acceptance gates shared by the verifiers: the odometry-implied distance (before registration),
-post-ICP alignment, odometry agreement, and the ambiguity of a query's accepted candidates; and the
-number of a keyframe's loops that join the pose graph (``limit_accepted``, applied by its callers).
+post-ICP alignment, odometry agreement, and the ambiguity of a query's accepted candidates.
 
 The per-candidate checks return the first GateFailure (gate = config field name, measured value,
 threshold) or None, and write every number they looked at into the ``scores`` dict given.
@@ -140,19 +139,3 @@ def ambiguity_check(
         else:
             result[i] = replace(decisions[i], scores=scores)
     return result
-
-
-def limit_accepted(decisions: Sequence[LoopDecision], max_accepted: int) -> list[LoopDecision]:
-    """The decisions, the accepted ones after the first ``max_accepted`` turned into rejections
-    (gate ``max_accepted``: the loops kept before it, against the limit); the order is kept.
-
-    The keyframe backend and ``salsa evaluate --verify`` add every decision still accepted to
-    the pose graph, so these are the loops of a keyframe that the graph and the reports share.
-    """
-    kept, limited = 0, []
-    for decision in decisions:
-        if decision.accepted and kept >= max_accepted:
-            decision = replace(decision, accepted=False, failure=GateFailure("max_accepted", float(kept), float(max_accepted)))
-        kept += decision.accepted
-        limited.append(decision)
-    return limited

@@ -11,7 +11,7 @@ ICP from its view's yaw instead, as the baseline verifier does, and goes on to t
 ``max_correction_deg``) where an odometry-implied pose is given. Then across the query's
 candidates: ``max_ambiguity_m`` (accepted candidates must agree on where the query is). How many
 of the accepted ones join the pose graph (``icp_gates.max_accepted``) the caller decides
-(salsa_core.verification.gates.limit_accepted).
+(salsa_core.verification.loop_acceptance).
 
 Each candidate is scored and aligned with the query view it was retrieved through (the scan as
 seen, or turned: ``SalsaDescriptor.view``; a view's keypoints are in the query's sensor frame).
