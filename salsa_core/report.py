@@ -12,7 +12,7 @@ import numpy as np
 
 from salsa_core.config import PipelineConfig, dump_config
 from salsa_core.figures import pyplot, save_figure
-from salsa_core.geometry import rotation_angle
+from salsa_core.geometry import invert_transform, rotation_angle
 from salsa_core.io.markers import LineMarker
 from salsa_core.io.rosbag import BagWriter
 from salsa_core.io.trajectory import StampedPose, write_kitti_poses, write_tum
@@ -98,7 +98,7 @@ def write_result_bag(run: ReplayRun, path: Path, frames: Frames = Frames()) -> P
         for stamp, T_odom, T_map in zip(run.stamps, run.T_odom_sensor, run.T_map_sensor_online):
             bag.write_odometry("/salsa/odometry", stamp, T_odom, frames.odom, frames.sensor)
             bag.write_odometry("/salsa/odometry_corrected", stamp, T_map, frames.map, frames.sensor)
-            T_map_odom = T_map @ np.linalg.inv(T_odom)
+            T_map_odom = T_map @ invert_transform(T_odom)
             bag.write_tf(stamp, T_map_odom, frames.map, frames.odom)
             bag.write_tf(stamp, T_odom, frames.odom, frames.sensor)
         if len(run.stamps):

@@ -106,6 +106,38 @@ def stretch_errors(reference: np.ndarray, estimate: np.ndarray, pairs: np.ndarra
     return np.hstack([Rotation.from_matrix(E[:, :3, :3]).as_rotvec(), E[:, :3, 3]])
 
 
+@dataclass(frozen=True)
+class _AssociatedDrive:
+    """One drive's reference and odometry poses at the stamps that associate, (N, 4, 4) each."""
+
+    reference: np.ndarray
+    estimate: np.ndarray
+    name: str
+    max_time_diff_s: float
+
+    @classmethod
+    def of(cls, drive: Drive, max_time_diff_s: float) -> _AssociatedDrive:
+        association = associate(drive.reference_stamps, drive.estimate_stamps, max_time_diff_s)
+        return cls(
+            np.asarray(drive.reference_poses, dtype=np.float64)[association.reference_indices],
+            np.asarray(drive.estimate_poses, dtype=np.float64)[association.estimate_indices],
+            drive.name,
+            max_time_diff_s,
+        )
+
+    def errors(self, length_m: float) -> np.ndarray:
+        """(K, 6) ``stretch_errors`` over consecutive stretches of ``length_m`` (see ``drive_errors``)."""
+        if not length_m > 0.0:
+            raise ValueError(f"the stretch length must be > 0 m, got {length_m}")
+        pairs = path_pairs(self.reference[:, :3, 3], length_m) if self.reference.shape[0] else np.zeros((0, 2), dtype=np.int64)
+        if pairs.shape[0] < 2:
+            raise ValueError(
+                f"{self.name}: only {pairs.shape[0]} stretches of {length_m} m fit in the {self.reference.shape[0]} poses that "
+                f"associate within {self.max_time_diff_s} s; check that both trajectories share one clock and cover the same drive"
+            )
+        return stretch_errors(self.reference, self.estimate, pairs)
+
+
 def drive_errors(drive: Drive, length_m: float, max_time_diff_s: float = 0.01) -> np.ndarray:
     """The (K, 6) errors of one drive's odometry over consecutive stretches of ``length_m``.
 
@@ -113,18 +145,7 @@ def drive_errors(drive: Drive, length_m: float, max_time_diff_s: float = 0.01) -
         ValueError: ``length_m`` is not positive, or fewer than 2 stretches fit in the associated
             poses (the message says how many associated).
     """
-    if not length_m > 0.0:
-        raise ValueError(f"the stretch length must be > 0 m, got {length_m}")
-    association = associate(drive.reference_stamps, drive.estimate_stamps, max_time_diff_s)
-    reference = np.asarray(drive.reference_poses, dtype=np.float64)[association.reference_indices]
-    estimate = np.asarray(drive.estimate_poses, dtype=np.float64)[association.estimate_indices]
-    pairs = path_pairs(reference[:, :3, 3], length_m) if reference.shape[0] else np.zeros((0, 2), dtype=np.int64)
-    if pairs.shape[0] < 2:
-        raise ValueError(
-            f"{drive.name}: only {pairs.shape[0]} stretches of {length_m} m fit in the {reference.shape[0]} poses that "
-            f"associate within {max_time_diff_s} s; check that both trajectories share one clock and cover the same drive"
-        )
-    return stretch_errors(reference, estimate, pairs)
+    return _AssociatedDrive.of(drive, max_time_diff_s).errors(length_m)
 
 
 def measure_odometry_noise(
@@ -145,6 +166,7 @@ def measure_odometry_noise(
         raise ValueError("give at least one drive (odometry and reference trajectory)")
     if not drift_length_m > spacing_m:
         raise ValueError(f"the drift length ({drift_length_m} m) must be longer than the spacing ({spacing_m} m)")
-    step = np.concatenate([drive_errors(d, spacing_m, max_time_diff_s) for d in drives])
-    drift = np.concatenate([drive_errors(d, drift_length_m, max_time_diff_s) for d in drives])
+    associated = [_AssociatedDrive.of(d, max_time_diff_s) for d in drives]
+    step = np.concatenate([d.errors(spacing_m) for d in associated])
+    drift = np.concatenate([d.errors(drift_length_m) for d in associated])
     return OdometryNoise(AxisErrors.of(step, spacing_m), AxisErrors.of(drift, drift_length_m))
