@@ -72,6 +72,14 @@ class IcpVerifier:
         failure = prediction_failure(prior, self.gates, scores)
         if failure is not None:
             return LoopDecision(candidate, False, None, scores, failure)
+        return self.align_candidate(query_target, match, candidate, prior, scores)
+
+    def align_candidate(
+        self, query_target: LazyTarget, match: Keyframe, candidate: LoopCandidate, prior: np.ndarray | None, scores: dict[str, float]
+    ) -> LoopDecision:
+        """``verify_candidate`` after its ``max_predicted_distance_m`` check, for a caller that made
+        that check itself: ICP from the yaw seeds, the post-ICP and odometry-agreement gates.
+        ``scores`` is filled in place."""
         moving = prepare_source(match.points, self.icp)
         fixed = query_target.get()
         if fixed is None or len(moving) == 0:

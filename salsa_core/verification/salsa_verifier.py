@@ -208,7 +208,7 @@ class SalsaVerifier:
         if ransac_failure is not None:
             if not self.gates.icp_when_ransac_fails:
                 return LoopDecision(candidate, False, T_ransac, scores, ransac_failure)
-            return self._yaw_icp.verify_candidate(query_target, match_keyframe, candidate, prior, {**scores, "icp_from_yaw": 1.0})
+            return self._yaw_icp.align_candidate(query_target, match_keyframe, candidate, prior, {**scores, "icp_from_yaw": 1.0})
         moving = prepare_source(match_keyframe.points, self.icp)
         fixed = query_target.get()
         if fixed is None or len(moving) == 0:
