@@ -23,7 +23,8 @@ logger = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "salsa-model"
 CHECKPOINT_VERSION = 1
-_TRAIN_STATE_FORMAT = "salsa-train-state"
+TRAIN_STATE_FORMAT = "salsa-train-state"
+"""The format of `salsa train`'s resumable states (salsa_core.train.checkpoint), told apart from weights here."""
 
 
 class CheckpointError(ValueError):
@@ -142,7 +143,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         raise CheckpointError(f"{path} cannot be read as a weights-only torch file: {error}") from None
     if not isinstance(payload, dict):
         raise CheckpointError(f"{path} is not a SALSA checkpoint (a {type(payload).__name__}, not a dict)")
-    if payload.get("format") == _TRAIN_STATE_FORMAT:
+    if payload.get("format") == TRAIN_STATE_FORMAT:
         state_dict, config_data, metadata_data = payload["model_state"], payload["model_config"], payload.get("metadata", {})
         sequences = ", ".join(f"{entry.get('name')} ({entry.get('scans')} scans)" for entry in metadata_data.get("data", []))
         metadata_data = {

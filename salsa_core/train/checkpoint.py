@@ -15,12 +15,11 @@ from typing import Any
 import torch
 from torch import nn
 
-from salsa_core.descriptor.checkpoint import CheckpointError, LoadedCheckpoint, load_checkpoint
+from salsa_core.descriptor.checkpoint import TRAIN_STATE_FORMAT, CheckpointError, LoadedCheckpoint, load_checkpoint
 from salsa_core.descriptor.model import SalsaModel, SalsaModelConfig
 
 logger = logging.getLogger(__name__)
 
-TRAIN_STATE_FORMAT = "salsa-train-state"
 TRAIN_STATE_VERSION = 1
 _PERIODIC_PREFIX = "step_"
 
