@@ -116,7 +116,8 @@ class KissOdometry:
         """Register one sweep against the local map.
 
         Args:
-            points: (N, 3) float array, x y z in metres, sensor frame. Non-finite rows are dropped.
+            points: (N, 3) float array, x y z in metres, sensor frame. Rows with a non-finite
+                coordinate are dropped (also those beyond 1e154 m, whose squared range overflows).
             times: (N,) float64 per-point time in seconds relative to the earliest point (any
                 offset or scale works: KISS-ICP min-max normalises), or None. Unusable times
                 (constant, or any non-finite) disable deskewing for this frame only.
@@ -137,11 +138,16 @@ class KissOdometry:
             if times.shape[0] != num_input:
                 raise OdometryError(f"times has {times.shape[0]} entries for {num_input} points; pass one time per point or None")
 
-        finite = np.all(np.isfinite(points), axis=1)
-        points = np.ascontiguousarray(points[finite], dtype=np.float64)
-        if times is not None:
-            times = times[finite]
-        self._check_enough_points(points, num_input)
+        points = np.asarray(points, dtype=np.float64)
+        with np.errstate(over="ignore", invalid="ignore"):
+            squared_ranges = np.einsum("ij,ij->i", points, points)  # non-finite exactly where a coordinate is
+        finite = np.isfinite(squared_ranges)
+        if not finite.all():  # one pass and no copy for the usual all-finite sweep
+            points, squared_ranges = points[finite], squared_ranges[finite]
+            if times is not None:
+                times = times[finite]
+        points = np.ascontiguousarray(points)
+        self._check_enough_points(squared_ranges, num_input)
 
         use_times = self.config.deskew and times is not None and self._times_usable(times)
         kiss_times = np.ascontiguousarray(times) if use_times else np.zeros(0)
@@ -156,9 +162,9 @@ class KissOdometry:
             time_offset_s=float(times.max() - times.min()) if use_times else 0.0,
         )
 
-    def _check_enough_points(self, points: np.ndarray, num_input: int) -> None:
-        ranges = np.linalg.norm(points, axis=1)
-        in_range = int(np.count_nonzero((ranges > self.config.min_range_m) & (ranges < self.config.max_range_m)))
+    def _check_enough_points(self, squared_ranges: np.ndarray, num_input: int) -> None:
+        """Raise OdometryError unless ``config.min_points`` of the (N,) squared ranges (m²) lie within the range limits."""
+        in_range = int(np.count_nonzero((squared_ranges > self.config.min_range_m**2) & (squared_ranges < self.config.max_range_m**2)))
         if in_range < self.config.min_points:
             raise OdometryError(
                 f"frame has {in_range} finite points within ({self.config.min_range_m}, {self.config.max_range_m}) m "

@@ -180,13 +180,22 @@ def test_empty_and_too_small_frames_raise_and_keep_state(config):
     np.testing.assert_array_equal(odometry.T_odom_sensor, before)
 
 
-def test_non_finite_points_are_dropped(config):
-    odometry = KissOdometry(config)
-    points, times = sweep(0.0, moving=False, rng=np.random.default_rng(4))
-    points[::50] = np.nan
-    result = odometry.register(points, times)
-    assert np.all(np.isfinite(result.points))
-    assert result.num_input_points == len(points)
+def test_non_finite_points_are_dropped_with_their_times(config):
+    rng = np.random.default_rng(4)
+    clean = [sweep(k * SWEEP_S, moving=True, rng=rng) for k in range(3)]
+    odometry, reference = KissOdometry(config), KissOdometry(config)
+    for points, times in clean:
+        dirty = points.copy()
+        dirty[::50] = np.nan
+        dirty[1::50, 2] = -np.inf
+        dirty[2::50, 0] = 1e300  # its squared range overflows
+        keep = np.ones(len(points), bool)
+        keep[::50] = keep[1::50] = keep[2::50] = False
+        result = odometry.register(dirty, times)
+        expected = reference.register(points[keep], times[keep])
+        assert np.all(np.isfinite(result.points)) and result.num_input_points == len(points)
+        np.testing.assert_allclose(result.T_odom_sensor, expected.T_odom_sensor, atol=1e-9)  # TBB sums in any order
+        np.testing.assert_allclose(result.points, expected.points, atol=1e-9)
 
 
 def test_reset_starts_a_new_odometry_frame(config):
