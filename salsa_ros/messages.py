@@ -21,7 +21,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from salsa_core.io.markers import LineMarker
 from salsa_core.io.pointcloud2 import CloudMessage, PointCloud2Classes, encode_pointcloud2, to_pointcloud2
 from salsa_core.io.stamps import RosTime
-from salsa_core.io.trajectory import pose_to_xyzquat
+from salsa_core.io.trajectory import pose_to_xyzquat, poses_to_xyzquat
 from salsa_core.types import PointCloud
 
 RCLPY_CLOUD_CLASSES = PointCloud2Classes(PointCloud2, PointField, Header, Time, data=lambda b: array.array("B", b))
@@ -47,7 +47,11 @@ def cloud_msg(cloud: PointCloud | CloudMessage) -> PointCloud2:
 
 def pose_msg(T: np.ndarray) -> Pose:
     """geometry_msgs/Pose of a (4, 4) transform (translation in metres)."""
-    x, y, z, qx, qy, qz, qw = (float(v) for v in pose_to_xyzquat(T))
+    return _pose_of_row(pose_to_xyzquat(T))
+
+
+def _pose_of_row(xyzquat: np.ndarray) -> Pose:
+    x, y, z, qx, qy, qz, qw = (float(v) for v in xyzquat)
     return Pose(position=Point(x=x, y=y, z=z), orientation=Quaternion(x=qx, y=qy, z=qz, w=qw))
 
 
@@ -79,9 +83,11 @@ def path_msg(poses: Mapping[int, np.ndarray], stamps: Mapping[int, float], stamp
         frame_id: the frame of the poses.
     """
     path = Path(header=Header(stamp=stamp, frame_id=frame_id))
-    for keyframe_id in sorted(poses):
+    ids = sorted(poses)
+    rows = poses_to_xyzquat(np.array([poses[i] for i in ids]).reshape(-1, 4, 4))  # one conversion for the whole path
+    for keyframe_id, row in zip(ids, rows):
         pose_stamp = time_msg(stamps[keyframe_id]) if keyframe_id in stamps else stamp
-        path.poses.append(PoseStamped(header=Header(stamp=pose_stamp, frame_id=frame_id), pose=pose_msg(poses[keyframe_id])))
+        path.poses.append(PoseStamped(header=Header(stamp=pose_stamp, frame_id=frame_id), pose=_pose_of_row(row)))
     return path
 
 

@@ -10,6 +10,7 @@ from salsa_core.io.trajectory import (
     pose_arrays,
     pose_from_xyzquat,
     pose_to_xyzquat,
+    poses_to_xyzquat,
     read_kitti_poses,
     read_times,
     read_tum,
@@ -31,6 +32,20 @@ def test_xyzquat_conversion_is_inverse_and_qw_non_negative():
         vector = pose_to_xyzquat(pose)
         assert vector.shape == (7,) and vector[6] >= 0
         np.testing.assert_allclose(pose_from_xyzquat(vector), pose, atol=1e-12)
+
+
+def test_a_stack_converts_as_each_pose_alone():
+    poses = _poses(50, seed=3)
+    poses[::2, :3, :3] = poses[::2, :3, :3] @ Rotation.from_euler("z", 179.0, degrees=True).as_matrix()  # qw near 0 either side
+    rows = poses_to_xyzquat(poses)
+    assert rows.shape == (50, 7) and np.all(rows[:, 6] >= 0)
+    for pose, row in zip(poses, rows):
+        np.testing.assert_allclose(pose_from_xyzquat(row), pose, atol=1e-12)
+        quat = Rotation.from_matrix(pose[:3, :3]).as_quat()
+        np.testing.assert_allclose(row[3:], quat if quat[3] >= 0 else -quat, atol=1e-15)
+    assert poses_to_xyzquat(np.zeros((0, 4, 4))).shape == (0, 7)
+    with pytest.raises(TrajectoryError, match=r"\(N, 4, 4\)"):
+        poses_to_xyzquat(np.eye(4))
 
 
 def test_quaternion_order_is_xyzw():
@@ -110,6 +125,8 @@ def test_kitti_malformed_line(tmp_path):
 def test_writing_a_wrong_shape_is_refused(tmp_path):
     with pytest.raises(TrajectoryError, match=r"\(4, 4\)"):
         write_kitti_poses(tmp_path / "p.txt", [np.eye(3)])
+    with pytest.raises(TrajectoryError, match=r"\(4, 4\)"):
+        write_tum(tmp_path / "p.tum", [StampedPose(0.0, np.eye(4)), StampedPose(1.0, np.eye(3))])
 
 
 def test_read_times(tmp_path):

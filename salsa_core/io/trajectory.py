@@ -72,11 +72,20 @@ def pose_from_xyzquat(xyzquat: np.ndarray) -> np.ndarray:
 
 def pose_to_xyzquat(pose: np.ndarray) -> np.ndarray:
     """(4, 4) pose -> (7,) float64 ``x y z qx qy qz qw`` with qw >= 0."""
-    pose = _checked_pose(pose)
-    quat = Rotation.from_matrix(pose[:3, :3]).as_quat()
-    if quat[3] < 0:
-        quat = -quat
-    return np.concatenate([pose[:3, 3], quat])
+    return poses_to_xyzquat(_checked_pose(pose)[None])[0]
+
+
+def poses_to_xyzquat(poses: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) poses -> (N, 7) float64 ``x y z qx qy qz qw`` rows with qw >= 0, in one
+    rotation conversion (a single one costs about 0.1 ms, most of it per call)."""
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+        raise TrajectoryError(f"poses must be an (N, 4, 4) stack, got shape {poses.shape}")
+    if not len(poses):
+        return np.zeros((0, 7))
+    quats = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
+    quats[quats[:, 3] < 0] *= -1.0
+    return np.hstack([poses[:, :3, 3], quats])
 
 
 def _checked_pose(pose: np.ndarray) -> np.ndarray:
@@ -127,7 +136,8 @@ def write_tum(path: str | Path, poses: Sequence[StampedPose]) -> Path:
     """Write ``poses`` as a TUM trajectory (full float precision); returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    lines = [f"{float(pose.stamp)!r} {_format(pose_to_xyzquat(pose.T_parent_child))}" for pose in poses]
+    rows = poses_to_xyzquat(np.array([_checked_pose(pose.T_parent_child) for pose in poses]).reshape(-1, 4, 4))
+    lines = [f"{float(pose.stamp)!r} {_format(row)}" for pose, row in zip(poses, rows)]
     path.write_text("".join(line + "\n" for line in lines))
     return path
 
