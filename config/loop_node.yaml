@@ -17,6 +17,7 @@
     save_on_shutdown: false
     max_points: 300000
     diagnostics_period_s: 1.0
+    map_publish_period_s: 1.0
     warn_throttle_s: 5.0
     descriptor: scan_context
     worker: process

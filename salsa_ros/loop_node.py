@@ -5,7 +5,7 @@ cloud to the odometry thread (``salsa_ros.scan_worker``; at most ``qos_depth`` s
 is dropped and counted beyond that), which decodes it, runs odometry (the pipeline's keyframe work
 runs on its worker, parameter ``worker``) and publishes odometry and TF. Services ``~/save_session`` and ``~/reset`` (std_srvs/Trigger), the diagnostics
 timer and the map timer (``~/path`` and ``~/loop_closures`` once the worker has optimised a new
-keyframe or decided a loop) run in their own callback group, so they answer while a scan is being
+keyframe or decided a loop, at most once per ``map_publish_period_s``) run in their own callback group, so they answer while a scan is being
 processed.
 
 Run: ``loop_node --ros-args --params-file config/loop_node.yaml`` (or ``ros2 run salsa_ros loop_node``).
@@ -117,6 +117,7 @@ class LoopNode(Node):
         self._edges: list[LoopEdge] = []
         self._loops_lock = threading.Lock()  # _edges and _keyframe_t0: the scan callback and the map timer both use them
         self._map_published: tuple[int, int] | None = None
+        self._map_throttle = Throttle(settings.map_publish_period_s)
         self._diagnostics = DiagnosticsReporter(hardware_id=self.get_fully_qualified_name())
 
         scan_group = MutuallyExclusiveCallbackGroup()
@@ -201,7 +202,7 @@ class LoopNode(Node):
     def _note_loops(self, decisions: Sequence[LoopDecision]) -> None:
         """Keep the loop edges for the markers and time the accepted ones: keyframe-to-loop latency
         runs from the arrival of the keyframe's scan to the node taking its accepted decision from
-        the pipeline (ms); the markers follow within MAP_POLL_S."""
+        the pipeline (ms); the markers follow within ``map_publish_period_s``."""
         now = time.perf_counter()
         with self._loops_lock:
             self._edges += [LoopEdge(d.candidate.query_id, d.candidate.match_id, d.accepted) for d in decisions]
@@ -241,10 +242,11 @@ class LoopNode(Node):
 
     def _poll_map(self) -> None:
         """Publish the path and markers when the worker has optimised a keyframe or decided a loop
-        since the last publication (also when no scan follows, e.g. at the end of a bag)."""
+        since the last publication (also when no scan follows, e.g. at the end of a bag), at most
+        once per ``map_publish_period_s``: both are rebuilt whole, about 40 µs per keyframe."""
         try:
             self._note_loops(self._pipeline.drain_decisions())
-            if self._map_state() != self._map_published:
+            if self._map_state() != self._map_published and self._map_throttle.allow("map") is not None:
                 self._publish_map()
         except KeyframeWorkerError as error:  # odometry goes on; the map outputs wait for ~/reset
             held = self._warnings.allow("keyframe_worker")
@@ -313,6 +315,7 @@ class LoopNode(Node):
         settings = self._config.node
         self._gate.max_points = settings.max_points
         self._warnings.period_s = settings.warn_throttle_s
+        self._map_throttle.period_s = settings.map_publish_period_s
         pipeline_names = sorted(n for n in names if n not in NodeConfig.model_fields)
         if pipeline_names:
             self.get_logger().info(f"{', '.join(pipeline_names)} changed; applied to the pipeline at the next ~/reset")

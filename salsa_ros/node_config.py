@@ -31,4 +31,8 @@ class NodeConfig(Section):
         300_000, ge=1000, le=10_000_000, description="clouds with more points are subsampled to this many (points)"
     )
     diagnostics_period_s: float = Field(1.0, gt=0.0, le=60.0, description="period of /diagnostics messages (s)")
+    map_publish_period_s: float = Field(
+        1.0, ge=0.0, le=600.0,
+        description="~/path and ~/loop_closures are republished at most once per this period when the keyframe worker changed them (s); 0 = at every change (checked every 0.1 s)",
+    )
     warn_throttle_s: float = Field(5.0, ge=0.0, le=3600.0, description="at most one warning per skip reason per this period (s)")

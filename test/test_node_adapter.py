@@ -197,6 +197,19 @@ def test_map_outputs_follow_the_worker_when_no_scan_follows(running):
     assert len(probe.odometry) == 3
 
 
+def test_map_outputs_wait_for_map_publish_period_s_and_none_is_lost(running):
+    node, probe, _ = running
+    assert probe.wait_for(lambda: probe.paths, 5.0)  # the empty map at start
+    assert node.set_parameters([Parameter("map_publish_period_s", value=60.0)])[0].successful
+    published = len(probe.paths)
+    for k in range(3):
+        probe.publish(cloud_msg(_cloud(k)))
+    assert probe.wait_for(lambda: len(probe.odometry) == 3, 5.0)
+    assert not probe.wait_for(lambda: len(probe.paths) > published, 2.0), "held back within the period"
+    assert node.set_parameters([Parameter("map_publish_period_s", value=0.0)])[0].successful
+    assert probe.wait_for(lambda: len(probe.paths[-1].msg.poses) == 2, 5.0), "the held-back change follows"
+
+
 def test_failures_are_counted_and_the_node_goes_on(running):
     _, probe, _ = running
     probe.publish(cloud_msg(_cloud(0, n=5)))  # odometry refuses it
