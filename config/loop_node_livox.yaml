@@ -62,7 +62,7 @@
       max_voxels: 2500
       voxel_size_m: 0.5
       num_threads: 1
-      num_turned_views: 1
+      num_turned_views: 0
       seed: 0
     database:
       top_k: 5

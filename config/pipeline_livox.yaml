@@ -15,6 +15,10 @@ salsa:
   crop_radius_m: 100.0
   max_voxels: 2500
   ground_height_m: -1.5
+  # No 180-degree query view: a 70 deg forward-looking scanner turned around looks at what it never saw.
+  # On the validation world 104 (4 merged sweeps, this config) every retrieval and verified-loop figure
+  # was the same without it (README, Livox section), for half the descriptor passes.
+  num_turned_views: 0
 # A 70 deg sweep gives RANSAC on SALSA's local features too few inliers in many true revisits; those
 # candidates are aligned by ICP from the retrieval view's yaw instead (chosen on world 104:
 # `salsa evaluate --verify` closed 80.1% of its revisits with it and no wrong loop; 73.8% without it
