@@ -34,7 +34,21 @@ def _unit(elevation: np.ndarray, azimuth: np.ndarray) -> np.ndarray:
     return np.stack([ce * np.cos(azimuth), ce * np.sin(azimuth), np.sin(elevation)], axis=-1)
 
 
-class SpinningLidar:
+class _SensorModel:
+    """What every sensor model shares: its validated config and the range limits read from it (m)."""
+
+    config: SpinningLidarConfig | RosetteLidarConfig
+
+    @property
+    def min_range_m(self) -> float:
+        return self.config.min_range_m
+
+    @property
+    def max_range_m(self) -> float:
+        return self.config.max_range_m
+
+
+class SpinningLidar(_SensorModel):
     """A rotating multi-beam sensor: ``columns`` firings per revolution, all beams of a column at once.
 
     The sweep starts at ``start_azimuth_deg`` and turns clockwise (seen from above) by default,
@@ -58,20 +72,12 @@ class SpinningLidar:
             ring=np.tile(np.arange(config.beams, dtype=np.int16), config.columns),
         )
 
-    @property
-    def min_range_m(self) -> float:
-        return self.config.min_range_m
-
-    @property
-    def max_range_m(self) -> float:
-        return self.config.max_range_m
-
     def pattern(self, sweep_start_s: float) -> FiringPattern:
         """The rays of the sweep starting at ``sweep_start_s`` (s; unused: the pattern repeats)."""
         return self._pattern
 
 
-class RosetteLidar:
+class RosetteLidar(_SensorModel):
     """A forward-looking scanner whose two counter-rotating prisms draw a rosette over a circular
     field of view; the pattern never repeats, so it depends on the sweep's start time.
 
@@ -83,14 +89,6 @@ class RosetteLidar:
         self.config = config
         self.period_s = 1.0 / config.rate_hz
         self._times = np.arange(config.points_per_scan) * self.period_s / config.points_per_scan
-
-    @property
-    def min_range_m(self) -> float:
-        return self.config.min_range_m
-
-    @property
-    def max_range_m(self) -> float:
-        return self.config.max_range_m
 
     def pattern(self, sweep_start_s: float) -> FiringPattern:
         """The rays of the sweep starting at ``sweep_start_s`` (s, since the sequence start)."""
