@@ -5,7 +5,7 @@ PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 PYTEST_ENV := ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-77}
 
-.PHONY: setup demo test test-all bench weights reevaluate-weights evaluate-weights evaluate-validation clean
+.PHONY: setup demo test test-all bench weights refit-whitening reevaluate-weights evaluate-weights evaluate-validation clean
 
 $(STAMP): requirements.txt constraints.txt setup.py
 	python3 -m venv $(VENV)
@@ -26,8 +26,8 @@ test-all: setup
 	$(PYTEST_ENV) $(PY) -m pytest test
 
 # The shipped SALSA weights: three training stages (about 90, 100 and 55 min on the 2 CPU cores;
-# each starts from the previous one's final.pt), fit the PCA, evaluate on the held-out and the
-# validation sets, export salsa_core/weights/salsa.pt with the figures in its metadata.
+# each starts from the previous one's final.pt), fit the learned whitening on their frames
+# (config/whitening.yaml), evaluate on the held-out and the validation sets, export salsa_core/weights/salsa.pt with the figures in its metadata.
 TRAIN_RUN ?= runs/train_salsa_stage3
 CHECKPOINT ?= $(TRAIN_RUN)/salsa_pca.pt
 EVAL_OUT ?= runs/eval
@@ -38,9 +38,17 @@ weights: setup
 	$(VENV)/bin/salsa train --config config/train_salsa.yaml --out runs/train_salsa
 	$(VENV)/bin/salsa train --config config/train_salsa_stage2.yaml --out runs/train_salsa_stage2
 	$(VENV)/bin/salsa train --config config/train_salsa_stage3.yaml --out $(TRAIN_RUN)
-	$(VENV)/bin/salsa fit-pca $(TRAIN_RUN)/checkpoints/final.pt --out $(CHECKPOINT) --max-frames 1000
+	$(VENV)/bin/salsa fit-pca $(TRAIN_RUN)/checkpoints/final.pt --config config/whitening.yaml --out $(CHECKPOINT)
 	$(MAKE) evaluate-weights evaluate-validation CHECKPOINT=$(CHECKPOINT)
 	$(VENV)/bin/salsa export-weights $(CHECKPOINT) --out salsa_core/weights/salsa.pt $(foreach set,$(EVAL_SETS),--evaluation $(EVAL_OUT)/$(set)/retrieval.json)
+
+# The shipped weights' whitening fitted again (config/whitening.yaml) on the training stages' frames,
+# without training; then evaluated and exported as the shipped file (the network's tensors unchanged).
+WHITENED ?= runs/whitening/salsa_learned.pt
+refit-whitening: setup
+	$(VENV)/bin/salsa fit-pca salsa_core/weights/salsa.pt --config config/whitening.yaml --out $(WHITENED)
+	$(MAKE) evaluate-weights evaluate-validation CHECKPOINT=$(WHITENED)
+	$(VENV)/bin/salsa export-weights $(WHITENED) --out salsa_core/weights/salsa.pt $(foreach set,$(EVAL_SETS),--evaluation $(EVAL_OUT)/$(set)/retrieval.json)
 
 # The shipped weights evaluated again (after a change to retrieval, re-ranking or the sets), their
 # metadata's figures replaced by the new ones; the weights themselves stay as they are.

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from salsa_core.config.salsa import SalsaConfig
 from salsa_core.descriptor.checkpoint import (
@@ -10,6 +11,7 @@ from salsa_core.descriptor.checkpoint import (
     CheckpointMetadata,
     load_checkpoint,
     save_checkpoint,
+    to_stored_precision,
 )
 from salsa_core.descriptor.extractor import DescriptorExtractor
 from salsa_core.descriptor.model import SalsaModelConfig, VoxelBatch, build_model
@@ -45,6 +47,30 @@ def test_round_trip_reproduces_weights_outputs_and_metadata(tmp_path):
         torch.testing.assert_close(loaded.model(batch).global_descriptor, model(batch).global_descriptor, rtol=0, atol=0)
     payload = torch.load(path, weights_only=True)  # plain types and tensors only
     assert payload["format"] == "salsa-model" and "pca.weight" in payload["state_dict"]
+
+
+def test_stored_precision_keeps_a_whitening_of_close_descriptors(tmp_path):
+    """Trained raw descriptors differ little (unit vectors about 1e-4 apart), so the whitening's
+    weights are large and its bias nearly cancels them: float16 would round the differences
+    away; the stored file keeps the PCA in float32 and the network in float16."""
+    model = build_model(SMALL, seed=5).eval()
+    rng = np.random.default_rng(0)
+    in_dim = model.pca.weight.shape[1]
+    centre = rng.normal(size=in_dim)
+    raw = centre / np.linalg.norm(centre) + rng.normal(scale=1e-4, size=(200, in_dim))
+    model.pca.fit(raw)
+    x = torch.from_numpy(raw[:20]).float()
+    with torch.inference_mode():
+        wanted = model.pca(x)
+        rounded = F.normalize(F.linear(x, model.pca.weight.half().float(), model.pca.bias.half().float()), dim=1)
+    path = save_checkpoint(tmp_path / "model.pt", to_stored_precision(model), CheckpointMetadata(pca_fitted=True))
+    stored = torch.load(path, weights_only=True)["state_dict"]
+    assert stored["pca.weight"].dtype == stored["pca.bias"].dtype == torch.float32
+    assert {v.dtype for k, v in stored.items() if v.is_floating_point() and not k.startswith("pca.")} == {torch.float16}
+    with torch.inference_mode():
+        got = load_checkpoint(path).model.pca(x)
+    assert float((got * wanted).sum(dim=1).min()) > 0.9999
+    assert float((rounded * wanted).sum(dim=1).min()) < 0.99  # what a float16 whitening would give
 
 
 def test_mismatched_weights_name_the_keys(tmp_path):

@@ -19,7 +19,8 @@ MAP_END = 600
 def test_the_shipped_file_is_small_half_precision_and_documents_itself():
     assert SHIPPED_WEIGHTS.stat().st_size < 20e6
     stored = torch.load(SHIPPED_WEIGHTS, weights_only=True)
-    assert {value.dtype for value in stored["state_dict"].values() if value.is_floating_point()} == {torch.float16}
+    network = {value.dtype for key, value in stored["state_dict"].items() if value.is_floating_point() and not key.startswith("pca.")}
+    assert network == {torch.float16} and stored["state_dict"]["pca.weight"].dtype == torch.float32
     metadata = load_checkpoint(SHIPPED_WEIGHTS).metadata
     assert metadata.pca_fitted
     assert "salsa train --config config/train_salsa.yaml" in metadata.command and "salsa export-weights" in metadata.command

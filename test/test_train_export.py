@@ -9,7 +9,7 @@ import pytest
 
 from salsa_core.config.salsa import SalsaConfig
 from salsa_core.config.train import TrainConfig
-from salsa_core.descriptor.checkpoint import CheckpointError, load_checkpoint
+from salsa_core.descriptor.checkpoint import STORED_DTYPES, CheckpointError, load_checkpoint
 from salsa_core.descriptor.extractor import DescriptorExtractor
 from salsa_core.train.checkpoint import TrainProgress, TrainState, TrainStateError, model_config_of, save_train_state
 from salsa_core.train.datasets import TrainingSet
@@ -50,11 +50,12 @@ def test_export_writes_half_precision_weights_with_the_recipe_and_figures(fitted
     assert "toy0 (8 scans)" in meta.trained_on and "seed 3" in meta.trained_on
     assert meta.command == "salsa train --config x.yaml --out run && salsa fit-pca trained.pt --out pca.pt && salsa export-weights"
     assert meta.preprocess["crop_radius_m"] == 12.0 and meta.preprocess["max_voxels"] == 300
-    assert meta.extra["weights_dtype"] == "float16"
+    assert meta.extra["weights_dtype"] == STORED_DTYPES
 
 
     stored = torch.load(out, weights_only=True)["state_dict"]
-    assert {value.dtype for value in stored.values() if value.is_floating_point()} == {torch.float16}
+    assert {key: value.dtype for key, value in stored.items() if key.startswith("pca.")} == {"pca.weight": torch.float32, "pca.bias": torch.float32}
+    assert {value.dtype for key, value in stored.items() if value.is_floating_point() and not key.startswith("pca.")} == {torch.float16}
 
 
 def test_exported_weights_give_nearly_the_float32_descriptors_with_the_training_preprocessing(fitted, tmp_path):
@@ -87,7 +88,7 @@ def test_exported_weights_take_newer_figures_and_keep_everything_else(fitted, tm
     assert (after.trained_on, after.preprocess, after.created, after.source) == (before.trained_on, before.preprocess, before.created, before.source)
     assert after.extra["evaluated"] and {k: v for k, v in after.extra.items() if k != "evaluated"} == before.extra
     old, new = torch.load(first, weights_only=True)["state_dict"], torch.load(again, weights_only=True)["state_dict"]
-    assert old.keys() == new.keys() and all(torch.equal(old[key], new[key]) for key in old)  # float16 -> float32 -> float16 is exact
+    assert old.keys() == new.keys() and all(torch.equal(old[key], new[key]) for key in old)  # float16 (float32 PCA) -> float32 -> float16 is exact
     with pytest.raises(ValueError, match="--evaluation"):
         export_weights(first, tmp_path / "none.pt")
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")

@@ -339,9 +339,10 @@ def run_fit_pca(
     argv += ["--max-frames", max_frames] if max_frames else []
     fit = fit_pca(
         checkpoint, build_training_set(config), out, max_frames=max_frames, batch_size=batch_size, device=device or config.device,
-        command=_command_line(*argv),
+        command=_command_line(*argv), whitening=config.whitening,
     )
-    typer.echo(f"PCA {fit.in_dim} -> {fit.out_dim} fitted on {fit.num_descriptors} descriptors; wrote {fit.checkpoint}")
+    pairs = f" and {fit.num_pairs} pairs of one place" if fit.method == "learned" else ""
+    typer.echo(f"{fit.method} whitening {fit.in_dim} -> {fit.out_dim} fitted on {fit.num_descriptors} descriptors{pairs}; wrote {fit.checkpoint}")
     return fit
 
 

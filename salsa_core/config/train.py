@@ -98,6 +98,23 @@ class FrozenBackboneConfig(Section):
     )
 
 
+class WhiteningConfig(Section):
+    """How ``salsa fit-pca`` fits the whitening of the global descriptors (salsa_core.descriptor.pca)."""
+
+    method: Literal["pca", "learned"] = Field(
+        "pca",
+        description="pca: PCA whitening of the descriptors; learned: the supervised whitening of Radenovic et al., fitted on "
+        "pairs of frames of one place (needs reference poses with revisits)",
+    )
+    pair_radius_m: float = Field(4.0, gt=0.0, le=100.0, description="learned: frames of one place closer than this form a pair (m)")
+    min_pair_time_gap_s: float = Field(
+        30.0, ge=0.0, le=1e6, description="learned: two frames of one sequence pair only this far apart in time or more, so that pairs are revisits (s)"
+    )
+    shrinkage: float = Field(
+        1e-3, ge=0.0, le=10.0, description="learned: added to the pairs' difference covariance, as a fraction of its mean eigenvalue"
+    )
+
+
 class OptimConfig(Section):
     """Adam with a one-cycle cosine learning-rate schedule."""
 
@@ -176,6 +193,7 @@ class TrainConfig(Section):
     augment: AugmentConfig = AugmentConfig()
     frozen_backbone: FrozenBackboneConfig = FrozenBackboneConfig()
     optim: OptimConfig = OptimConfig()
+    whitening: WhiteningConfig = WhiteningConfig()
 
     @model_validator(mode="after")
     def _self_positive_view(self) -> TrainConfig:

@@ -106,6 +106,25 @@ def load_weights(model: torch.nn.Module, state_dict: Mapping[str, torch.Tensor],
     model.load_state_dict(state_dict, strict=True)
 
 
+STORED_DTYPES = "float16, PCA whitening float32"
+"""How :func:`to_stored_precision` keeps a model (``metadata.extra["weights_dtype"]`` of exported weights)."""
+
+
+def to_stored_precision(model: SalsaModel) -> SalsaModel:
+    """Cast ``model`` in place for a small file: the network in float16, the PCA whitening in float32.
+
+    The whitening's weight and bias are large (up to about 1e5 for descriptors that differ
+    little) and nearly cancel in ``W x + b``; in float16 they overflow or round away the small
+    differences retrieval depends on. Loading widens everything to float32 again.
+    """
+    for child in model.children():
+        if child is model.pca:
+            child.float()
+        else:
+            child.half()
+    return model
+
+
 def save_checkpoint(path: str | Path, model: SalsaModel, metadata: CheckpointMetadata) -> Path:
     """Write ``model`` (config + weights, PCA included) and ``metadata`` atomically to ``path``."""
     path = Path(path)

@@ -1,8 +1,8 @@
 """A trained (PCA-fitted) training state -> the compact model checkpoint the pipeline loads.
 
 The written file is a ``salsa-model`` checkpoint (see ``salsa_core.descriptor.checkpoint``)
-whose floating-point weights are stored in float16 (half the size; they are widened to float32
-when loaded) and whose metadata carries the data recipe, the training seed, the preprocessing,
+whose network weights are stored in float16 (half the size) and its PCA whitening in float32
+(``to_stored_precision``; everything is widened to float32 when loaded) and whose metadata carries the data recipe, the training seed, the preprocessing,
 the commands that made it and the evaluation figures of ``salsa evaluate`` runs. Weights
 fine-tuned in stages (each run's ``init_weights`` the previous run's) carry every stage's recipe,
 command and training config. A model checkpoint given instead of a training state (e.g. the
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from salsa_core.descriptor.checkpoint import CheckpointError, CheckpointMetadata, load_checkpoint, save_checkpoint
+from salsa_core.descriptor.checkpoint import STORED_DTYPES, CheckpointError, CheckpointMetadata, load_checkpoint, save_checkpoint, to_stored_precision
 from salsa_core.train.checkpoint import (
     TrainState,
     TrainStateError,
@@ -164,7 +164,7 @@ def _lineage(start: str | None, train_state: str | Path) -> Lineage:
 
 
 def export_weights(train_state: str | Path, out: str | Path, evaluations: Sequence[Path] = (), command: str = "") -> Path:
-    """Write the model of ``train_state`` as a float16 model checkpoint at ``out``.
+    """Write the model of ``train_state`` as a float16 model checkpoint (PCA whitening float32) at ``out``.
 
     Args:
         train_state: a training state whose PCA was fitted (``salsa fit-pca`` output), or a model
@@ -203,10 +203,10 @@ def export_weights(train_state: str | Path, out: str | Path, evaluations: Sequen
             "trained_steps": state.metadata.get("trained_steps"),
             "total_steps": state.metadata.get("total_steps"),
             "pca": pca,
-            "weights_dtype": "float16",
+            "weights_dtype": STORED_DTYPES,
         },
     )
-    return save_checkpoint(out, model.half(), metadata)
+    return save_checkpoint(out, to_stored_precision(model), metadata)
 
 
 def _reevaluated(weights: str | Path, out: str | Path, figures: dict[str, float], command: str) -> Path:
@@ -218,6 +218,6 @@ def _reevaluated(weights: str | Path, out: str | Path, figures: dict[str, float]
         loaded.metadata,
         evaluation=figures,
         command=chain_commands(loaded.metadata.command, command),
-        extra={**loaded.metadata.extra, "evaluated": datetime.now(timezone.utc).isoformat(timespec="seconds")},
+        extra={**loaded.metadata.extra, "evaluated": datetime.now(timezone.utc).isoformat(timespec="seconds"), "weights_dtype": STORED_DTYPES},
     )
-    return save_checkpoint(out, loaded.model.half(), metadata)
+    return save_checkpoint(out, to_stored_precision(loaded.model), metadata)
