@@ -107,9 +107,10 @@ def test_batched_equals_one_at_a_time_and_clouds_do_not_interact(extractor):
     batched = extractor.compute_batch(scans)
     for scan, together in zip(scans, batched):
         alone = extractor.compute(scan)
-        np.testing.assert_allclose(together.global_descriptor, alone.global_descriptor, rtol=1e-4, atol=1e-4)  # float32 sums in another order
+        # float32 sums in another order; the whitening magnifies them in the global descriptor (about 4e-4)
+        assert np.linalg.norm(together.global_descriptor - alone.global_descriptor) < 2e-3
         np.testing.assert_allclose(together.local_features, alone.local_features, rtol=1e-4, atol=1e-4)
-    assert np.linalg.norm(batched[0].global_descriptor - batched[1].global_descriptor) > 1e-3
+    assert np.linalg.norm(batched[0].global_descriptor - batched[1].global_descriptor) > 0.1  # other scans lie far farther apart
 
 
 def test_empty_and_one_point_inputs(extractor):
