@@ -205,7 +205,7 @@ def main(argv: list[str] | None = None) -> None:
             raw, whitened, share = descriptor_spread(real_or_simulated, checkpoint)
             print(
                 f"{checkpoint or 'shipped weights'}, {len(real_or_simulated)} scans: median squared distance between global descriptors "
-                f"{raw:.5f} before PCA (what the plain triplet loss, margin 0.1, sees), {whitened:.3f} after PCA whitening; "
+                f"{raw:.5f} before the whitening (what the plain triplet loss, margin 0.1, sees), {whitened:.3f} after it; "
                 f"each pooling query weighs {100 * share:.0f}% of a cloud's voxels (median)"
             )
     for threads in args.threads:
