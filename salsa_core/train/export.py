@@ -1,11 +1,11 @@
 """A trained (PCA-fitted) training state -> the compact model checkpoint the pipeline loads.
 
 The written file is a ``salsa-model`` checkpoint (see ``salsa_core.descriptor.checkpoint``)
-whose network weights are stored in float16 (half the size) and its PCA whitening in float32
-(``to_stored_precision``; everything is widened to float32 when loaded) and whose metadata carries the data recipe, the training seed, the preprocessing,
-the commands that made it and the evaluation figures of ``salsa evaluate`` runs. Weights
-fine-tuned in stages (each run's ``init_weights`` the previous run's) carry every stage's recipe,
-command and training config. A model checkpoint given instead of a training state (e.g. the
+whose network is stored in float16 (half the size) and its PCA whitening in float32
+(``to_stored_precision``; everything is widened to float32 when loaded), and whose metadata
+carries the data recipe, the training seed, the preprocessing, the commands that made it and
+the evaluation figures of ``salsa evaluate`` runs. Weights fine-tuned in stages (each run's
+``init_weights`` the previous run's) carry every stage's recipe, command and training config. A model checkpoint given instead of a training state (e.g. the
 shipped weights, evaluated again after a change to the evaluation) keeps its weights and record
 and gets the new figures.
 """

@@ -98,20 +98,23 @@ def fit_model_pca(
     out_dim, in_dim = model.pca.weight.shape
     if len(frames) <= out_dim:
         raise ValueError(f"a {out_dim}-d PCA needs more than {out_dim} frames, got {len(frames)}; add training data")
-    pairs = whitening_pairs(training_set, frames, whitening) if whitening.method == "learned" else np.zeros((0, 2), dtype=np.int64)
-    if whitening.method == "learned" and len(pairs) == 0:
-        raise ValueError(
-            f"the learned whitening found no two frames of one place within {whitening.pair_radius_m:g} m and "
-            f"{whitening.min_pair_time_gap_s:g} s apart; add data with revisits or set whitening.method: pca"
-        )
+    pairs = None
+    if whitening.method == "learned":
+        pairs = whitening_pairs(training_set, frames, whitening)
+        if len(pairs) == 0:
+            raise ValueError(
+                f"the learned whitening found no two frames of one place within {whitening.pair_radius_m:g} m and "
+                f"{whitening.min_pair_time_gap_s:g} s apart; add data with revisits or set whitening.method: pca"
+            )
     model.to(device)
     descriptors = describe_frames(model, training_set, frames, preprocess, batch_size, device, progress="PCA descriptors")
-    if whitening.method == "learned":
-        model.pca.fit_learned(descriptors, pairs, whitening.shrinkage)
-    else:
+    if pairs is None:
         model.pca.fit(descriptors)
-    logger.info("%s whitening %d -> %d fitted on %d descriptors (%d pairs)", whitening.method, in_dim, out_dim, len(frames), len(pairs))
-    return PcaFit(num_descriptors=len(frames), in_dim=in_dim, out_dim=out_dim, method=whitening.method, num_pairs=len(pairs))
+    else:
+        model.pca.fit_learned(descriptors, pairs, whitening.shrinkage)
+    num_pairs = 0 if pairs is None else len(pairs)
+    logger.info("%s whitening %d -> %d fitted on %d descriptors (%d pairs)", whitening.method, in_dim, out_dim, len(frames), num_pairs)
+    return PcaFit(num_descriptors=len(frames), in_dim=in_dim, out_dim=out_dim, method=whitening.method, num_pairs=num_pairs)
 
 
 def fit_pca(
