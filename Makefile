@@ -28,16 +28,19 @@ test-all: setup
 # The shipped SALSA weights: three training stages (about 90, 100 and 55 min on the 2 CPU cores;
 # each starts from the previous one's final.pt), fit the learned whitening on their frames
 # (config/whitening.yaml), evaluate on the held-out and the validation sets, export salsa_core/weights/salsa.pt with the figures in its metadata.
+# Each stage resumes its own run folder, so `make weights` after a stop (Ctrl-C, or TRAIN_FLAGS="--time-limit SECONDS",
+# which exits 75 when the limit ends a stage) continues where it stopped.
 TRAIN_RUN ?= runs/train_salsa_stage3
+TRAIN_FLAGS ?=
 CHECKPOINT ?= $(TRAIN_RUN)/salsa_pca.pt
 EVAL_OUT ?= runs/eval
 HELD_OUT_SIM := --sim-preset demo --step 4 --set route.duration_s=360 --map-duration 180
 EVAL_SETS := world101_vlp16 world102_hdl64 world0_demo hku2_livox hku2_livox_merged4 hku2_livox_merged4_livox_config validation_world103_os1_128 validation_world105_vlp16 validation_world104_livox validation_world104_livox_merged4 validation_world104_livox_merged4_livox_config
 
 weights: setup
-	$(VENV)/bin/salsa train --config config/train_salsa.yaml --out runs/train_salsa
-	$(VENV)/bin/salsa train --config config/train_salsa_stage2.yaml --out runs/train_salsa_stage2
-	$(VENV)/bin/salsa train --config config/train_salsa_stage3.yaml --out $(TRAIN_RUN)
+	$(VENV)/bin/salsa train --config config/train_salsa.yaml --out runs/train_salsa --resume $(TRAIN_FLAGS)
+	$(VENV)/bin/salsa train --config config/train_salsa_stage2.yaml --out runs/train_salsa_stage2 --resume $(TRAIN_FLAGS)
+	$(VENV)/bin/salsa train --config config/train_salsa_stage3.yaml --out $(TRAIN_RUN) --resume $(TRAIN_FLAGS)
 	$(VENV)/bin/salsa fit-pca $(TRAIN_RUN)/checkpoints/final.pt --config config/whitening.yaml --out $(CHECKPOINT)
 	$(MAKE) evaluate-weights evaluate-validation CHECKPOINT=$(CHECKPOINT)
 	$(VENV)/bin/salsa export-weights $(CHECKPOINT) --out salsa_core/weights/salsa.pt $(foreach set,$(EVAL_SETS),--evaluation $(EVAL_OUT)/$(set)/retrieval.json)

@@ -3,6 +3,7 @@ with exit code 2 and a message naming the problem."""
 
 import csv
 import json
+import shlex
 import sys
 
 import numpy as np
@@ -247,6 +248,26 @@ def test_fine_tune_from_exported_weights(trained, tmp_path):
 def test_train_refuses_to_overwrite_a_run_without_resume(trained):
     result = salsa("train", "--config", trained["config"], "--out", trained["run"])
     assert result.exit_code == 2 and "--resume" in result.output
+
+
+def test_train_with_a_time_limit_stops_with_a_resumable_checkpoint_and_says_how_to_continue(trained, tmp_path):
+    run = tmp_path / "run"
+    stopped = salsa("train", "--config", trained["config"], "--out", run, "--time-limit", 0)
+    assert stopped.exit_code == 75, stopped.output
+    assert "stopped (time limit of 0 s reached)" in stopped.output and not (run / "checkpoints" / "final.pt").exists()
+    continue_line = next(line for line in stopped.output.splitlines() if line.strip().startswith("continue: "))
+    command = shlex.split(continue_line.split("continue: ", 1)[1])
+    assert command[:2] == ["salsa", "train"] and "--resume" in command and command[-2:] == ["--time-limit", "0"]
+    finished = salsa(*command[1:-2])
+    assert finished.exit_code == 0 and "trained" in finished.output, finished.output
+    state = load_train_state(run / "checkpoints" / "final.pt")
+    assert state.progress.step == state.metadata["total_steps"]
+    written = (run / "checkpoints" / "final.pt").stat().st_mtime_ns
+    again = salsa(*command[1:-2])
+    assert again.exit_code == 0 and "nothing to resume" in again.output, again.output
+    assert (run / "checkpoints" / "final.pt").stat().st_mtime_ns == written
+    refused = salsa("train", "--config", trained["config"], "--out", tmp_path / "other", "--time-limit", -1)
+    assert refused.exit_code == 2
 
 
 def test_train_on_a_bag_with_reference(tmp_path):

@@ -18,13 +18,17 @@ WORKER = textwrap.dedent(
     import torch
     from salsa_core.config.train import TrainConfig
     from salsa_core.train.datasets import TrainingSet
+    from salsa_core.train.stopping import TrainingStop
     from salsa_core.train.toy import PointMlpModel, toy_sequence
     from salsa_core.train.trainer import train
 
     config = TrainConfig.model_validate(json.loads(open(sys.argv[1]).read()))
+    stop = TrainingStop(float(sys.argv[3])) if len(sys.argv) > 3 else None  # a time limit in seconds
     torch.manual_seed(0)
-    result = train(config, TrainingSet([toy_sequence(0), toy_sequence(1)]), sys.argv[2], model=PointMlpModel())
-    torch.save(result.model.state_dict(), f"{sys.argv[2]}/rank{os.environ.get('RANK', '0')}.pt")
+    result = train(config, TrainingSet([toy_sequence(0), toy_sequence(1)]), sys.argv[2], model=PointMlpModel(), stop=stop)
+    rank = os.environ.get("RANK", "0")
+    torch.save(result.model.state_dict(), f"{sys.argv[2]}/rank{rank}.pt")
+    open(f"{sys.argv[2]}/stopped{rank}.txt", "w").write(result.stopped or "")
     """
 )
 
@@ -77,3 +81,21 @@ def test_torchrun_two_cpu_processes_match_one_process(tmp_path):
     state = load_train_state(tmp_path / "ddp" / "checkpoints" / "final.pt")
     assert state.metadata["world_size"] == 2 and state.metadata["trained_steps"] > 0
     assert TrainConfig.model_validate(state.train_config).optim.batch_size == 4
+
+
+def test_torchrun_two_cpu_processes_stop_together_and_resume_exactly(tmp_path):
+    script = tmp_path / "worker.py"
+    script.write_text(WORKER)
+    config = _config(tmp_path)
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script), str(config)]
+    _run([*torchrun, str(tmp_path / "straight")], tmp_path)
+    _run([*torchrun, str(tmp_path / "run"), "0"], tmp_path)  # stops after its first step, inside the first subset
+    assert {(tmp_path / "run" / f"stopped{rank}.txt").read_text() for rank in (0, 1)} == {"time limit of 0 s reached"}
+    state = load_train_state(next((tmp_path / "run" / "checkpoints").glob("step_*.pt")))
+    assert state.progress.batch == 1 and len(state.subset.rng_states) == 2
+    _run([*torchrun, str(tmp_path / "run")], tmp_path)
+    straight = torch.load(tmp_path / "straight" / "rank0.pt", weights_only=True)
+    for rank in (0, 1):
+        resumed = torch.load(tmp_path / "run" / f"rank{rank}.pt", weights_only=True)
+        for name, value in straight.items():
+            torch.testing.assert_close(resumed[name], value, rtol=0, atol=0, msg=f"rank {rank}: {name}")

@@ -14,11 +14,13 @@ from salsa_core.config import PipelineConfig, load_config
 
 if TYPE_CHECKING:
     from salsa_core.eval.odometry_noise import OdometryNoise
+    from salsa_core.train.stopping import TrainingStop
 
 logger = logging.getLogger(__name__)
 
 ROS_INSTALL_HINT = "install ros-jazzy-rclpy and ros-jazzy-sensor-msgs (apt) and source /opt/ros/jazzy/setup.bash"
 DESCRIPTOR_BATCH = 8
+STOPPED_EXIT_CODE = 75  # EX_TEMPFAIL: `salsa train` stopped early with a resumable checkpoint; run it again with --resume
 """Scans per SALSA forward pass in ``salsa evaluate``."""
 MIN_SIGMA = 1e-6
 """Smallest odometry sigma ``salsa odometry-noise`` suggests (rad or m): an axis without any error
@@ -266,10 +268,21 @@ def _command_line(*parts: object) -> str:
 
 
 def run_train(
-    config_path: Path, out: Path, resume: bool, bags: Sequence[Path], references: Sequence[Path], topic: str, init_weights: Path | None = None
+    config_path: Path,
+    out: Path,
+    resume: bool,
+    bags: Sequence[Path],
+    references: Sequence[Path],
+    topic: str,
+    init_weights: Path | None = None,
+    stop: TrainingStop | None = None,
 ):
     """Train SALSA on the recipe of ``config_path`` (+ ``bags``) into ``out``, from random weights
-    or from ``init_weights`` (fine-tuning)."""
+    or from ``init_weights`` (fine-tuning), until the end or until ``stop`` asks.
+
+    Returns:
+        The run's TrainResult; None when ``resume`` found the run already trained to its end.
+    """
     from salsa_core.train.checkpoint import periodic_checkpoints
     from salsa_core.train.sources import run_training
     from salsa_core.train.trainer import FINAL_CHECKPOINT
@@ -282,18 +295,39 @@ def run_train(
     checkpoints = Path(out) / "checkpoints"
     if not resume and (periodic_checkpoints(checkpoints) or (checkpoints / FINAL_CHECKPOINT).is_file()):
         raise CommandError(f"{out} already holds a training run; pass --resume to continue it, or choose another --out")
+    if resume and _finished(checkpoints / FINAL_CHECKPOINT, config):
+        typer.echo(f"{out} has trained its whole schedule already; nothing to resume: {checkpoints / FINAL_CHECKPOINT}")
+        return None
     argv = ["salsa", "train", "--config", config_path, "--out", out]
     argv += ["--resume"] if resume else []
     for index, bag in enumerate(bags):
         argv += ["--bag", bag] + (["--reference", references[index]] if references else [])
     argv += ["--topic", topic] if bags else []
     argv += ["--init-weights", init_weights] if init_weights is not None else []
-    result = run_training(config, out, resume=resume, command=_command_line(*argv))
+    result = run_training(config, out, resume=resume, command=_command_line(*argv), stop=stop)
+    if result.stopped is not None:
+        again = argv if resume else [*argv[:6], "--resume", *argv[6:]]
+        again += ["--time-limit", f"{stop.time_limit_s:g}"] if stop is not None and stop.time_limit_s is not None else []
+        typer.echo(f"stopped ({result.stopped}) after {result.trained_steps} trained of {result.steps} steps")
+        typer.echo(f"  checkpoint {result.checkpoint}\n  log {result.log_csv}\n  curves {result.curves_png}")
+        typer.echo(f"  continue: {_command_line(*again)}")
+        return result
     loss = f"{result.final_loss:.4f}" if result.final_loss is not None else "n/a (no step trained)"
     typer.echo(f"trained {result.trained_steps}/{result.steps} steps, last-epoch mean loss {loss}")
     typer.echo(f"  checkpoint {result.checkpoint}\n  log {result.log_csv}\n  curves {result.curves_png}")
     typer.echo(f"  next: salsa fit-pca {result.checkpoint} --config {config_path} --out {Path(out) / 'salsa_pca.pt'}")
     return result
+
+
+def _finished(final: Path, config) -> bool:
+    """Whether ``final`` ends a run of ``config`` (the same effective TrainConfig, every step taken)."""
+    from salsa_core.train.checkpoint import load_train_state
+    from salsa_core.train.sources import effective_config
+
+    if not final.is_file():
+        return False
+    state = load_train_state(final)
+    return state.train_config == effective_config(config).model_dump(mode="json") and state.progress.step >= state.metadata["total_steps"]
 
 
 def _own_training_config(checkpoint: Path):

@@ -134,11 +134,23 @@ def train(
     init_weights: Optional[Path] = typer.Option(
         None, "--init-weights", help="start from these weights (e.g. salsa_core/weights/salsa.pt) to fine-tune on your own data; overrides init_weights in --config"
     ),
+    time_limit: Optional[float] = typer.Option(
+        None, "--time-limit", min=0.0, help="stop after the step that passes this many seconds since the command started, with a resumable checkpoint (exit code 75)"
+    ),
 ) -> None:
-    """Train the SALSA network on the config's data recipe (progress bar, CSV log, checkpoints)."""
-    from salsa_core.cli.commands import run_train
+    """Train the SALSA network on the config's data recipe (progress bar, CSV log, checkpoints).
 
-    _guard(lambda: run_train(config, out, resume, bags or [], references or [], topic, init_weights))
+    Ctrl-C or SIGTERM (a cluster's time limit or preemption), like --time-limit, stops the run after
+    its current step with a checkpoint that --resume continues exactly; it exits with code 75
+    (EX_TEMPFAIL: run it again with --resume). A second Ctrl-C stops at once.
+    """
+    from salsa_core.cli.commands import STOPPED_EXIT_CODE, run_train
+    from salsa_core.train.stopping import TrainingStop
+
+    stop = TrainingStop(time_limit)
+    result = _guard(lambda: run_train(config, out, resume, bags or [], references or [], topic, init_weights, stop))
+    if result is not None and result.stopped is not None:
+        raise typer.Exit(code=STOPPED_EXIT_CODE)
 
 
 @app.command("odometry-noise")

@@ -1,5 +1,9 @@
 """Resumable training state on disk: model, optimiser, schedule, progress and the run's config.
 
+A state written between subsets resumes with the next subset's mining. One written mid-subset
+(a run stopped early, :mod:`salsa_core.train.stopping`) also holds that subset's mined triplets
+and every process's torch random state, so the rest of the subset trains as it would have.
+
 Files are written atomically (temporary file + rename) and read with
 ``torch.load(weights_only=True, map_location=...)``: they hold only tensors and plain types.
 """
@@ -17,6 +21,7 @@ from torch import nn
 
 from salsa_core.descriptor.checkpoint import TRAIN_STATE_FORMAT, CheckpointError, LoadedCheckpoint, load_checkpoint
 from salsa_core.descriptor.model import SalsaModel, SalsaModelConfig
+from salsa_core.train.mining import MiningResult, Triplet
 
 logger = logging.getLogger(__name__)
 
@@ -30,17 +35,33 @@ class TrainStateError(ValueError):
 
 @dataclass(frozen=True)
 class TrainProgress:
-    """Where a run stands: the next subset to train and the steps taken so far.
+    """Where a run stands: the next subset (or batch of a subset) to train and the steps taken so far.
 
     Attributes:
         epoch: 0-based epoch of the next subset.
         subset: 0-based index of the next subset within that epoch.
         step: scheduler steps taken (trained or skipped batches).
+        batch: 0-based next batch of that subset; above 0 only in a state written mid-subset.
     """
 
     epoch: int = 0
     subset: int = 0
     step: int = 0
+    batch: int = 0
+
+
+@dataclass(frozen=True)
+class SubsetResume:
+    """What a state written mid-subset holds to train the rest of that subset exactly.
+
+    Attributes:
+        mined: the subset's mining result (its triplets, in mining order, and counts).
+        rng_states: per process, in rank order, torch's random state when the run stopped:
+            ``{"cpu": ByteTensor}``, plus ``"cuda"`` (the process's device) on CUDA.
+    """
+
+    mined: MiningResult
+    rng_states: list[dict[str, torch.Tensor]]
 
 
 @dataclass(frozen=True)
@@ -55,6 +76,7 @@ class TrainState:
         progress: the next subset to train.
         train_config: the TrainConfig of the run (model_dump, JSON types).
         metadata: free-form run description (data recipe, command, figures).
+        subset: the subset in progress when ``progress.batch`` > 0, else None.
     """
 
     model_state: dict[str, torch.Tensor]
@@ -64,6 +86,7 @@ class TrainState:
     progress: TrainProgress
     train_config: dict[str, Any]
     metadata: dict[str, Any]
+    subset: SubsetResume | None = None
 
 
 def model_config_of(model: nn.Module) -> dict[str, Any]:
@@ -86,6 +109,7 @@ def save_train_state(path: str | Path, state: TrainState) -> Path:
         "progress": asdict(state.progress),
         "train_config": state.train_config,
         "metadata": state.metadata,
+        "subset": None if state.subset is None else _subset_payload(state.subset),
     }
     temporary = path.with_name(path.name + ".tmp")
     torch.save(payload, temporary)
@@ -144,7 +168,30 @@ def load_train_state(path: str | Path, map_location: str | torch.device = "cpu")
         progress=TrainProgress(**payload["progress"]),
         train_config=payload["train_config"],
         metadata=payload["metadata"],
+        subset=None if payload.get("subset") is None else _subset_from_payload(payload["subset"]),
     )
+
+
+def _subset_payload(subset: SubsetResume) -> dict[str, Any]:
+    mined = subset.mined
+    triplets = torch.tensor([[t.query, t.positive, t.negative] for t in mined.triplets], dtype=torch.int64).reshape(-1, 3)
+    return {
+        "triplets": triplets,
+        "num_queries": mined.num_queries,
+        "num_without_negative": mined.num_without_negative,
+        "num_easy": mined.num_easy,
+        "rng_states": subset.rng_states,
+    }
+
+
+def _subset_from_payload(payload: dict[str, Any]) -> SubsetResume:
+    mined = MiningResult(
+        triplets=tuple(Triplet(*row) for row in payload["triplets"].tolist()),
+        num_queries=payload["num_queries"],
+        num_without_negative=payload["num_without_negative"],
+        num_easy=payload["num_easy"],
+    )
+    return SubsetResume(mined=mined, rng_states=payload["rng_states"])
 
 
 def periodic_path(directory: str | Path, step: int) -> Path:

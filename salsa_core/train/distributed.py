@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import os
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -127,6 +128,15 @@ def all_true(flag: bool, context: DistributedContext) -> bool:
     value = torch.tensor([1 if flag else 0], device=context.device)
     dist.all_reduce(value, op=dist.ReduceOp.MIN)
     return bool(value.item())
+
+
+def gather_objects(value: Any, context: DistributedContext) -> list[Any]:
+    """Every process's ``value`` (picklable), in rank order, on every process."""
+    if not context.enabled:
+        return [value]
+    gathered: list[Any] = [None] * context.world_size
+    dist.all_gather_object(gathered, value)
+    return gathered
 
 
 def mean_over_processes(values: dict[str, float], context: DistributedContext) -> dict[str, float]:

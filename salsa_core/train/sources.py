@@ -10,6 +10,7 @@ from salsa_core.config.train import DataSourceConfig, TrainConfig
 from salsa_core.train.bag_data import reference_bag_sequence, weak_label_bag_sequence, weak_label_triplets
 from salsa_core.train.datasets import KittiScanSequence, MergedScanSequence, ScanSequence, TrainingSet
 from salsa_core.train.sim_data import simulated_sequence, simulation_for
+from salsa_core.train.stopping import TrainingStop
 from salsa_core.train.trainer import TrainResult, train
 
 logger = logging.getLogger(__name__)
@@ -59,7 +60,12 @@ def build_training_set(config: TrainConfig, odometry: OdometryConfig | None = No
 
 
 def run_training(
-    config: TrainConfig, out_dir: str | Path, resume: bool = True, odometry: OdometryConfig | None = None, command: str | None = None
+    config: TrainConfig,
+    out_dir: str | Path,
+    resume: bool = True,
+    odometry: OdometryConfig | None = None,
+    command: str | None = None,
+    stop: TrainingStop | None = None,
 ) -> TrainResult:
     """Train the SALSA model of ``config.model`` on the recipe ``config.data``.
 
@@ -69,7 +75,8 @@ def run_training(
         resume: continue from the newest periodic checkpoint in ``out_dir``.
         odometry: KISS-ICP settings for ``bag_weak`` sources; None = defaults.
         command: the command line that started the run, stored in the checkpoint metadata.
+        stop: when to stop early with a resumable checkpoint (time limit, SIGINT, SIGTERM); None = never.
     """
     training_set = build_training_set(config, odometry)
     metadata = {"command": command} if command else {}
-    return train(effective_config(config), training_set, out_dir, resume=resume, metadata=metadata)
+    return train(effective_config(config), training_set, out_dir, resume=resume, metadata=metadata, stop=stop)

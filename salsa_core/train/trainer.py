@@ -8,7 +8,10 @@ with Adam under a one-cycle schedule. The schedule advances one step per ``batch
 queries of the subset, trained or skipped, so its length is known before training starts.
 
 Every random choice is seeded from ``(seed, epoch, subset, batch, rank)``, so a run resumed from
-a checkpoint (written between subsets) continues exactly as the uninterrupted run would.
+a checkpoint (written between subsets) continues exactly as the uninterrupted run would. A run
+given a :class:`~salsa_core.train.stopping.TrainingStop` (a time limit, SIGINT, SIGTERM) stops
+after the step where it asks, writing a checkpoint that also holds the subset's mined triplets
+and torch's random states, so that resuming it is exact too.
 
 With ``frozen_backbone.enabled`` only the aggregator trains, with the triplet loss alone, on local
 features cached once per view (:mod:`salsa_core.train.feature_cache`); mining describes the cached
@@ -20,6 +23,7 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,6 +40,7 @@ from salsa_core.descriptor.checkpoint import load_checkpoint, load_weights
 from salsa_core.descriptor.model import SalsaModelConfig, build_model
 from salsa_core.train.batches import TripletBatch, build_triplet_batch, describe_frames
 from salsa_core.train.checkpoint import (
+    SubsetResume,
     TrainProgress,
     TrainState,
     load_train_state,
@@ -50,6 +55,7 @@ from salsa_core.train.datasets import TrainingSet
 from salsa_core.train.distributed import (
     DistributedContext,
     all_true,
+    gather_objects,
     gather_rows,
     init_distributed,
     mean_over_processes,
@@ -59,6 +65,7 @@ from salsa_core.train.distributed import (
 from salsa_core.train.feature_cache import LocalFeatureCache, cache_local_features, cached_triplet_loss, describe_cached
 from salsa_core.train.losses import hardest_contrastive_loss, stacked_triplet_loss
 from salsa_core.train.mining import MiningResult, Triplet, mine_triplets, plan_subset
+from salsa_core.train.stopping import TrainingStop
 from salsa_core.train.triplets import TripletIndex, build_triplet_index
 
 logger = logging.getLogger(__name__)
@@ -73,13 +80,16 @@ class TrainResult:
 
     Attributes:
         out_dir: the run folder.
-        checkpoint: the final training state (``out_dir/checkpoints/final.pt``).
+        checkpoint: the final training state (``out_dir/checkpoints/final.pt``); for a run stopped
+            early, the periodic one that ``resume`` continues from.
         log_csv: one row per optimisation step.
         curves_png: the loss and learning-rate curves.
         steps: scheduler steps of the whole schedule.
         trained_steps: steps that ran an optimisation (others had no violating triplet).
         final_loss: mean total loss of the last epoch's trained steps (None when none trained).
         model: the trained model (unwrapped from DDP), on the training device.
+        stopped: why the run stopped before the end of its schedule (a signal, the time limit);
+            None when it finished. A stopped run writes no ``final.pt``.
     """
 
     out_dir: Path
@@ -90,6 +100,7 @@ class TrainResult:
     trained_steps: int
     final_loss: float | None
     model: nn.Module
+    stopped: str | None = None
 
 
 @dataclass(frozen=True)
@@ -215,6 +226,20 @@ def _refit_whitening(model: nn.Module, raw: np.ndarray) -> np.ndarray:
         return model.pca(torch.from_numpy(raw).to(model.pca.weight)).cpu().numpy()
 
 
+def _rng_state(device: torch.device) -> dict[str, torch.Tensor]:
+    """torch's random state of this process: the CPU generator's, and the device's on CUDA."""
+    state = {"cpu": torch.get_rng_state()}
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def _set_rng_state(state: dict[str, torch.Tensor], device: torch.device) -> None:
+    torch.set_rng_state(state["cpu"])
+    if "cuda" in state:
+        torch.cuda.set_rng_state(state["cuda"], device)
+
+
 def _batches(triplets: tuple[Triplet, ...], batch_size: int, world_size: int, rng: np.random.Generator) -> list[list[Triplet]]:
     """Shuffled batches of ``batch_size``; a last batch smaller than ``world_size`` is dropped."""
     order = [triplets[i] for i in rng.permutation(len(triplets))]
@@ -225,8 +250,11 @@ def _batches(triplets: tuple[Triplet, ...], batch_size: int, world_size: int, rn
 class _Trainer:
     """One run's state; :func:`train` is the public entry point."""
 
-    def __init__(self, config: TrainConfig, training_set: TrainingSet, out_dir: Path, model: nn.Module, context: DistributedContext):
+    def __init__(
+        self, config: TrainConfig, training_set: TrainingSet, out_dir: Path, model: nn.Module, context: DistributedContext, stop: TrainingStop | None
+    ):
         self.config = config
+        self.stop = stop
         self.training_set = training_set
         self.out_dir = out_dir
         self.context = context
@@ -253,6 +281,8 @@ class _Trainer:
             device_ids = [context.device.index] if context.device.type == "cuda" else None
             self.network = DistributedDataParallel(trained, device_ids=device_ids)
         self.progress = TrainProgress()
+        self.pending: SubsetResume | None = None
+        self.stopped: str | None = None
         self.trained_steps = 0
         self.running: dict[str, float] = {}
         self.epoch_losses: list[float] = []
@@ -267,15 +297,25 @@ class _Trainer:
             raise ValueError(
                 f"{found[-1]} was written with another TrainConfig; use a new out_dir, or pass resume=False to start over"
             )
+        if state.subset is not None and len(state.subset.rng_states) != self.context.world_size:
+            processes = len(state.subset.rng_states)
+            raise ValueError(
+                f"{found[-1]} was written mid-subset by {processes} process(es) and this run has {self.context.world_size}; "
+                f"resume it with torchrun --nproc_per_node {processes}, or delete it to resume from the checkpoint before it"
+            )
         self.model.load_state_dict(state.model_state)
         self.optimizer.load_state_dict(state.optimizer_state)
         self.scheduler.load_state_dict(state.scheduler_state)
         self.progress = state.progress
+        self.pending = state.subset
         self.trained_steps = int(state.metadata.get("trained_steps", 0))
         metadata.update({k: v for k, v in state.metadata.items() if k not in metadata})
-        logger.info("resumed from %s at epoch %d subset %d step %d", found[-1], self.progress.epoch, self.progress.subset, self.progress.step)
+        logger.info(
+            "resumed from %s at epoch %d subset %d batch %d step %d",
+            found[-1], self.progress.epoch, self.progress.subset, self.progress.batch, self.progress.step,
+        )
 
-    def _state(self, metadata: dict[str, Any]) -> TrainState:
+    def _state(self, metadata: dict[str, Any], subset: SubsetResume | None = None) -> TrainState:
         return TrainState(
             model_state=self.model.state_dict(),
             model_config=model_config_of(self.model),
@@ -284,7 +324,26 @@ class _Trainer:
             progress=self.progress,
             train_config=self.config.model_dump(mode="json"),
             metadata={**metadata, "trained_steps": self.trained_steps, "total_steps": self.total_steps},
+            subset=subset,
         )
+
+    def _save_periodic(self, metadata: dict[str, Any], subset: SubsetResume | None = None) -> Path:
+        """Write the periodic checkpoint of the current progress (main process) and prune old ones."""
+        path = periodic_path(self.checkpoints, self.progress.step)
+        if self.context.is_main:
+            save_train_state(path, self._state(metadata, subset))
+            prune_checkpoints(self.checkpoints, self.config.keep_checkpoints)
+        return path
+
+    def _stop_reason(self) -> str | None:
+        """Why the run stops now, agreed by every process (one process's reason stops them all)."""
+        if self.stop is None:
+            return None
+        reason = self.stop.reason()
+        if all_true(reason is None, self.context):
+            return None
+        self.stopped = reason or "another process stopped"
+        return self.stopped
 
     def _describe(self, frames: np.ndarray) -> np.ndarray:
         """(F, D) raw mining descriptors of ``frames`` (the scans as seen)."""
@@ -320,84 +379,126 @@ class _Trainer:
         )
         return StepLosses(averaged["total"], averaged["triplet"], averaged["local"], averaged["local_pairs"])
 
-    def _train_subset(self, epoch: int, index: int, subset: np.ndarray, log: TrainingLog | None, bar: tqdm | None) -> None:
+    def _train_subset(
+        self, epoch: int, index: int, subset: np.ndarray, log: TrainingLog | None, bar: tqdm | None, resumed: SubsetResume | None
+    ) -> SubsetResume | None:
+        """Mine a subset and train its batches, or with ``resumed`` (a mid-subset checkpoint's) train
+        its batches from ``progress.batch`` on.
+
+        Returns:
+            None once the subset is done; when the stop condition asks to stop after a batch, what a
+            mid-subset checkpoint holds (``progress.batch`` then names the next batch).
+        """
         seed = (self.config.seed, epoch, index)
-        torch.manual_seed(int(np.random.default_rng([*seed, self.context.rank]).integers(2**31)))
-        mined = _mine(self.model, self._describe, self.index, subset, self.config, np.random.default_rng([*seed, 0]), self.context)
+        if resumed is None:
+            torch.manual_seed(int(np.random.default_rng([*seed, self.context.rank]).integers(2**31)))
+            mined = _mine(self.model, self._describe, self.index, subset, self.config, np.random.default_rng([*seed, 0]), self.context)
+            start = 0
+        else:
+            mined, start = resumed.mined, self.progress.batch
+            _set_rng_state(resumed.rng_states[self.context.rank], self.context.device)
         batches = _batches(mined.triplets, self.config.optim.batch_size, self.context.world_size, np.random.default_rng([*seed, 1]))
         budget = _budget(subset, self.config.optim.batch_size)
+        trained = min(budget, len(batches))
         self.network.train()
-        for number, batch in enumerate(batches[:budget]):
+        for number in range(start, trained):
             rng = np.random.default_rng([*seed, 2, number, self.context.rank])
             generator = torch.Generator().manual_seed(int(rng.integers(2**31)))
             lr = self.scheduler.get_last_lr()[0]
-            losses = self._step(batch, rng, generator)
+            losses = self._step(batches[number], rng, generator)
             self.scheduler.step()
             self.progress = TrainProgress(epoch, index, self.progress.step + 1)
-            if losses is None:
-                continue
-            self.trained_steps += 1
-            self.epoch_losses.append(losses.total)
-            for key, value in (("loss", losses.total), ("triplet", losses.triplet), ("local", losses.local)):
-                self.running[key] = value if key not in self.running else _RUNNING_DECAY * self.running[key] + (1 - _RUNNING_DECAY) * value
-            if log is not None:
-                log.append(
-                    StepRecord(
-                        step=self.progress.step, epoch=epoch, subset=index, lr=lr, loss=losses.total,
-                        triplet_loss=losses.triplet, local_loss=losses.local, triplets=len(batch),
-                        local_pairs=losses.local_pairs, mined=len(mined.triplets), skipped=mined.num_skipped,
-                    )
-                )
-            if bar is not None:
-                bar.set_postfix({k: f"{v:.4f}" for k, v in self.running.items()} | {"mined": len(mined.triplets)})
+            if losses is not None:
+                self._record(losses, epoch, index, lr, len(batches[number]), mined, log, bar)
+            elif bar is not None:
                 bar.update(1)
-        skipped_steps = budget - min(budget, len(batches))
+            if number + 1 < trained and self._stop_reason() is not None:
+                self.progress = TrainProgress(epoch, index, self.progress.step, number + 1)
+                return SubsetResume(mined, gather_objects(_rng_state(self.context.device), self.context))
+        skipped_steps = budget - trained
         for _ in range(skipped_steps):
             self.scheduler.step()
         self.progress = TrainProgress(epoch, index, self.progress.step + skipped_steps)
         if bar is not None and skipped_steps:
             bar.update(skipped_steps)
         logger.debug("epoch %d subset %d: %d mined, %d skipped queries, %d idle steps", epoch, index, len(mined.triplets), mined.num_skipped, skipped_steps)
+        return None
+
+    def _record(
+        self, losses: StepLosses, epoch: int, index: int, lr: float, triplets: int, mined: MiningResult, log: TrainingLog | None, bar: tqdm | None
+    ) -> None:
+        """Count a trained step: running losses, the CSV log row, the progress bar."""
+        self.trained_steps += 1
+        self.epoch_losses.append(losses.total)
+        for key, value in (("loss", losses.total), ("triplet", losses.triplet), ("local", losses.local)):
+            self.running[key] = value if key not in self.running else _RUNNING_DECAY * self.running[key] + (1 - _RUNNING_DECAY) * value
+        if log is not None:
+            log.append(
+                StepRecord(
+                    step=self.progress.step, epoch=epoch, subset=index, lr=lr, loss=losses.total,
+                    triplet_loss=losses.triplet, local_loss=losses.local, triplets=triplets,
+                    local_pairs=losses.local_pairs, mined=len(mined.triplets), skipped=mined.num_skipped,
+                )
+            )
+        if bar is not None:
+            bar.set_postfix({k: f"{v:.4f}" for k, v in self.running.items()} | {"mined": len(mined.triplets)})
+            bar.update(1)
+
+    def _train_epochs(self, metadata: dict[str, Any], log: TrainingLog | None, bar: tqdm | None) -> str | None:
+        """Train from ``progress`` to the end of the schedule; returns why it stopped early, or None."""
+        since_checkpoint = 0
+        for epoch in range(self.progress.epoch, self.config.optim.epochs):
+            self.epoch_losses = []
+            subsets = _subsets(self.queries, self.config, epoch)
+            first = self.progress.subset if epoch == self.progress.epoch else 0
+            for index in range(first, len(subsets)):
+                resumed, self.pending = self.pending, None
+                paused = self._train_subset(epoch, index, subsets[index], log, bar, resumed)
+                if paused is not None:
+                    self._save_periodic(metadata, paused)
+                    return self.stopped
+                following = (epoch, index + 1) if index + 1 < len(subsets) else (epoch + 1, 0)
+                self.progress = TrainProgress(*following, self.progress.step)
+                since_checkpoint += 1
+                finished = following[0] >= self.config.optim.epochs
+                reason = None if finished else self._stop_reason()
+                if since_checkpoint >= self.config.checkpoint_every_subsets or reason is not None:
+                    self._save_periodic(metadata)
+                    since_checkpoint = 0
+                if reason is not None:
+                    return reason
+            if bar is not None:
+                bar.write(f"epoch {epoch + 1}/{self.config.optim.epochs}: mean loss {np.mean(self.epoch_losses) if self.epoch_losses else float('nan'):.4f}")
+        return None
 
     def run(self, metadata: dict[str, Any]) -> TrainResult:
         main = self.context.is_main
         log_csv = self.out_dir / "train_log.csv"
         log = TrainingLog(log_csv, resume_step=self.progress.step) if main else None
         bar = tqdm(total=self.total_steps, initial=self.progress.step, desc="train", unit="step") if main and self.config.progress else None
-        since_checkpoint = 0
         try:
-            for epoch in range(self.progress.epoch, self.config.optim.epochs):
-                self.epoch_losses = []
-                subsets = _subsets(self.queries, self.config, epoch)
-                first = self.progress.subset if epoch == self.progress.epoch else 0
-                for index in range(first, len(subsets)):
-                    self._train_subset(epoch, index, subsets[index], log, bar)
-                    following = (epoch, index + 1) if index + 1 < len(subsets) else (epoch + 1, 0)
-                    self.progress = TrainProgress(*following, self.progress.step)
-                    since_checkpoint += 1
-                    if main and since_checkpoint >= self.config.checkpoint_every_subsets:
-                        save_train_state(periodic_path(self.checkpoints, self.progress.step), self._state(metadata))
-                        prune_checkpoints(self.checkpoints, self.config.keep_checkpoints)
-                        since_checkpoint = 0
-                if bar is not None:
-                    bar.write(f"epoch {epoch + 1}/{self.config.optim.epochs}: mean loss {np.mean(self.epoch_losses) if self.epoch_losses else float('nan'):.4f}")
+            stopped = self._train_epochs(metadata, log, bar)
         finally:
             if bar is not None:
                 bar.close()
-        final = self.checkpoints / FINAL_CHECKPOINT
+        checkpoint = self.checkpoints / FINAL_CHECKPOINT if stopped is None else periodic_path(self.checkpoints, self.progress.step)
         curves = self.out_dir / "train_curves.png"
         if main:
-            save_train_state(final, self._state(metadata))
+            if stopped is None:
+                save_train_state(checkpoint, self._state(metadata))
+            else:
+                logger.warning("training stopped at step %d of %d (%s); resumable from %s", self.progress.step, self.total_steps, stopped, checkpoint)
             plot_curves(log_csv, curves)
         return TrainResult(
             out_dir=self.out_dir,
-            checkpoint=final,
+            checkpoint=checkpoint,
             log_csv=log_csv,
             curves_png=curves,
             steps=self.total_steps,
             trained_steps=self.trained_steps,
             final_loss=float(np.mean(self.epoch_losses)) if self.epoch_losses else None,
             model=self.model,
+            stopped=stopped,
         )
 
 
@@ -408,6 +509,7 @@ def train(
     model: nn.Module | None = None,
     resume: bool = True,
     metadata: dict[str, Any] | None = None,
+    stop: TrainingStop | None = None,
 ) -> TrainResult:
     """Train SALSA (or any model with its interface) on ``training_set``.
 
@@ -423,12 +525,15 @@ def train(
             ``config.model`` and ``config.seed``.
         resume: continue from the newest periodic checkpoint in ``out_dir`` if there is one.
         metadata: run description stored in every checkpoint (data recipe, command line).
+        stop: when to stop before the end of the schedule (time limit; SIGINT and SIGTERM are
+            caught while it trains); None = run to the end.
 
     Returns:
-        Paths, step counts and the trained model.
+        Paths, step counts, the trained model and why it stopped early (if it did).
 
     Raises:
-        ValueError: no frame has a positive, or ``out_dir`` holds a checkpoint of another config.
+        ValueError: no frame has a positive, ``out_dir`` holds a checkpoint of another config, or
+            one written mid-subset by another number of processes.
     """
     out_dir = Path(out_dir)
     context = init_distributed(config.device, config.distributed_backend)
@@ -436,11 +541,12 @@ def train(
         if config.num_threads is not None:
             torch.set_num_threads(config.num_threads)
         metadata = {"data": training_set.describe(), "seed": config.seed, "world_size": context.world_size, **(metadata or {})}
-        trainer = _Trainer(config, training_set, out_dir, model if model is not None else build_training_model(config), context)
+        trainer = _Trainer(config, training_set, out_dir, model if model is not None else build_training_model(config), context, stop)
         if resume:
             trainer.resume(metadata)
         if context.is_main:
             dump_config(config, out_dir / "train_config.yaml")
-        return trainer.run(metadata)
+        with stop.signals_caught() if stop is not None else nullcontext():
+            return trainer.run(metadata)
     finally:
         shutdown_distributed(context)

@@ -1,0 +1,124 @@
+"""Stopping a training run early (time limit, SIGINT, SIGTERM) and resuming it exactly."""
+
+import csv
+import dataclasses
+import os
+import signal
+
+import pytest
+import torch
+from torch.nn import functional as F
+
+from salsa_core.train.checkpoint import load_train_state, save_train_state
+from salsa_core.train.datasets import TrainingSet
+from salsa_core.train.stopping import TrainingStop
+from salsa_core.train.toy import PointMlpModel, toy_sequence
+from salsa_core.train.trainer import FINAL_CHECKPOINT, train
+from test_train_trainer import tiny_config
+
+
+class DropoutModel(PointMlpModel):
+    """The stand-in model with dropout on its local features, so training draws on torch's global random state."""
+
+    def local_features(self, batch):
+        return F.dropout(super().local_features(batch), p=0.3, training=self.training)
+
+
+@pytest.fixture
+def fresh():
+    torch.manual_seed(0)
+    initial = DropoutModel().state_dict()
+
+    def make():
+        model = DropoutModel()
+        model.load_state_dict(initial)
+        return model
+
+    return make
+
+
+def _assert_same_weights(ours, reference):
+    for name, value in reference.model.state_dict().items():
+        torch.testing.assert_close(ours.model.state_dict()[name], value, rtol=0, atol=0, msg=name)
+
+
+def _logged_steps(result):
+    return [int(row["step"]) for row in csv.DictReader(result.log_csv.open())]
+
+
+@pytest.mark.parametrize("frozen_backbone", [False, True])
+def test_a_run_stopped_after_every_step_resumes_to_the_weights_of_an_uninterrupted_run(tmp_path, fresh, frozen_backbone):
+    training_set = TrainingSet([toy_sequence(0)])
+    config = tiny_config(frozen_backbone={"enabled": frozen_backbone}, augment={"enabled": True})
+    straight = train(config, training_set, tmp_path / "straight", model=fresh())
+    run = tmp_path / "chunks"
+    result = train(config, training_set, run, model=fresh(), stop=TrainingStop(0.0))
+    calls, within_subset, between_subsets = 1, 0, 0
+    while result.stopped is not None:
+        assert result.stopped == "time limit of 0 s reached"
+        assert not (run / "checkpoints" / FINAL_CHECKPOINT).exists()
+        state = load_train_state(result.checkpoint)
+        assert (state.subset is not None) == (state.progress.batch > 0)
+        within_subset += state.progress.batch > 0
+        between_subsets += state.progress.batch == 0
+        result = train(config, training_set, run, model=fresh(), stop=TrainingStop(0.0))
+        calls += 1
+    assert within_subset > 0 and between_subsets > 0, "the toy schedule stops both inside subsets and between them"
+    assert result.checkpoint == run / "checkpoints" / FINAL_CHECKPOINT and result.trained_steps == straight.trained_steps
+    _assert_same_weights(result, straight)
+    assert _logged_steps(result) == _logged_steps(straight)
+
+
+@pytest.mark.parametrize("signal_number", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_stops_the_run_after_its_step_with_a_checkpoint_that_resumes_exactly(tmp_path, fresh, signal_number):
+    training_set = TrainingSet([toy_sequence(0)])
+    config = tiny_config(augment={"enabled": True})
+    straight = train(config, training_set, tmp_path / "straight", model=fresh())
+    model = fresh()
+    forwards = 0
+
+    def signal_on_the_fifth_forward(_module, _inputs, _output):
+        nonlocal forwards
+        forwards += 1
+        if forwards == 5:
+            os.kill(os.getpid(), signal_number)
+
+    hook = model.register_forward_hook(signal_on_the_fifth_forward)
+    before = signal.getsignal(signal_number)
+    stopped = train(config, training_set, tmp_path / "run", model=model, stop=TrainingStop())
+    hook.remove()
+    assert stopped.stopped == f"{signal.Signals(signal_number).name} received"
+    assert signal.getsignal(signal_number) is before, "the run's handler is removed when it returns"
+    assert 0 < stopped.trained_steps < straight.trained_steps
+    assert stopped.checkpoint.is_file() and stopped.curves_png.is_file()
+    resumed = train(config, training_set, tmp_path / "run", model=fresh())
+    assert resumed.stopped is None
+    _assert_same_weights(resumed, straight)
+
+
+def test_a_run_without_a_stop_leaves_the_signal_handlers_alone(tmp_path, fresh):
+    before = {number: signal.getsignal(number) for number in (signal.SIGINT, signal.SIGTERM)}
+    seen = []
+    model = fresh()
+    hook = model.register_forward_hook(lambda *_: seen.append(signal.getsignal(signal.SIGINT)))
+    train(tiny_config(optim={"epochs": 1}), TrainingSet([toy_sequence(0)]), tmp_path, model=model)
+    hook.remove()
+    assert seen and all(handler is before[signal.SIGINT] for handler in seen)
+    assert {number: signal.getsignal(number) for number in before} == before
+
+
+def test_a_mid_subset_checkpoint_resumes_only_with_as_many_processes(tmp_path, fresh):
+    training_set = TrainingSet([toy_sequence(0)])
+    config = tiny_config()
+    result = train(config, training_set, tmp_path, model=fresh(), stop=TrainingStop(0.0))
+    state = load_train_state(result.checkpoint)
+    assert state.progress.batch > 0
+    two_processes = dataclasses.replace(state.subset, rng_states=state.subset.rng_states * 2)
+    save_train_state(result.checkpoint, dataclasses.replace(state, subset=two_processes))
+    with pytest.raises(ValueError, match="mid-subset by 2 process"):
+        train(config, training_set, tmp_path, model=fresh())
+
+
+def test_a_negative_time_limit_is_refused():
+    with pytest.raises(ValueError, match="negative"):
+        TrainingStop(-1.0)
