@@ -11,7 +11,8 @@
 # Reproduce:  .venv/bin/salsa train --config config/train_salsa.yaml --out runs/train_salsa
 #             .venv/bin/salsa train --config config/train_salsa_stage2.yaml --out runs/train_salsa_stage2
 #             .venv/bin/salsa train --config config/train_salsa_stage3.yaml --out runs/train_salsa_stage3
-#             .venv/bin/salsa fit-pca runs/train_salsa_stage3/checkpoints/final.pt --out runs/train_salsa_stage3/salsa_pca.pt --max-frames 1000
+#             .venv/bin/salsa fit-pca runs/train_salsa_stage3/checkpoints/final.pt --config config/whitening.yaml --out runs/train_salsa_stage3/salsa_pca.pt
+#             (the learned whitening since 2026-12-18; before it, a PCA: --max-frames 1000 without --config)
 #             make evaluate-weights evaluate-validation   (then salsa export-weights: see the Makefile's weights target)
 seed: 2
 num_threads: 1

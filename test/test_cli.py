@@ -268,6 +268,8 @@ def test_train_with_a_time_limit_stops_with_a_resumable_checkpoint_and_says_how_
     assert (run / "checkpoints" / "final.pt").stat().st_mtime_ns == written
     refused = salsa("train", "--config", trained["config"], "--out", tmp_path / "other", "--time-limit", -1)
     assert refused.exit_code == 2
+    bad_device = salsa("train", "--config", trained["config"], "--out", tmp_path / "other", "--device", "gpu")
+    assert bad_device.exit_code == 2 and "device" in bad_device.output
 
 
 def test_train_on_a_bag_with_reference(tmp_path):

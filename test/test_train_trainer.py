@@ -144,6 +144,31 @@ def test_resume_continues_exactly(tmp_path, frozen_backbone):
     assert steps == sorted(set(steps)) and len(steps) == first.trained_steps
 
 
+def test_a_run_resumes_with_other_run_settings_to_the_same_weights(tmp_path):
+    training_set = TrainingSet([toy_sequence(0)])
+    config = tiny_config()
+    torch.manual_seed(0)
+    initial = PointMlpModel().state_dict()
+
+    def fresh():
+        model = PointMlpModel()
+        model.load_state_dict(initial)
+        return model
+
+    straight = train(config, training_set, tmp_path / "straight", model=fresh())
+    run = tmp_path / "run"
+    train(config, training_set, run, model=fresh())
+    for later in periodic_checkpoints(run / "checkpoints")[1:]:
+        later.unlink()
+    moved = config.model_validate(
+        {**config.model_dump(mode="json"), "keep_checkpoints": 7, "checkpoint_every_subsets": 2, "whitening": {"method": "learned"}}
+    )
+    resumed = train(moved, training_set, run, model=fresh())
+    for name, value in straight.model.state_dict().items():
+        torch.testing.assert_close(resumed.model.state_dict()[name], value, rtol=0, atol=0, msg=name)
+    assert load_train_state(resumed.checkpoint).train_config["keep_checkpoints"] == 7
+
+
 def test_no_positive_is_refused(tmp_path):
     far = ArraySequence("far", "w", [np.ones((50, 3), np.float32)] * 2, np.stack([np.eye(4), make_transform(translation=[100, 0, 0])]), np.arange(2.0))
     with pytest.raises(ValueError, match="no frame has a positive"):
@@ -153,7 +178,7 @@ def test_no_positive_is_refused(tmp_path):
 def test_checkpoint_of_another_config_is_refused(tmp_path):
     training_set = TrainingSet([toy_sequence(0)])
     train(tiny_config(optim={"epochs": 1}), training_set, tmp_path, model=PointMlpModel())
-    with pytest.raises(ValueError, match="another TrainConfig"):
+    with pytest.raises(ValueError, match=r"another TrainConfig \(changed: seed\)"):
         train(tiny_config(optim={"epochs": 1}, seed=5), training_set, tmp_path, model=PointMlpModel())
 
 

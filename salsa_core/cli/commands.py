@@ -276,6 +276,7 @@ def run_train(
     topic: str,
     init_weights: Path | None = None,
     stop: TrainingStop | None = None,
+    device: str | None = None,
 ):
     """Train SALSA on the recipe of ``config_path`` (+ ``bags``) into ``out``, from random weights
     or from ``init_weights`` (fine-tuning), until the end or until ``stop`` asks.
@@ -292,6 +293,8 @@ def run_train(
         if not Path(init_weights).is_file():
             raise FileNotFoundError(f"--init-weights {init_weights} not found")
         config = config.model_copy(update={"init_weights": str(init_weights)})
+    if device is not None:
+        config = config.model_validate({**config.model_dump(mode="json"), "device": device})
     checkpoints = Path(out) / "checkpoints"
     if not resume and (periodic_checkpoints(checkpoints) or (checkpoints / FINAL_CHECKPOINT).is_file()):
         raise CommandError(f"{out} already holds a training run; pass --resume to continue it, or choose another --out")
@@ -304,6 +307,7 @@ def run_train(
         argv += ["--bag", bag] + (["--reference", references[index]] if references else [])
     argv += ["--topic", topic] if bags else []
     argv += ["--init-weights", init_weights] if init_weights is not None else []
+    argv += ["--device", device] if device is not None else []
     result = run_training(config, out, resume=resume, command=_command_line(*argv), stop=stop)
     if result.stopped is not None:
         again = argv if resume else [*argv[:6], "--resume", *argv[6:]]
@@ -321,13 +325,15 @@ def run_train(
 
 def _finished(final: Path, config) -> bool:
     """Whether ``final`` ends a run of ``config`` (the same effective TrainConfig, every step taken)."""
+    from salsa_core.config.train import training_recipe
     from salsa_core.train.checkpoint import load_train_state
     from salsa_core.train.sources import effective_config
 
     if not final.is_file():
         return False
     state = load_train_state(final)
-    return state.train_config == effective_config(config).model_dump(mode="json") and state.progress.step >= state.metadata["total_steps"]
+    same = training_recipe(state.train_config) == training_recipe(effective_config(config).model_dump(mode="json"))
+    return same and state.progress.step >= state.metadata["total_steps"]
 
 
 def _own_training_config(checkpoint: Path):

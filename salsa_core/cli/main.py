@@ -134,6 +134,9 @@ def train(
     init_weights: Optional[Path] = typer.Option(
         None, "--init-weights", help="start from these weights (e.g. salsa_core/weights/salsa.pt) to fine-tune on your own data; overrides init_weights in --config"
     ),
+    device: Optional[str] = typer.Option(
+        None, "--device", help="torch device of this run (cpu, cuda, cuda:1); overrides device in --config; a run may resume on another device"
+    ),
     time_limit: Optional[float] = typer.Option(
         None, "--time-limit", min=0.0, help="stop after the step that passes this many seconds since the command started, with a resumable checkpoint (exit code 75)"
     ),
@@ -148,7 +151,7 @@ def train(
     from salsa_core.train.stopping import TrainingStop
 
     stop = TrainingStop(time_limit)
-    result = _guard(lambda: run_train(config, out, resume, bags or [], references or [], topic, init_weights, stop))
+    result = _guard(lambda: run_train(config, out, resume, bags or [], references or [], topic, init_weights, stop, device))
     if result is not None and result.stopped is not None:
         raise typer.Exit(code=STOPPED_EXIT_CODE)
 

@@ -167,6 +167,17 @@ class DataSourceConfig(Section):
         return self
 
 
+RESUMABLE_CHANGES = ("device", "num_threads", "checkpoint_every_subsets", "keep_checkpoints", "progress", "distributed_backend", "whitening")
+"""TrainConfig fields a resumed run may change: where and how it runs, and the whitening that
+``salsa fit-pca`` reads after it. The others make up its recipe."""
+
+
+def training_recipe(config: dict[str, Any]) -> dict[str, Any]:
+    """A TrainConfig's JSON dump (``model_dump(mode="json")``, as checkpoints store it) without the
+    fields in :data:`RESUMABLE_CHANGES`: two runs with the same recipe train the same steps."""
+    return {key: value for key, value in config.items() if key not in RESUMABLE_CHANGES}
+
+
 class TrainConfig(Section):
     """Everything one training run needs besides its data and model."""
 

@@ -35,7 +35,7 @@ from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
 from salsa_core.config.io import dump_config
-from salsa_core.config.train import TrainConfig
+from salsa_core.config.train import RESUMABLE_CHANGES, TrainConfig, training_recipe
 from salsa_core.descriptor.checkpoint import load_checkpoint, load_weights
 from salsa_core.descriptor.model import SalsaModelConfig, build_model
 from salsa_core.train.batches import TripletBatch, build_triplet_batch, describe_frames
@@ -235,8 +235,12 @@ def _rng_state(device: torch.device) -> dict[str, torch.Tensor]:
 
 
 def _set_rng_state(state: dict[str, torch.Tensor], device: torch.device) -> None:
+    """Restore :func:`_rng_state`'s state; a state saved on another kind of device restores only
+    the CPU generator (the rest of the subset then draws other drop-path masks)."""
     torch.set_rng_state(state["cpu"])
-    if "cuda" in state:
+    if ("cuda" in state) != (device.type == "cuda"):
+        logger.info("the interrupted subset ran on another kind of device; its random state is restored for the CPU only")
+    elif "cuda" in state:
         torch.cuda.set_rng_state(state["cuda"], device)
 
 
@@ -293,10 +297,16 @@ class _Trainer:
         if not found:
             return
         state = load_train_state(found[-1], map_location=self.context.device)
-        if state.train_config != self.config.model_dump(mode="json"):
+        own = self.config.model_dump(mode="json")
+        if training_recipe(state.train_config) != training_recipe(own):
+            changed = sorted(key for key in training_recipe(own) if state.train_config.get(key) != own[key])
             raise ValueError(
-                f"{found[-1]} was written with another TrainConfig; use a new out_dir, or pass resume=False to start over"
+                f"{found[-1]} was written with another TrainConfig (changed: {', '.join(changed) or 'fields removed'}); "
+                "use a new out_dir, or pass resume=False to start over"
             )
+        moved = {key: (state.train_config.get(key), own[key]) for key in RESUMABLE_CHANGES if state.train_config.get(key) != own.get(key)}
+        if moved:
+            logger.info("resuming with other run settings: %s", ", ".join(f"{key} {old} -> {new}" for key, (old, new) in moved.items()))
         if state.subset is not None and len(state.subset.rng_states) != self.context.world_size:
             processes = len(state.subset.rng_states)
             raise ValueError(
