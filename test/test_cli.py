@@ -155,6 +155,7 @@ def test_evaluate_verify_runs_the_pipelines_verifier_on_every_query_scan(tmp_pat
 def test_evaluate_a_bag_with_its_reference_matches_the_simulation(sim_dir, tmp_path):
     direct = salsa("evaluate", "--sim-preset", "corridor", *TINY_SIM, "--descriptor", "scan_context", "--map-duration", 50, "--out", tmp_path / "sim")
     bagged = salsa("evaluate", sim_dir / "bag", "--reference", sim_dir / "ground_truth.tum", "--descriptor", "scan_context", "--map-duration", 50, "--out", tmp_path / "bag")
+    assert direct.exit_code == 0, direct.output
     assert bagged.exit_code == 0, bagged.output
     rows = [json.loads((tmp_path / name / "retrieval.json").read_text())["rows"][0] for name in ("sim", "bag")]
     for key in ("queries", "R@1_5m", "MRR", "F1max"):

@@ -139,12 +139,10 @@ def test_subsampling_is_uniform_not_truncation_by_order(scene_points):
 
 def test_batching_does_not_change_scores(scene_points):
     rng = np.random.default_rng(5)
-    keypoints, features = [], []
-    for k in range(5):
-        pair = keypoint_pairs(scene_points, planar_pose(k, 0.0, 0.3 * k), rng, count=600, outlier_fraction=0.2 * k)
-        keypoints.append(pair.match.keypoints)
-        features.append(pair.match.local_features)
-        query = pair.query if k == 0 else query
+    pairs = [keypoint_pairs(scene_points, planar_pose(k, 0.0, 0.3 * k), rng, count=600, outlier_fraction=0.2 * k) for k in range(5)]
+    keypoints = [pair.match.keypoints for pair in pairs]
+    features = [pair.match.local_features for pair in pairs]
+    query = pairs[0].query
     one = SpectralGV(SpectralGVConfig(batch_size=1)).score(query.keypoints, query.local_features, keypoints, features)
     five = SpectralGV(SpectralGVConfig(batch_size=5)).score(query.keypoints, query.local_features, keypoints, features)
     np.testing.assert_allclose(one.scores, five.scores, rtol=1e-5)

@@ -6,7 +6,6 @@ import os
 import signal
 
 import pytest
-import torch
 from torch.nn import functional as F
 
 from salsa_core.train.checkpoint import load_train_state, save_train_state
@@ -14,7 +13,7 @@ from salsa_core.train.datasets import TrainingSet
 from salsa_core.train.stopping import TrainingStop
 from salsa_core.train.toy import PointMlpModel, toy_sequence
 from salsa_core.train.trainer import FINAL_CHECKPOINT, train
-from test_train_trainer import tiny_config
+from test_train_trainer import assert_same_weights, copies_of, tiny_config
 
 
 class DropoutModel(PointMlpModel):
@@ -26,20 +25,7 @@ class DropoutModel(PointMlpModel):
 
 @pytest.fixture
 def fresh():
-    torch.manual_seed(0)
-    initial = DropoutModel().state_dict()
-
-    def make():
-        model = DropoutModel()
-        model.load_state_dict(initial)
-        return model
-
-    return make
-
-
-def _assert_same_weights(ours, reference):
-    for name, value in reference.model.state_dict().items():
-        torch.testing.assert_close(ours.model.state_dict()[name], value, rtol=0, atol=0, msg=name)
+    return copies_of(DropoutModel)
 
 
 def _logged_steps(result):
@@ -65,7 +51,7 @@ def test_a_run_stopped_after_every_step_resumes_to_the_weights_of_an_uninterrupt
         calls += 1
     assert within_subset > 0 and between_subsets > 0, "the toy schedule stops both inside subsets and between them"
     assert result.checkpoint == run / "checkpoints" / FINAL_CHECKPOINT and result.trained_steps == straight.trained_steps
-    _assert_same_weights(result, straight)
+    assert_same_weights(result, straight)
     assert _logged_steps(result) == _logged_steps(straight)
 
 
@@ -93,7 +79,7 @@ def test_a_signal_stops_the_run_after_its_step_with_a_checkpoint_that_resumes_ex
     assert stopped.checkpoint.is_file() and stopped.curves_png.is_file()
     resumed = train(config, training_set, tmp_path / "run", model=fresh())
     assert resumed.stopped is None
-    _assert_same_weights(resumed, straight)
+    assert_same_weights(resumed, straight)
 
 
 def test_a_run_without_a_stop_leaves_the_signal_handlers_alone(tmp_path, fresh):

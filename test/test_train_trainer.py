@@ -48,6 +48,25 @@ def tiny_config(**overrides):
     return TrainConfig.model_validate(data)
 
 
+def copies_of(model_class):
+    """A factory of ``model_class()`` instances that all start from the same (seeded) weights."""
+    torch.manual_seed(0)
+    initial = model_class().state_dict()
+
+    def make():
+        model = model_class()
+        model.load_state_dict(initial)
+        return model
+
+    return make
+
+
+def assert_same_weights(result, reference):
+    """Two training results' models are bit for bit the same."""
+    for name, value in reference.model.state_dict().items():
+        torch.testing.assert_close(result.model.state_dict()[name], value, rtol=0, atol=0, msg=name)
+
+
 def _fixed_loss(model, training_set, config):
     triplets = [Triplet(0, 9, 4), Triplet(2, 7, 0), Triplet(4, 5, 1)]
     batch = build_triplet_batch(training_set, triplets, config.preprocess, config.augment, config.loss.correspondence_radius_m, np.random.default_rng(0))
@@ -121,14 +140,7 @@ def test_whitened_loss_needs_more_mining_descriptors_than_pca_dimensions(tmp_pat
 def test_resume_continues_exactly(tmp_path, frozen_backbone):
     training_set = TrainingSet([toy_sequence(0)])
     config = tiny_config(frozen_backbone={"enabled": frozen_backbone}, augment={"enabled": frozen_backbone})
-    torch.manual_seed(0)
-    initial = PointMlpModel().state_dict()
-
-    def fresh():
-        model = PointMlpModel()
-        model.load_state_dict(initial)
-        return model
-
+    fresh = copies_of(PointMlpModel)
     straight = train(config, training_set, tmp_path / "straight", model=fresh())
     # interrupt a run after its earliest kept periodic checkpoint, then resume it
     interrupted = tmp_path / "interrupted"
@@ -138,8 +150,7 @@ def test_resume_continues_exactly(tmp_path, frozen_backbone):
     for later in checkpoints[1:]:
         later.unlink()
     resumed = train(config, training_set, interrupted, model=fresh())
-    for name, value in straight.model.state_dict().items():
-        torch.testing.assert_close(resumed.model.state_dict()[name], value, rtol=0, atol=0, msg=name)
+    assert_same_weights(resumed, straight)
     steps = [int(r["step"]) for r in csv.DictReader(resumed.log_csv.open())]
     assert steps == sorted(set(steps)) and len(steps) == first.trained_steps
 
@@ -147,14 +158,7 @@ def test_resume_continues_exactly(tmp_path, frozen_backbone):
 def test_a_run_resumes_with_other_run_settings_to_the_same_weights(tmp_path):
     training_set = TrainingSet([toy_sequence(0)])
     config = tiny_config()
-    torch.manual_seed(0)
-    initial = PointMlpModel().state_dict()
-
-    def fresh():
-        model = PointMlpModel()
-        model.load_state_dict(initial)
-        return model
-
+    fresh = copies_of(PointMlpModel)
     straight = train(config, training_set, tmp_path / "straight", model=fresh())
     run = tmp_path / "run"
     train(config, training_set, run, model=fresh())
@@ -164,8 +168,7 @@ def test_a_run_resumes_with_other_run_settings_to_the_same_weights(tmp_path):
         {**config.model_dump(mode="json"), "keep_checkpoints": 7, "checkpoint_every_subsets": 2, "whitening": {"method": "learned"}}
     )
     resumed = train(moved, training_set, run, model=fresh())
-    for name, value in straight.model.state_dict().items():
-        torch.testing.assert_close(resumed.model.state_dict()[name], value, rtol=0, atol=0, msg=name)
+    assert_same_weights(resumed, straight)
     assert load_train_state(resumed.checkpoint).train_config["keep_checkpoints"] == 7
 
 
