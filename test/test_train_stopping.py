@@ -51,6 +51,7 @@ def test_a_run_stopped_after_every_step_resumes_to_the_weights_of_an_uninterrupt
         calls += 1
     assert within_subset > 0 and between_subsets > 0, "the toy schedule stops both inside subsets and between them"
     assert result.checkpoint == run / "checkpoints" / FINAL_CHECKPOINT and result.trained_steps == straight.trained_steps
+    assert result.final_loss == straight.final_loss, "the last epoch's mean loss counts the steps of every chunk"
     assert_same_weights(result, straight)
     assert _logged_steps(result) == _logged_steps(straight)
 

@@ -77,6 +77,8 @@ class TrainState:
         train_config: the TrainConfig of the run (model_dump, JSON types).
         metadata: free-form run description (data recipe, command, figures).
         subset: the subset in progress when ``progress.batch`` > 0, else None.
+        epoch_losses: total losses of the trained steps so far in the epoch of ``progress`` (or
+            in the last epoch, once the run is done), so that a resumed run reports the same mean.
     """
 
     model_state: dict[str, torch.Tensor]
@@ -87,6 +89,7 @@ class TrainState:
     train_config: dict[str, Any]
     metadata: dict[str, Any]
     subset: SubsetResume | None = None
+    epoch_losses: tuple[float, ...] = ()
 
 
 def model_config_of(model: nn.Module) -> dict[str, Any]:
@@ -110,6 +113,7 @@ def save_train_state(path: str | Path, state: TrainState) -> Path:
         "train_config": state.train_config,
         "metadata": state.metadata,
         "subset": None if state.subset is None else _subset_payload(state.subset),
+        "epoch_losses": list(state.epoch_losses),
     }
     temporary = path.with_name(path.name + ".tmp")
     torch.save(payload, temporary)
@@ -169,6 +173,7 @@ def load_train_state(path: str | Path, map_location: str | torch.device = "cpu")
         train_config=payload["train_config"],
         metadata=payload["metadata"],
         subset=None if payload.get("subset") is None else _subset_from_payload(payload["subset"]),
+        epoch_losses=tuple(payload.get("epoch_losses", ())),
     )
 
 

@@ -318,6 +318,7 @@ class _Trainer:
         self.scheduler.load_state_dict(state.scheduler_state)
         self.progress = state.progress
         self.pending = state.subset
+        self.epoch_losses = list(state.epoch_losses)
         self.trained_steps = int(state.metadata.get("trained_steps", 0))
         metadata.update({k: v for k, v in state.metadata.items() if k not in metadata})
         logger.info(
@@ -335,6 +336,7 @@ class _Trainer:
             train_config=self.config.model_dump(mode="json"),
             metadata={**metadata, "trained_steps": self.trained_steps, "total_steps": self.total_steps},
             subset=subset,
+            epoch_losses=tuple(self.epoch_losses),
         )
 
     def _save_periodic(self, metadata: dict[str, Any], subset: SubsetResume | None = None) -> Path:
@@ -458,9 +460,10 @@ class _Trainer:
         """Train from ``progress`` to the end of the schedule; returns why it stopped early, or None."""
         since_checkpoint = 0
         for epoch in range(self.progress.epoch, self.config.optim.epochs):
-            self.epoch_losses = []
-            subsets = _subsets(self.queries, self.config, epoch)
             first = self.progress.subset if epoch == self.progress.epoch else 0
+            if first == 0 and self.pending is None:  # a new epoch, not the rest of a resumed one
+                self.epoch_losses = []
+            subsets = _subsets(self.queries, self.config, epoch)
             for index in range(first, len(subsets)):
                 resumed, self.pending = self.pending, None
                 paused = self._train_subset(epoch, index, subsets[index], log, bar, resumed)
