@@ -13,6 +13,7 @@ from tqdm import tqdm
 from salsa_core.geometry import invert_transform
 from salsa_core.odometry import OdometryError
 from salsa_core.pipeline import LoopClosurePipeline, PipelineStats
+from salsa_core.stopping import StopRequest
 from salsa_core.types import LoopDecision, PointCloud
 
 logger = logging.getLogger(__name__)
@@ -34,6 +35,8 @@ class ReplayRun:
         skipped: scans odometry could not use, with the reason.
         wall_s: wall-clock seconds for the whole replay.
         stats: the pipeline's counters and median stage latencies at the end.
+        stopped: why the replay ended before the last cloud (a signal), None when it played all;
+            everything above then covers the clouds before the stop.
     """
 
     stamps: np.ndarray
@@ -47,6 +50,7 @@ class ReplayRun:
     skipped: list[tuple[float, str]] = field(default_factory=list)
     wall_s: float = 0.0
     stats: PipelineStats | None = None
+    stopped: str | None = None
 
     def corrected_trajectory(self) -> np.ndarray:
         """(S, 4, 4) final T_map_sensor per scan: each scan's odometry re-anchored on its latest
@@ -63,15 +67,25 @@ def replay(
     clouds: Iterable[PointCloud],
     total: int | None = None,
     progress: bool = True,
+    stop: StopRequest | None = None,
 ) -> ReplayRun:
-    """Feed ``clouds`` to ``pipeline`` in order; returns the run (the pipeline is flushed, not closed)."""
+    """Feed ``clouds`` to ``pipeline`` in order; returns the run (the pipeline is flushed, not closed).
+
+    ``stop`` is asked before each cloud: once it names a reason, the replay ends there, the
+    keyframes already queued are still described, verified and optimised, and the run says why.
+    """
     stamps, odom, online, kf_of_scan = [], [], [], []
     decisions: list[LoopDecision] = []
     skipped: list[tuple[float, str]] = []
     latest_kf = -1
     t_start = time.perf_counter()
     bar = tqdm(clouds, total=total, unit="scan", disable=not progress, desc="replay")
+    stopped = None
     for cloud in bar:
+        stopped = stop.reason() if stop is not None else None
+        if stopped is not None:
+            logger.warning("replay stopped (%s) after %d scans; finishing the keyframes already queued", stopped, len(stamps))
+            break
         try:
             result = pipeline.process_scan(cloud.points, cloud.times, cloud.stamp)
         except OdometryError as error:
@@ -87,6 +101,7 @@ def replay(
         decisions.extend(result.loops)
         if result.accepted_loops:
             bar.set_postfix(loops=sum(d.accepted for d in decisions))
+    bar.close()
     pipeline.flush()
     decisions.extend(pipeline.drain_decisions())
     wall = time.perf_counter() - t_start
@@ -103,4 +118,5 @@ def replay(
         skipped=skipped,
         wall_s=wall,
         stats=pipeline.stats(),
+        stopped=stopped,
     )

@@ -168,6 +168,7 @@ def write_report(
         "stage_ms_median": {k: round(v, 2) for k, v in (stats.stage_ms if stats else {}).items()},
         "keyframes_dropped": stats.keyframes_dropped if stats else 0,
         "database_bytes_per_keyframe": round(stats.database_bytes_per_keyframe) if stats else 0,
+        "stopped": run.stopped,
         "evaluation": evaluation,
         "files": files,
     }

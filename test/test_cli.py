@@ -3,7 +3,9 @@ with exit code 2 and a message naming the problem."""
 
 import csv
 import json
+import os
 import shlex
+import signal
 import sys
 
 import numpy as np
@@ -104,6 +106,39 @@ def test_replay_writes_the_trajectories_and_the_trajectory_figure(sim_dir, tmp_p
     assert len(read_tum(tmp_path / "corrected.tum")) == len(read_tum(tmp_path / "odometry.tum")) > 100
     assert json.loads((tmp_path / "summary.json").read_text())["scans"] == 136
     assert (tmp_path / "trajectory.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def _interrupt_replay_at(monkeypatch, cloud_index):
+    """Make `salsa replay` receive SIGINT as it reads the bag's cloud ``cloud_index``."""
+    from salsa_core.io import rosbag
+
+    original = rosbag.read_pointclouds
+
+    def interrupted(*args, **kwargs):
+        for index, cloud in enumerate(original(*args, **kwargs)):
+            if index == cloud_index:
+                os.kill(os.getpid(), signal.SIGINT)
+            yield cloud
+
+    monkeypatch.setattr(rosbag, "read_pointclouds", interrupted)
+
+
+def test_replay_stopped_by_ctrl_c_writes_its_outputs_for_the_scans_so_far(sim_dir, tmp_path, monkeypatch):
+    _interrupt_replay_at(monkeypatch, 40)
+    result = salsa("replay", sim_dir / "bag", "--reference", sim_dir / "ground_truth.tum", "--stamp-reference", "sweep_start", "--out", tmp_path)
+    assert result.exit_code == 128 + signal.SIGINT, result.output
+    assert "stopped early (SIGINT received)" in result.output
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["stopped"] == "SIGINT received" and summary["scans"] == 40 and summary["keyframes"] > 0
+    assert len(read_tum(tmp_path / "odometry.tum")) == 40 and summary["evaluation"]["ate_corrected_m"] >= 0
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_replay_stopped_before_its_first_scan_writes_nothing(sim_dir, tmp_path, monkeypatch):
+    _interrupt_replay_at(monkeypatch, 0)
+    result = salsa("replay", sim_dir / "bag", "--out", tmp_path / "out")
+    assert result.exit_code == 128 + signal.SIGINT and "before its first scan; nothing written" in result.output
+    assert not (tmp_path / "out").exists()
 
 
 def test_evaluate_a_simulated_drive_with_scan_context(tmp_path):

@@ -18,12 +18,12 @@ WORKER = textwrap.dedent(
     import torch
     from salsa_core.config.train import TrainConfig
     from salsa_core.train.datasets import TrainingSet
-    from salsa_core.train.stopping import TrainingStop
+    from salsa_core.stopping import StopRequest
     from salsa_core.train.toy import PointMlpModel, toy_sequence
     from salsa_core.train.trainer import train
 
     config = TrainConfig.model_validate(json.loads(open(sys.argv[1]).read()))
-    stop = TrainingStop(float(sys.argv[3])) if len(sys.argv) > 3 else None  # a time limit in seconds
+    stop = StopRequest(float(sys.argv[3])) if len(sys.argv) > 3 else None  # a time limit in seconds
     torch.manual_seed(0)
     result = train(config, TrainingSet([toy_sequence(0), toy_sequence(1)]), sys.argv[2], model=PointMlpModel(), stop=stop)
     rank = os.environ.get("RANK", "0")

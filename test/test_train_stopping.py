@@ -10,7 +10,7 @@ from torch.nn import functional as F
 
 from salsa_core.train.checkpoint import load_train_state, save_train_state
 from salsa_core.train.datasets import TrainingSet
-from salsa_core.train.stopping import TrainingStop
+from salsa_core.stopping import StopRequest
 from salsa_core.train.toy import PointMlpModel, toy_sequence
 from salsa_core.train.trainer import FINAL_CHECKPOINT, train
 from test_train_trainer import assert_same_weights, copies_of, tiny_config
@@ -38,7 +38,7 @@ def test_a_run_stopped_after_every_step_resumes_to_the_weights_of_an_uninterrupt
     config = tiny_config(frozen_backbone={"enabled": frozen_backbone}, augment={"enabled": True})
     straight = train(config, training_set, tmp_path / "straight", model=fresh())
     run = tmp_path / "chunks"
-    result = train(config, training_set, run, model=fresh(), stop=TrainingStop(0.0))
+    result = train(config, training_set, run, model=fresh(), stop=StopRequest(0.0))
     calls, within_subset, between_subsets = 1, 0, 0
     while result.stopped is not None:
         assert result.stopped == "time limit of 0 s reached"
@@ -47,7 +47,7 @@ def test_a_run_stopped_after_every_step_resumes_to_the_weights_of_an_uninterrupt
         assert (state.subset is not None) == (state.progress.batch > 0)
         within_subset += state.progress.batch > 0
         between_subsets += state.progress.batch == 0
-        result = train(config, training_set, run, model=fresh(), stop=TrainingStop(0.0))
+        result = train(config, training_set, run, model=fresh(), stop=StopRequest(0.0))
         calls += 1
     assert within_subset > 0 and between_subsets > 0, "the toy schedule stops both inside subsets and between them"
     assert result.checkpoint == run / "checkpoints" / FINAL_CHECKPOINT and result.trained_steps == straight.trained_steps
@@ -72,7 +72,7 @@ def test_a_signal_stops_the_run_after_its_step_with_a_checkpoint_that_resumes_ex
 
     hook = model.register_forward_hook(signal_on_the_fifth_forward)
     before = signal.getsignal(signal_number)
-    stopped = train(config, training_set, tmp_path / "run", model=model, stop=TrainingStop())
+    stopped = train(config, training_set, tmp_path / "run", model=model, stop=StopRequest())
     hook.remove()
     assert stopped.stopped == f"{signal.Signals(signal_number).name} received"
     assert signal.getsignal(signal_number) is before, "the run's handler is removed when it returns"
@@ -97,7 +97,7 @@ def test_a_run_without_a_stop_leaves_the_signal_handlers_alone(tmp_path, fresh):
 def test_a_mid_subset_checkpoint_resumes_only_with_as_many_processes(tmp_path, fresh):
     training_set = TrainingSet([toy_sequence(0)])
     config = tiny_config()
-    result = train(config, training_set, tmp_path, model=fresh(), stop=TrainingStop(0.0))
+    result = train(config, training_set, tmp_path, model=fresh(), stop=StopRequest(0.0))
     state = load_train_state(result.checkpoint)
     assert state.progress.batch > 0
     two_processes = dataclasses.replace(state.subset, rng_states=state.subset.rng_states * 2)
@@ -108,4 +108,4 @@ def test_a_mid_subset_checkpoint_resumes_only_with_as_many_processes(tmp_path, f
 
 def test_a_negative_time_limit_is_refused():
     with pytest.raises(ValueError, match="negative"):
-        TrainingStop(-1.0)
+        StopRequest(-1.0)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import shlex
 from collections.abc import Sequence
+from contextlib import nullcontext
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -14,7 +15,7 @@ from salsa_core.config import PipelineConfig, load_config
 
 if TYPE_CHECKING:
     from salsa_core.eval.odometry_noise import OdometryNoise
-    from salsa_core.train.stopping import TrainingStop
+    from salsa_core.stopping import StopRequest
 
 logger = logging.getLogger(__name__)
 
@@ -77,8 +78,14 @@ def run_replay(
     config_path: Path | None,
     descriptor: str | None,
     stamp_reference: str | None = None,
-) -> dict:
-    """Replay ``bag`` through a fresh pipeline and write every output into ``out``."""
+    stop: StopRequest | None = None,
+) -> dict | None:
+    """Replay ``bag`` through a fresh pipeline and write every output into ``out``.
+
+    With ``stop`` (its signals caught while the replay runs) the replay may end early; its outputs
+    then cover the scans before the stop. Returns the summary, or None when it stopped before the
+    first scan (nothing is written then).
+    """
     from salsa_core.eval.replay_metrics import evaluate_replay
     from salsa_core.io.rosbag import count_messages, read_pointclouds
     from salsa_core.io.trajectory import read_tum
@@ -90,8 +97,11 @@ def run_replay(
     reference_poses = read_tum(reference) if reference is not None else None
     clouds = read_pointclouds(bag, topic)
     total = count_messages(bag, topic)
-    with LoopClosurePipeline(config) as pipeline:
-        run = replay(pipeline, clouds, total=total)
+    with LoopClosurePipeline(config) as pipeline, stop.signals_caught() if stop is not None else nullcontext():
+        run = replay(pipeline, clouds, total=total, stop=stop)
+    if run.stopped is not None and len(run.stamps) == 0:
+        typer.echo(f"replay stopped ({run.stopped}) before its first scan; nothing written to {out}")
+        return None
     evaluation = evaluate_replay(run, reference_poses).as_dict() if reference_poses is not None else None
     reference_xyz = None
     if reference_poses is not None:
@@ -138,6 +148,8 @@ def print_summary(summary: dict, out: Path) -> None:
     rt = summary.get("realtime_factor")
     typer.echo(f"  {summary['ms_per_scan']:.1f} ms per scan" + (f", {rt:.2f}x real time" if rt else ""))
     typer.echo(f"  results in {out}/ (summary.json, trajectory.png, loops.csv, result_bag/)")
+    if summary.get("stopped"):
+        typer.secho(f"  stopped early ({summary['stopped']}): these cover the first {summary['scans']} scans only", bold=True)
 
 
 def run_odometry_noise(
@@ -275,7 +287,7 @@ def run_train(
     references: Sequence[Path],
     topic: str,
     init_weights: Path | None = None,
-    stop: TrainingStop | None = None,
+    stop: StopRequest | None = None,
     device: str | None = None,
 ):
     """Train SALSA on the recipe of ``config_path`` (+ ``bags``) into ``out``, from random weights

@@ -67,11 +67,20 @@ def replay(
         None, help="what the clouds' header stamps mark: sweep_end (default) or sweep_start (salsa simulate, Ouster)"
     ),
 ) -> None:
-    """Run the loop-closure pipeline over a bag as fast as it goes and write every result."""
-    from salsa_core.cli.commands import print_summary, run_replay
+    """Run the loop-closure pipeline over a bag as fast as it goes and write every result.
 
-    summary = _guard(lambda: run_replay(bag, out, topic, reference, config, descriptor, stamp_reference))
-    print_summary(summary, out)
+    Ctrl-C or SIGTERM ends the replay before the next scan; the outputs are written for the scans
+    replayed so far (summary.json says why it stopped) and the exit code is 128 + the signal's number.
+    """
+    from salsa_core.cli.commands import print_summary, run_replay
+    from salsa_core.stopping import REPLAY_STOPS, StopRequest
+
+    stop = StopRequest(on_signal=REPLAY_STOPS)
+    summary = _guard(lambda: run_replay(bag, out, topic, reference, config, descriptor, stamp_reference, stop))
+    if summary is not None:
+        print_summary(summary, out)
+    if stop.signal_number is not None:
+        raise typer.Exit(code=128 + stop.signal_number)
 
 
 @app.command()
@@ -148,9 +157,9 @@ def train(
     (EX_TEMPFAIL: run it again with --resume). A second Ctrl-C stops at once.
     """
     from salsa_core.cli.commands import STOPPED_EXIT_CODE, run_train
-    from salsa_core.train.stopping import TrainingStop
+    from salsa_core.stopping import StopRequest
 
-    stop = TrainingStop(time_limit)
+    stop = StopRequest(time_limit)
     result = _guard(lambda: run_train(config, out, resume, bags or [], references or [], topic, init_weights, stop, device))
     if result is not None and result.stopped is not None:
         raise typer.Exit(code=STOPPED_EXIT_CODE)

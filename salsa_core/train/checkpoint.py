@@ -1,7 +1,7 @@
 """Resumable training state on disk: model, optimiser, schedule, progress and the run's config.
 
 A state written between subsets resumes with the next subset's mining. One written mid-subset
-(a run stopped early, :mod:`salsa_core.train.stopping`) also holds that subset's mined triplets
+(a run stopped early, :mod:`salsa_core.stopping`) also holds that subset's mined triplets
 and every process's torch random state, so the rest of the subset trains as it would have.
 
 Files are written atomically (temporary file + rename) and read with

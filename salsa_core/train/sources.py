@@ -7,10 +7,10 @@ from pathlib import Path
 
 from salsa_core.config.odometry import OdometryConfig
 from salsa_core.config.train import DataSourceConfig, TrainConfig
+from salsa_core.stopping import StopRequest
 from salsa_core.train.bag_data import reference_bag_sequence, weak_label_bag_sequence, weak_label_triplets
 from salsa_core.train.datasets import KittiScanSequence, MergedScanSequence, ScanSequence, TrainingSet
 from salsa_core.train.sim_data import simulated_sequence, simulation_for
-from salsa_core.train.stopping import TrainingStop
 from salsa_core.train.trainer import TrainResult, train
 
 logger = logging.getLogger(__name__)
@@ -65,7 +65,7 @@ def run_training(
     resume: bool = True,
     odometry: OdometryConfig | None = None,
     command: str | None = None,
-    stop: TrainingStop | None = None,
+    stop: StopRequest | None = None,
 ) -> TrainResult:
     """Train the SALSA model of ``config.model`` on the recipe ``config.data``.
 

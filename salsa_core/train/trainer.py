@@ -9,7 +9,7 @@ queries of the subset, trained or skipped, so its length is known before trainin
 
 Every random choice is seeded from ``(seed, epoch, subset, batch, rank)``, so a run resumed from
 a checkpoint (written between subsets) continues exactly as the uninterrupted run would. A run
-given a :class:`~salsa_core.train.stopping.TrainingStop` (a time limit, SIGINT, SIGTERM) stops
+given a :class:`~salsa_core.stopping.StopRequest` (a time limit, SIGINT, SIGTERM) stops
 after the step where it asks, writing a checkpoint that also holds the subset's mined triplets
 and torch's random states, so that resuming it is exact too.
 
@@ -38,6 +38,7 @@ from salsa_core.config.io import dump_config
 from salsa_core.config.train import RESUMABLE_CHANGES, TrainConfig, training_recipe
 from salsa_core.descriptor.checkpoint import load_checkpoint, load_weights
 from salsa_core.descriptor.model import SalsaModelConfig, build_model
+from salsa_core.stopping import StopRequest
 from salsa_core.train.batches import TripletBatch, build_triplet_batch, describe_frames
 from salsa_core.train.checkpoint import (
     SubsetResume,
@@ -65,7 +66,6 @@ from salsa_core.train.distributed import (
 from salsa_core.train.feature_cache import LocalFeatureCache, cache_local_features, cached_triplet_loss, describe_cached
 from salsa_core.train.losses import hardest_contrastive_loss, stacked_triplet_loss
 from salsa_core.train.mining import MiningResult, Triplet, mine_triplets, plan_subset
-from salsa_core.train.stopping import TrainingStop
 from salsa_core.train.triplets import TripletIndex, build_triplet_index
 
 logger = logging.getLogger(__name__)
@@ -255,7 +255,7 @@ class _Trainer:
     """One run's state; :func:`train` is the public entry point."""
 
     def __init__(
-        self, config: TrainConfig, training_set: TrainingSet, out_dir: Path, model: nn.Module, context: DistributedContext, stop: TrainingStop | None
+        self, config: TrainConfig, training_set: TrainingSet, out_dir: Path, model: nn.Module, context: DistributedContext, stop: StopRequest | None
     ):
         self.config = config
         self.stop = stop
@@ -522,7 +522,7 @@ def train(
     model: nn.Module | None = None,
     resume: bool = True,
     metadata: dict[str, Any] | None = None,
-    stop: TrainingStop | None = None,
+    stop: StopRequest | None = None,
 ) -> TrainResult:
     """Train SALSA (or any model with its interface) on ``training_set``.
 
