@@ -21,8 +21,10 @@ logger = logging.getLogger(__name__)
 
 ROS_INSTALL_HINT = "install ros-jazzy-rclpy and ros-jazzy-sensor-msgs (apt) and source /opt/ros/jazzy/setup.bash"
 DESCRIPTOR_BATCH = 8
-STOPPED_EXIT_CODE = 75  # EX_TEMPFAIL: `salsa train` stopped early with a resumable checkpoint; run it again with --resume
 """Scans per SALSA forward pass in ``salsa evaluate``."""
+STOPPED_EXIT_CODE = 75
+"""Exit code of a ``salsa train`` that stopped early with a resumable checkpoint (EX_TEMPFAIL:
+run it again with --resume)."""
 MIN_SIGMA = 1e-6
 """Smallest odometry sigma ``salsa odometry-noise`` suggests (rad or m): an axis without any error
 (planar odometry's z) stays valid for the config, which needs sigmas > 0."""

@@ -339,13 +339,11 @@ class _Trainer:
             epoch_losses=tuple(self.epoch_losses),
         )
 
-    def _save_periodic(self, metadata: dict[str, Any], subset: SubsetResume | None = None) -> Path:
+    def _save_periodic(self, metadata: dict[str, Any], subset: SubsetResume | None = None) -> None:
         """Write the periodic checkpoint of the current progress (main process) and prune old ones."""
-        path = periodic_path(self.checkpoints, self.progress.step)
         if self.context.is_main:
-            save_train_state(path, self._state(metadata, subset))
+            save_train_state(periodic_path(self.checkpoints, self.progress.step), self._state(metadata, subset))
             prune_checkpoints(self.checkpoints, self.config.keep_checkpoints)
-        return path
 
     def _stop_reason(self) -> str | None:
         """Why the run stops now, agreed by every process (one process's reason stops them all)."""
