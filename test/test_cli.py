@@ -10,6 +10,7 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 import yaml
 from typer.testing import CliRunner
 
@@ -306,6 +307,9 @@ def test_train_with_a_time_limit_stops_with_a_resumable_checkpoint_and_says_how_
     assert refused.exit_code == 2
     bad_device = salsa("train", "--config", trained["config"], "--out", tmp_path / "other", "--device", "gpu")
     assert bad_device.exit_code == 2 and "device" in bad_device.output
+    if not torch.cuda.is_available():
+        no_cuda = salsa("train", "--config", trained["config"], "--out", tmp_path / "other", "--device", "cuda")
+        assert no_cuda.exit_code == 2 and "CUDA is not available" in no_cuda.output, no_cuda.output
 
 
 def test_train_on_a_bag_with_reference(tmp_path):

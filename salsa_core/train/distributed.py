@@ -64,14 +64,14 @@ def init_distributed(device: str = "cpu", backend: str = "auto") -> DistributedC
         backend: ``auto`` (nccl on CUDA, gloo on CPU), ``gloo`` or ``nccl``.
 
     Raises:
-        RuntimeError: CUDA requested but not available, or nccl requested for a CPU run.
+        ValueError: CUDA requested but not available, or nccl requested for a CPU run.
     """
     world_size = _env_int("WORLD_SIZE", 1)
     rank = _env_int("RANK", 0)
     local_rank = _env_int("LOCAL_RANK", 0)
     use_cuda = device.startswith("cuda")
     if use_cuda and not torch.cuda.is_available():
-        raise RuntimeError(f"device {device!r} requested but CUDA is not available; use device: cpu")
+        raise ValueError(f"device {device!r} requested but CUDA is not available here; use device: cpu (or salsa train --device cpu)")
     if use_cuda:
         torch_device = torch.device(f"cuda:{local_rank}") if world_size > 1 else torch.device(device)
         torch.cuda.set_device(torch_device)
@@ -80,7 +80,7 @@ def init_distributed(device: str = "cpu", backend: str = "auto") -> DistributedC
     if world_size > 1:
         chosen = ("nccl" if use_cuda else "gloo") if backend == "auto" else backend
         if chosen == "nccl" and not use_cuda:
-            raise RuntimeError("the nccl backend needs CUDA devices; use distributed_backend: gloo for CPU training")
+            raise ValueError("the nccl backend needs CUDA devices; use distributed_backend: gloo for CPU training")
         if not dist.is_initialized():
             dist.init_process_group(backend=chosen, rank=rank, world_size=world_size)
         logger.info("distributed training: rank %d of %d on %s (%s)", rank, world_size, torch_device, chosen)
