@@ -99,6 +99,8 @@ def test_simulate_takes_a_sensor_preset(tmp_path):
     sensor = yaml.safe_load((tmp_path / "simulation.yaml").read_text())["sensor"]
     assert sensor["model"] == "rosette" and sensor["fov_deg"] == pytest.approx(70.4)
     assert salsa("simulate", "--out", tmp_path, "--sensor", "hdl999").exit_code == 2
+    no_route = salsa("simulate", "--out", tmp_path / "short", "--set", "route.duration_s=20", "--set", "route.max_attempts=3")
+    assert no_route.exit_code == 2 and "lengthen route.duration_s" in no_route.output, no_route.output
 
 
 def test_replay_writes_the_trajectories_and_the_trajectory_figure(sim_dir, tmp_path):

@@ -119,7 +119,7 @@ def test_city_route_stays_on_the_roads_and_revisits_both_ways():
 def test_impossible_revisit_demands_fail_with_advice():
     roads = RoadNetwork(np.arange(3) * 80.0, np.arange(3) * 80.0, 14.0)
     config = RouteConfig(duration_s=20.0, max_attempts=3)
-    with pytest.raises(RuntimeError, match="lengthen route.duration_s"):
+    with pytest.raises(ValueError, match="lengthen route.duration_s"):
         plan_city_route(roads, Heightfield.flat(0.0), config, 0, 0.0, 0.1, 5.0, 30.0)
 
 

@@ -459,7 +459,7 @@ def plan_city_route(
     ``config.min_revisit_event_s`` or more.
 
     Raises:
-        RuntimeError: no route in ``config.max_attempts`` draws met the revisit minimums.
+        ValueError: no route in ``config.max_attempts`` draws met the revisit minimums.
     """
     rng = np.random.default_rng(seed)
     length = config.duration_s * config.speed_max_mps * 1.2 + 2.0 * config.turn_radius_m  # never run out of road
@@ -478,7 +478,7 @@ def plan_city_route(
         if same >= config.min_same_direction_revisits and opposite >= config.min_opposite_direction_revisits:
             logger.info("route found after %d draws: %.0f m, %d same / %d opposite / %d crossing revisit events", attempt + 1, path.s[-1], same, opposite, len(events) - same - opposite)
             return trajectory
-    raise RuntimeError(
+    raise ValueError(
         f"no route with {config.min_same_direction_revisits} same- and {config.min_opposite_direction_revisits} opposite-direction "
         f"revisits in {config.max_attempts} draws; lengthen route.duration_s, lower the minimums or raise route.max_attempts"
     )
