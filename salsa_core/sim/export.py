@@ -114,7 +114,7 @@ def simulate_sequence(config: SimulationConfig) -> SimulatedSequence:
     ``sequence.clouds()`` or call ``sequence.scan(k)``.
 
     Raises:
-        RuntimeError: a city route with the required revisits could not be drawn.
+        ValueError: a city route with the required revisits could not be drawn.
         FileNotFoundError / TrajectoryError: the pose file is missing or malformed.
     """
     sensor = make_sensor(config.sensor)
