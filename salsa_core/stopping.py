@@ -56,13 +56,14 @@ class StopRequest:
         """Within this block, SIGINT and SIGTERM ask the run to stop (see ``reason``).
 
         A second such signal acts as it did before the block (Ctrl-C raises KeyboardInterrupt,
-        SIGTERM ends the process), for a run that must end at once. Outside the main thread,
-        where Python cannot install handlers, signals are left alone.
+        SIGTERM ends the process), for a run that must end at once. A signal the process ignores
+        (SIGINT in a job a script started in the background) stays ignored. Outside the main
+        thread, where Python cannot install handlers, signals are left alone.
         """
         if threading.current_thread() is not threading.main_thread():
             yield
             return
-        previous = {number: signal.getsignal(number) for number in _SIGNALS}
+        previous = {number: signal.getsignal(number) for number in _SIGNALS if signal.getsignal(number) is not signal.SIG_IGN}
 
         def handle(number: int, _frame: object) -> None:
             self.signal_number = number
@@ -70,7 +71,7 @@ class StopRequest:
             for restored, handler in previous.items():
                 signal.signal(restored, handler)
 
-        for number in _SIGNALS:
+        for number in previous:
             signal.signal(number, handle)
         try:
             yield

@@ -1,6 +1,7 @@
 """Shared test fixtures and paths."""
 
 import os
+import signal
 from pathlib import Path
 
 import pytest
@@ -18,3 +19,14 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"real LiDAR excerpts not found at {SHARED_DATA}")
     return SHARED_DATA
+
+
+@pytest.fixture
+def signals_heeded():
+    """SIGINT and SIGTERM with their default handlers (a test run in a background job inherits SIGINT ignored)."""
+    previous = {number: signal.getsignal(number) for number in (signal.SIGINT, signal.SIGTERM)}
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    yield
+    for number, handler in previous.items():
+        signal.signal(number, handler)

@@ -126,7 +126,7 @@ def _interrupt_replay_at(monkeypatch, cloud_index):
     monkeypatch.setattr(rosbag, "read_pointclouds", interrupted)
 
 
-def test_replay_stopped_by_ctrl_c_writes_its_outputs_for_the_scans_so_far(sim_dir, tmp_path, monkeypatch):
+def test_replay_stopped_by_ctrl_c_writes_its_outputs_for_the_scans_so_far(sim_dir, tmp_path, monkeypatch, signals_heeded):
     _interrupt_replay_at(monkeypatch, 40)
     result = salsa("replay", sim_dir / "bag", "--reference", sim_dir / "ground_truth.tum", "--stamp-reference", "sweep_start", "--out", tmp_path)
     assert result.exit_code == 128 + signal.SIGINT, result.output
@@ -134,10 +134,10 @@ def test_replay_stopped_by_ctrl_c_writes_its_outputs_for_the_scans_so_far(sim_di
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["stopped"] == "SIGINT received" and summary["scans"] == 40 and summary["keyframes"] > 0
     assert len(read_tum(tmp_path / "odometry.tum")) == 40 and summary["evaluation"]["ate_corrected_m"] >= 0
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler, "the replay's handler is removed when it returns"
 
 
-def test_replay_stopped_before_its_first_scan_writes_nothing(sim_dir, tmp_path, monkeypatch):
+def test_replay_stopped_before_its_first_scan_writes_nothing(sim_dir, tmp_path, monkeypatch, signals_heeded):
     _interrupt_replay_at(monkeypatch, 0)
     result = salsa("replay", sim_dir / "bag", "--out", tmp_path / "out")
     assert result.exit_code == 128 + signal.SIGINT and "before its first scan; nothing written" in result.output

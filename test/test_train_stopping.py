@@ -57,7 +57,7 @@ def test_a_run_stopped_after_every_step_resumes_to_the_weights_of_an_uninterrupt
 
 
 @pytest.mark.parametrize("signal_number", [signal.SIGINT, signal.SIGTERM])
-def test_a_signal_stops_the_run_after_its_step_with_a_checkpoint_that_resumes_exactly(tmp_path, fresh, signal_number):
+def test_a_signal_stops_the_run_after_its_step_with_a_checkpoint_that_resumes_exactly(tmp_path, fresh, signals_heeded, signal_number):
     training_set = TrainingSet([toy_sequence(0)])
     config = tiny_config(augment={"enabled": True})
     straight = train(config, training_set, tmp_path / "straight", model=fresh())
@@ -81,6 +81,16 @@ def test_a_signal_stops_the_run_after_its_step_with_a_checkpoint_that_resumes_ex
     resumed = train(config, training_set, tmp_path / "run", model=fresh())
     assert resumed.stopped is None
     assert_same_weights(resumed, straight)
+
+
+def test_an_ignored_signal_stays_ignored(tmp_path, fresh, signals_heeded):
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    model = fresh()
+    hook = model.register_forward_hook(lambda *_: os.kill(os.getpid(), signal.SIGTERM))
+    result = train(tiny_config(optim={"epochs": 1}), TrainingSet([toy_sequence(0)]), tmp_path, model=model, stop=StopRequest())
+    hook.remove()
+    assert result.stopped is None and result.checkpoint.name == FINAL_CHECKPOINT
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_IGN
 
 
 def test_a_run_without_a_stop_leaves_the_signal_handlers_alone(tmp_path, fresh):
