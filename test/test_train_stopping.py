@@ -83,6 +83,50 @@ def test_a_signal_stops_the_run_after_its_step_with_a_checkpoint_that_resumes_ex
     assert_same_weights(resumed, straight)
 
 
+def test_a_signal_during_the_first_mining_stops_before_any_step_and_loses_nothing(tmp_path, fresh, signals_heeded):
+    training_set = TrainingSet([toy_sequence(0)])
+    config = tiny_config(augment={"enabled": True}, triplets={"mining_batch_size": 4})  # several mining batches
+    straight = train(config, training_set, tmp_path / "straight", model=fresh())
+    model = fresh()
+    sent = []
+
+    def signal_on_the_first_mining_batch(module, *_):
+        if not module.training and not sent:
+            sent.append(os.kill(os.getpid(), signal.SIGINT))
+
+    hook = model.register_forward_hook(signal_on_the_first_mining_batch)
+    stopped = train(config, training_set, tmp_path / "run", model=model, stop=StopRequest())
+    hook.remove()
+    assert stopped.stopped == "SIGINT received" and stopped.trained_steps == 0
+    state = load_train_state(stopped.checkpoint)
+    assert (state.progress.epoch, state.progress.subset, state.progress.step, state.progress.batch) == (0, 0, 0, 0) and state.subset is None
+    assert_same_weights(train(config, training_set, tmp_path / "run", model=fresh()), straight)
+
+
+def test_a_time_limit_reached_during_a_later_mining_stops_at_that_subset_s_start(tmp_path, fresh):
+    training_set = TrainingSet([toy_sequence(0)])
+    config = tiny_config(augment={"enabled": True}, triplets={"mining_batch_size": 4})  # several mining batches
+    straight = train(config, training_set, tmp_path / "straight", model=fresh())
+    stop = StopRequest()
+    model = fresh()
+    training_forwards = 0
+
+    def limit_once_mining_follows_a_step(module, *_):
+        nonlocal training_forwards
+        if module.training:
+            training_forwards += 1
+        elif training_forwards and stop.time_limit_s is None:
+            stop.time_limit_s = 0.0
+
+    hook = model.register_forward_hook(limit_once_mining_follows_a_step)
+    stopped = train(config, training_set, tmp_path / "run", model=model, stop=stop)
+    hook.remove()
+    state = load_train_state(stopped.checkpoint)
+    assert stopped.stopped == "time limit of 0 s reached" and stopped.trained_steps > 0
+    assert state.progress.batch == 0 and state.subset is None and (state.progress.epoch, state.progress.subset) > (0, 0)
+    assert_same_weights(train(config, training_set, tmp_path / "run", model=fresh()), straight)
+
+
 def test_an_ignored_signal_stays_ignored(tmp_path, fresh, signals_heeded):
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     model = fresh()

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -107,6 +107,10 @@ def forward_clouds(model: nn.Module, clouds: Sequence[VoxelizedCloud], device: t
     return model(VoxelBatch.from_clouds(clouds, device))
 
 
+class DescriptionInterrupted(Exception):
+    """:func:`describe_frames` was asked to stop before its last frame."""
+
+
 @torch.no_grad()
 def describe_frames(
     model: nn.Module,
@@ -117,12 +121,14 @@ def describe_frames(
     device: torch.device | str = "cpu",
     whitened: bool = False,
     progress: str | None = None,
+    interrupted: Callable[[], bool] | None = None,
 ) -> np.ndarray:
     """Global descriptors of ``frames``, without augmentation, in eval mode.
 
     ``whitened`` False gives the raw (pre-PCA) descriptors mining and PCA fitting use; True the
     PCA-whitened descriptors the pipeline retrieves with. ``progress``, when given, is the label
-    of a progress bar over the frames.
+    of a progress bar over the frames. ``interrupted``, when given, is asked before each batch;
+    once it says True the description ends with :class:`DescriptionInterrupted`.
 
     Frames whose cloud has no voxel get a zero descriptor (squared distance 1 to every unit
     descriptor) and a warning.
@@ -132,6 +138,7 @@ def describe_frames(
 
     Raises:
         ValueError: ``frames`` is not empty but none has a voxel after preprocessing.
+        DescriptionInterrupted: ``interrupted`` said True.
     """
     frames = np.asarray(frames, dtype=np.int64)
     if frames.size == 0:
@@ -143,6 +150,8 @@ def describe_frames(
     bar = tqdm(total=len(frames), desc=progress, unit="scan", leave=False, disable=progress is None)
     try:
         for start in range(0, len(frames), batch_size):
+            if interrupted is not None and interrupted():
+                raise DescriptionInterrupted(f"described {start} of {len(frames)} frames")
             clouds = [prepare_cloud(training_set.load(int(f)), preprocess) for f in frames[start : start + batch_size]]
             present = [i for i, cloud in enumerate(clouds) if len(cloud)]
             if present:

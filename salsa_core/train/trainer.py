@@ -11,7 +11,9 @@ Every random choice is seeded from ``(seed, epoch, subset, batch, rank)``, so a 
 a checkpoint (written between subsets) continues exactly as the uninterrupted run would. A run
 given a :class:`~salsa_core.stopping.StopRequest` (a time limit, SIGINT, SIGTERM) stops
 after the step where it asks, writing a checkpoint that also holds the subset's mined triplets
-and torch's random states, so that resuming it is exact too.
+and torch's random states, so that resuming it is exact too; asked during a subset's mining, it
+stops there and the checkpoint is the subset's start (a time limit only once the call has
+trained a step, so that every call makes progress).
 
 With ``frozen_backbone.enabled`` only the aggregator trains, with the triplet loss alone, on local
 features cached once per view (:mod:`salsa_core.train.feature_cache`); mining describes the cached
@@ -22,7 +24,6 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,7 +40,7 @@ from salsa_core.config.train import RESUMABLE_CHANGES, TrainConfig, training_rec
 from salsa_core.descriptor.checkpoint import load_checkpoint, load_weights
 from salsa_core.descriptor.model import SalsaModelConfig, build_model
 from salsa_core.stopping import StopRequest
-from salsa_core.train.batches import TripletBatch, build_triplet_batch, describe_frames
+from salsa_core.train.batches import DescriptionInterrupted, TripletBatch, build_triplet_batch, describe_frames
 from salsa_core.train.checkpoint import (
     SubsetResume,
     TrainProgress,
@@ -66,7 +67,7 @@ from salsa_core.train.distributed import (
 from salsa_core.train.feature_cache import LocalFeatureCache, cache_local_features, cached_triplet_loss, describe_cached
 from salsa_core.train.losses import hardest_contrastive_loss, stacked_triplet_loss
 from salsa_core.train.mining import MiningResult, Triplet, mine_triplets, plan_subset
-from salsa_core.train.triplets import TripletIndex, build_triplet_index
+from salsa_core.train.triplets import build_triplet_index
 
 logger = logging.getLogger(__name__)
 
@@ -101,6 +102,18 @@ class TrainResult:
     final_loss: float | None
     model: nn.Module
     stopped: str | None = None
+
+
+@dataclass(frozen=True)
+class _Pause:
+    """A subset left before its end because the run was asked to stop.
+
+    Attributes:
+        subset: what a mid-subset checkpoint holds; None when the stop came during the subset's
+            mining, before any of its batches (the checkpoint is then the subset's start).
+    """
+
+    subset: SubsetResume | None
 
 
 @dataclass(frozen=True)
@@ -188,25 +201,6 @@ def batch_losses(model: nn.Module, batch: TripletBatch, config: TrainConfig, gen
     return total, StepLosses(float(total.detach()), float(global_term.detach()), float(local_term.detach()), pairs)
 
 
-def _mine(
-    model: nn.Module,
-    describe: Callable[[np.ndarray], np.ndarray],
-    index: TripletIndex,
-    subset: np.ndarray,
-    config: TrainConfig,
-    rng: np.random.Generator,
-    context: DistributedContext,
-) -> MiningResult:
-    """Describe the subset's frames (``describe``: frames -> raw descriptors; a shard per process,
-    gathered) and mine its triplets."""
-    plan = plan_subset(index, subset, config.triplets.negatives_per_subset, rng)
-    frames = plan.frames
-    descriptors = gather_rows(describe(shard(frames, context)), len(frames), context)
-    if config.loss.global_space == "whitened":
-        descriptors = _refit_whitening(model, descriptors)
-    return mine_triplets(plan, index, descriptors, frames, config.triplets.mining_margin)
-
-
 def _refit_whitening(model: nn.Module, raw: np.ndarray) -> np.ndarray:
     """Fit ``model.pca`` on a subset's (F, D) raw mining descriptors; returns them whitened (F, pca_dim).
 
@@ -287,6 +281,8 @@ class _Trainer:
         self.progress = TrainProgress()
         self.pending: SubsetResume | None = None
         self.stopped: str | None = None
+        self.first_step = 0  # progress.step when this call started training
+        self.mining_interrupted = False
         self.trained_steps = 0
         self.running: dict[str, float] = {}
         self.epoch_losses: list[float] = []
@@ -349,11 +345,37 @@ class _Trainer:
         """Why the run stops now, agreed by every process (one process's reason stops them all)."""
         if self.stop is None:
             return None
-        reason = self.stop.reason()
-        if all_true(reason is None, self.context):
+        return self._agreed(self.stop.reason() is not None)
+
+    def _agreed(self, stopping: bool) -> str | None:
+        """Every process's say on ``stopping`` reduced: the reason when any of them stops, else None."""
+        if all_true(not stopping, self.context):
             return None
-        self.stopped = reason or "another process stopped"
+        self.stopped = (self.stop.reason() if self.stop is not None else None) or "another process stopped"
         return self.stopped
+
+    def _interrupts_mining(self) -> bool:
+        """Whether the stop ends a mining pass: a signal always (the run loses nothing: its state is
+        still the subset's start), a time limit only once this call has trained a step, so that every
+        call makes progress however short its limit."""
+        if self.stop is None:
+            return False
+        if self.stop.signal_number is not None:
+            return True
+        return self.progress.step > self.first_step and self.stop.reason() is not None
+
+    def _mine(self, subset: np.ndarray, rng: np.random.Generator) -> MiningResult | None:
+        """Describe the subset's frames (a shard per process, gathered) and mine its triplets; None
+        when a stop interrupted the description on any process."""
+        plan = plan_subset(self.index, subset, self.config.triplets.negatives_per_subset, rng)
+        frames = plan.frames
+        self.mining_interrupted = False
+        descriptors = gather_rows(self._describe(shard(frames, self.context)), len(frames), self.context)
+        if self.stop is not None and self._agreed(self.mining_interrupted) is not None:
+            return None
+        if self.config.loss.global_space == "whitened":
+            descriptors = _refit_whitening(self.model, descriptors)
+        return mine_triplets(plan, self.index, descriptors, frames, self.config.triplets.mining_margin)
 
     def _describe(self, frames: np.ndarray) -> np.ndarray:
         """(F, D) raw mining descriptors of ``frames`` (the scans as seen)."""
@@ -361,7 +383,14 @@ class _Trainer:
         if self.cache is not None:
             return describe_cached(self.model.aggregator, self.cache, frames, batch_size, self.context.device)
         label = "mine" if self.config.progress and self.context.is_main else None
-        return describe_frames(self.model, self.training_set, frames, self.config.preprocess, batch_size, self.context.device, progress=label)
+        try:
+            return describe_frames(
+                self.model, self.training_set, frames, self.config.preprocess, batch_size, self.context.device,
+                progress=label, interrupted=self._interrupts_mining,
+            )
+        except DescriptionInterrupted:
+            self.mining_interrupted = True
+            return np.zeros((0, 0), dtype=np.float32)
 
     def _losses(self, batch: list[Triplet], rng: np.random.Generator, generator: torch.Generator) -> tuple[torch.Tensor, StepLosses] | None:
         """The loss of this process's share of ``batch``, or None when none of it is usable."""
@@ -391,18 +420,20 @@ class _Trainer:
 
     def _train_subset(
         self, epoch: int, index: int, subset: np.ndarray, log: TrainingLog | None, bar: tqdm | None, resumed: SubsetResume | None
-    ) -> SubsetResume | None:
+    ) -> _Pause | None:
         """Mine a subset and train its batches, or with ``resumed`` (a mid-subset checkpoint's) train
         its batches from ``progress.batch`` on.
 
         Returns:
-            None once the subset is done; when the stop condition asks to stop after a batch, what a
-            mid-subset checkpoint holds (``progress.batch`` then names the next batch).
+            None once the subset is done, or how it was left when the run was asked to stop: during
+            its mining, or after a batch (``progress.batch`` then names the next one).
         """
         seed = (self.config.seed, epoch, index)
         if resumed is None:
             torch.manual_seed(int(np.random.default_rng([*seed, self.context.rank]).integers(2**31)))
-            mined = _mine(self.model, self._describe, self.index, subset, self.config, np.random.default_rng([*seed, 0]), self.context)
+            mined = self._mine(subset, np.random.default_rng([*seed, 0]))
+            if mined is None:
+                return _Pause(None)
             start = 0
         else:
             mined, start = resumed.mined, self.progress.batch
@@ -424,7 +455,7 @@ class _Trainer:
                 bar.update(1)
             if number + 1 < trained and self._stop_reason() is not None:
                 self.progress = TrainProgress(epoch, index, self.progress.step, number + 1)
-                return SubsetResume(mined, gather_objects(_rng_state(self.context.device), self.context))
+                return _Pause(SubsetResume(mined, gather_objects(_rng_state(self.context.device), self.context)))
         skipped_steps = budget - trained
         for _ in range(skipped_steps):
             self.scheduler.step()
@@ -466,7 +497,7 @@ class _Trainer:
                 resumed, self.pending = self.pending, None
                 paused = self._train_subset(epoch, index, subsets[index], log, bar, resumed)
                 if paused is not None:
-                    self._save_periodic(metadata, paused)
+                    self._save_periodic(metadata, paused.subset)
                     return self.stopped
                 following = (epoch, index + 1) if index + 1 < len(subsets) else (epoch + 1, 0)
                 self.progress = TrainProgress(*following, self.progress.step)
@@ -487,6 +518,7 @@ class _Trainer:
         log_csv = self.out_dir / "train_log.csv"
         log = TrainingLog(log_csv, resume_step=self.progress.step) if main else None
         bar = tqdm(total=self.total_steps, initial=self.progress.step, desc="train", unit="step") if main and self.config.progress else None
+        self.first_step = self.progress.step
         try:
             stopped = self._train_epochs(metadata, log, bar)
         finally:
