@@ -23,9 +23,19 @@ WORKER = textwrap.dedent(
     from salsa_core.train.trainer import train
 
     config = TrainConfig.model_validate(json.loads(open(sys.argv[1]).read()))
-    stop = StopRequest(float(sys.argv[3])) if len(sys.argv) > 3 else None  # a time limit in seconds
     torch.manual_seed(0)
-    result = train(config, TrainingSet([toy_sequence(0), toy_sequence(1)]), sys.argv[2], model=PointMlpModel(), stop=stop)
+    model = PointMlpModel()
+    # argv[3]: a time limit in seconds, or "mining": a limit of 0 s set during the first mining pass after a step
+    stop = StopRequest(None if sys.argv[3] == "mining" else float(sys.argv[3])) if len(sys.argv) > 3 else None
+    if len(sys.argv) > 3 and sys.argv[3] == "mining":
+        trained = []
+        def limit(module, *_):
+            if module.training:
+                trained.append(1)
+            elif trained and stop.time_limit_s is None:
+                stop.time_limit_s = 0.0
+        model.register_forward_hook(limit)
+    result = train(config, TrainingSet([toy_sequence(0), toy_sequence(1)]), sys.argv[2], model=model, stop=stop)
     rank = os.environ.get("RANK", "0")
     torch.save(result.model.state_dict(), f"{sys.argv[2]}/rank{rank}.pt")
     open(f"{sys.argv[2]}/stopped{rank}.txt", "w").write(result.stopped or "")
@@ -33,7 +43,7 @@ WORKER = textwrap.dedent(
 )
 
 
-def _config(tmp_path):
+def _config(tmp_path, mining_batch_size=16):
     config = TrainConfig.model_validate(
         {
             "seed": 3,
@@ -41,7 +51,10 @@ def _config(tmp_path):
             "num_threads": 1,
             "preprocess": {"ground_height_m": None},
             # every query kept (margin 4 on unit vectors): batches of 4, 4, 2 split evenly over 2 processes
-            "triplets": {"positive_radius_m": 3.0, "negative_radius_m": 8.0, "queries_per_subset": 10, "negatives_per_subset": 8, "mining_margin": 4.0},
+            "triplets": {
+                "positive_radius_m": 3.0, "negative_radius_m": 8.0, "queries_per_subset": 10, "negatives_per_subset": 8, "mining_margin": 4.0,
+                "mining_batch_size": mining_batch_size,
+            },
             # no subsampling inside the local loss, so both runs see the same pairs
             "loss": {"max_positive_pairs": 100000, "hard_negative_samples": 100000},
             "augment": {"enabled": False},
@@ -93,6 +106,25 @@ def test_torchrun_two_cpu_processes_stop_together_and_resume_exactly(tmp_path):
     assert {(tmp_path / "run" / f"stopped{rank}.txt").read_text() for rank in (0, 1)} == {"time limit of 0 s reached"}
     state = load_train_state(next((tmp_path / "run" / "checkpoints").glob("step_*.pt")))
     assert state.progress.batch == 1 and len(state.subset.rng_states) == 2
+    _run([*torchrun, str(tmp_path / "run")], tmp_path)
+    straight = torch.load(tmp_path / "straight" / "rank0.pt", weights_only=True)
+    for rank in (0, 1):
+        resumed = torch.load(tmp_path / "run" / f"rank{rank}.pt", weights_only=True)
+        for name, value in straight.items():
+            torch.testing.assert_close(resumed[name], value, rtol=0, atol=0, msg=f"rank {rank}: {name}")
+
+
+def test_torchrun_two_cpu_processes_stop_together_during_mining_and_resume_exactly(tmp_path):
+    script = tmp_path / "worker.py"
+    script.write_text(WORKER)
+    config = _config(tmp_path, mining_batch_size=2)  # several mining batches per process
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script), str(config)]
+    _run([*torchrun, str(tmp_path / "straight")], tmp_path)
+    _run([*torchrun, str(tmp_path / "run"), "mining"], tmp_path)
+    assert {(tmp_path / "run" / f"stopped{rank}.txt").read_text() for rank in (0, 1)} == {"time limit of 0 s reached"}
+    newest = sorted((tmp_path / "run" / "checkpoints").glob("step_*.pt"))[-1]
+    state = load_train_state(newest)
+    assert state.progress.batch == 0 and state.subset is None and state.metadata["trained_steps"] > 0
     _run([*torchrun, str(tmp_path / "run")], tmp_path)
     straight = torch.load(tmp_path / "straight" / "rank0.pt", weights_only=True)
     for rank in (0, 1):
