@@ -96,38 +96,31 @@ def test_torchrun_two_cpu_processes_match_one_process(tmp_path):
     assert TrainConfig.model_validate(state.train_config).optim.batch_size == 4
 
 
-def test_torchrun_two_cpu_processes_stop_together_and_resume_exactly(tmp_path):
+def _stopped_then_resumed(tmp_path, config, stop):
+    """Train with torchrun (2 processes) straight, and again with ``stop`` (the worker's argv[3])
+    then resumed; assert both processes stopped on the time limit and the resumed weights are the
+    straight run's, bit for bit. Returns the stopped run's newest training state."""
     script = tmp_path / "worker.py"
     script.write_text(WORKER)
-    config = _config(tmp_path)
     torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script), str(config)]
     _run([*torchrun, str(tmp_path / "straight")], tmp_path)
-    _run([*torchrun, str(tmp_path / "run"), "0"], tmp_path)  # stops after its first step, inside the first subset
+    _run([*torchrun, str(tmp_path / "run"), stop], tmp_path)
     assert {(tmp_path / "run" / f"stopped{rank}.txt").read_text() for rank in (0, 1)} == {"time limit of 0 s reached"}
-    state = load_train_state(next((tmp_path / "run" / "checkpoints").glob("step_*.pt")))
-    assert state.progress.batch == 1 and len(state.subset.rng_states) == 2
+    state = load_train_state(sorted((tmp_path / "run" / "checkpoints").glob("step_*.pt"))[-1])
     _run([*torchrun, str(tmp_path / "run")], tmp_path)
     straight = torch.load(tmp_path / "straight" / "rank0.pt", weights_only=True)
     for rank in (0, 1):
         resumed = torch.load(tmp_path / "run" / f"rank{rank}.pt", weights_only=True)
         for name, value in straight.items():
             torch.testing.assert_close(resumed[name], value, rtol=0, atol=0, msg=f"rank {rank}: {name}")
+    return state
+
+
+def test_torchrun_two_cpu_processes_stop_together_and_resume_exactly(tmp_path):
+    state = _stopped_then_resumed(tmp_path, _config(tmp_path), "0")  # stops after its first step, inside the first subset
+    assert state.progress.batch == 1 and len(state.subset.rng_states) == 2
 
 
 def test_torchrun_two_cpu_processes_stop_together_during_mining_and_resume_exactly(tmp_path):
-    script = tmp_path / "worker.py"
-    script.write_text(WORKER)
-    config = _config(tmp_path, mining_batch_size=2)  # several mining batches per process
-    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script), str(config)]
-    _run([*torchrun, str(tmp_path / "straight")], tmp_path)
-    _run([*torchrun, str(tmp_path / "run"), "mining"], tmp_path)
-    assert {(tmp_path / "run" / f"stopped{rank}.txt").read_text() for rank in (0, 1)} == {"time limit of 0 s reached"}
-    newest = sorted((tmp_path / "run" / "checkpoints").glob("step_*.pt"))[-1]
-    state = load_train_state(newest)
+    state = _stopped_then_resumed(tmp_path, _config(tmp_path, mining_batch_size=2), "mining")  # several mining batches per process
     assert state.progress.batch == 0 and state.subset is None and state.metadata["trained_steps"] > 0
-    _run([*torchrun, str(tmp_path / "run")], tmp_path)
-    straight = torch.load(tmp_path / "straight" / "rank0.pt", weights_only=True)
-    for rank in (0, 1):
-        resumed = torch.load(tmp_path / "run" / f"rank{rank}.pt", weights_only=True)
-        for name, value in straight.items():
-            torch.testing.assert_close(resumed[name], value, rtol=0, atol=0, msg=f"rank {rank}: {name}")
