@@ -19,7 +19,6 @@ from dataclasses import dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
 
-
 from salsa_core.descriptor.checkpoint import STORED_DTYPES, CheckpointError, CheckpointMetadata, load_checkpoint, save_checkpoint, to_stored_precision
 from salsa_core.train.checkpoint import (
     TrainState,

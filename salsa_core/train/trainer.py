@@ -282,7 +282,6 @@ class _Trainer:
         self.pending: SubsetResume | None = None
         self.stopped: str | None = None
         self.first_step = 0  # progress.step when this call started training
-        self.mining_interrupted = False
         self.trained_steps = 0
         self.running: dict[str, float] = {}
         self.epoch_losses: list[float] = []
@@ -300,7 +299,7 @@ class _Trainer:
                 f"{found[-1]} was written with another TrainConfig (changed: {', '.join(changed) or 'fields removed'}); "
                 "use a new out_dir, or pass resume=False to start over"
             )
-        moved = {key: (state.train_config.get(key), own[key]) for key in RESUMABLE_CHANGES if state.train_config.get(key) != own.get(key)}
+        moved = {key: (state.train_config.get(key), own[key]) for key in RESUMABLE_CHANGES if state.train_config.get(key) != own[key]}
         if moved:
             logger.info("resuming with other run settings: %s", ", ".join(f"{key} {old} -> {new}" for key, (old, new) in moved.items()))
         if state.subset is not None and len(state.subset.rng_states) != self.context.world_size:
@@ -369,28 +368,31 @@ class _Trainer:
         when a stop interrupted the description on any process."""
         plan = plan_subset(self.index, subset, self.config.triplets.negatives_per_subset, rng)
         frames = plan.frames
-        self.mining_interrupted = False
-        descriptors = gather_rows(self._describe(shard(frames, self.context)), len(frames), self.context)
-        if self.stop is not None and self._agreed(self.mining_interrupted) is not None:
+        try:
+            rows, interrupted = self._describe(shard(frames, self.context)), False
+        except DescriptionInterrupted:
+            rows, interrupted = np.zeros((0, 0), dtype=np.float32), True  # still joins the gather below
+        descriptors = gather_rows(rows, len(frames), self.context)
+        if self.stop is not None and self._agreed(interrupted) is not None:
             return None
         if self.config.loss.global_space == "whitened":
             descriptors = _refit_whitening(self.model, descriptors)
         return mine_triplets(plan, self.index, descriptors, frames, self.config.triplets.mining_margin)
 
     def _describe(self, frames: np.ndarray) -> np.ndarray:
-        """(F, D) raw mining descriptors of ``frames`` (the scans as seen)."""
+        """(F, D) raw mining descriptors of ``frames`` (the scans as seen).
+
+        Raises:
+            DescriptionInterrupted: the stop ended the description (see ``_interrupts_mining``).
+        """
         batch_size = self.config.triplets.mining_batch_size
         if self.cache is not None:
             return describe_cached(self.model.aggregator, self.cache, frames, batch_size, self.context.device)
         label = "mine" if self.config.progress and self.context.is_main else None
-        try:
-            return describe_frames(
-                self.model, self.training_set, frames, self.config.preprocess, batch_size, self.context.device,
-                progress=label, interrupted=self._interrupts_mining,
-            )
-        except DescriptionInterrupted:
-            self.mining_interrupted = True
-            return np.zeros((0, 0), dtype=np.float32)
+        return describe_frames(
+            self.model, self.training_set, frames, self.config.preprocess, batch_size, self.context.device,
+            progress=label, interrupted=self._interrupts_mining,
+        )
 
     def _losses(self, batch: list[Triplet], rng: np.random.Generator, generator: torch.Generator) -> tuple[torch.Tensor, StepLosses] | None:
         """The loss of this process's share of ``batch``, or None when none of it is usable."""
