@@ -1,9 +1,11 @@
 """Simulator benchmark: one 64 x 1024 HDL-64-like sweep of a moving sensor in the default
 procedural city (4 x 4 drivable blocks of 60-100 m plus a scenery ring), median over scans spread
 along a route; also the cost of building the city and planning the route, and a 128 x 1024
-Ouster-like sweep and a 10k-point rosette frame for comparison.
+Ouster-like sweep and a 10k-point rosette frame for comparison; then a stretch of the demo
+drive rendered by one process and by one worker process per core (salsa_core.sim.render_pool,
+what `salsa simulate`, `salsa demo`, `salsa evaluate --sim-preset` and training use).
 
-Run:  .venv/bin/python bench/bench_sim.py [--scans 15] [--world-seed 0]
+Run:  .venv/bin/python bench/bench_sim.py [--scans 15] [--world-seed 0] [--drive-scans 300]
 
 Wall time is what a caller waits; process CPU time is the better guide when other processes share
 the two cores (both are printed, with the load average).
@@ -19,7 +21,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from salsa_core.sim.config import NoiseConfig, SimulationConfig, sensor_preset
+from salsa_core.sim.config import NoiseConfig, SimulationConfig, sensor_preset, simulation_preset
+from salsa_core.sim.export import simulate_sequence
+from salsa_core.sim.render_pool import available_cpus, render_scans
 from salsa_core.sim.scanner import render_scan
 from salsa_core.sim.sensors import make_sensor
 from salsa_core.sim.trajectory import plan_city_route
@@ -38,6 +42,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scans", type=int, default=15, help="sweeps timed per sensor")
     parser.add_argument("--world-seed", type=int, default=0)
+    parser.add_argument("--drive-scans", type=int, default=300, help="demo-drive sweeps rendered by one process and by the worker pool (0 = skip)")
     args = parser.parse_args()
 
     config = SimulationConfig(world_seed=args.world_seed)
@@ -63,8 +68,23 @@ def main() -> None:
             f"{name:>17} sweep: median {1e3 * statistics.median(walls):6.1f} ms wall, {1e3 * statistics.median(cpus):6.1f} ms CPU "
             f"(min {1e3 * min(walls):.1f}, max {1e3 * max(walls):.1f} ms wall), {int(statistics.median(points))} points, n={len(walls)}"
         )
+    if args.drive_scans > 0:
+        _drive(args.drive_scans)
     print(f"load average (1/5/15 min): {' '.join(f'{v:.2f}' for v in os.getloadavg())} on {os.cpu_count()} cores")
-    print(f"rerun: {COMMAND} --scans {args.scans} --world-seed {args.world_seed}")
+    print(f"rerun: {COMMAND} --scans {args.scans} --world-seed {args.world_seed} --drive-scans {args.drive_scans}")
+
+
+def _drive(scans: int) -> None:
+    """The first ``scans`` sweeps of the demo drive (16 x 1024), rendered by one process and by the pool."""
+    sequence = simulate_sequence(simulation_preset("demo"))
+    indices = range(min(scans, len(sequence)))
+    workers = available_cpus()
+    one, _, _ = _timed(lambda: sum(1 for _ in render_scans(sequence, indices, workers=1)))
+    pooled, _, _ = _timed(lambda: sum(1 for _ in render_scans(sequence, indices, workers=workers)))
+    print(
+        f"demo drive, {len(indices)} sweeps: {one:.1f} s wall in one process, {pooled:.1f} s with {workers} worker processes "
+        f"(workers start only with at least 50 sweeps each): {one / pooled:.2f}x"
+    )
 
 
 if __name__ == "__main__":

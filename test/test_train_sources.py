@@ -90,6 +90,21 @@ def test_accumulated_source_merges_each_kept_sweep_with_the_ones_before_it():
     np.testing.assert_allclose(merged.load(2)[-len(newest):], newest, atol=1e-4)  # its own sweep, untouched, last
 
 
+def test_render_workers_give_the_same_training_set(monkeypatch):
+    from salsa_core.sim import render_pool
+
+    monkeypatch.setattr(render_pool, "MIN_SCANS_PER_WORKER", 1)
+    sources = [
+        {"kind": "sim", "preset": "demo", "seed": seed, "sensor": "vlp16", "step": 2, "overrides": {"max_scans": 6, "sensor": {"columns": 256}}}
+        for seed in (7, 8)
+    ]
+    one, pooled = (build_training_set(TrainConfig.model_validate({"data": sources, "render_workers": n})) for n in (1, 2))
+    assert len(one) == len(pooled) == 6
+    for index in range(len(one)):
+        np.testing.assert_array_equal(one.load(index), pooled.load(index))
+    np.testing.assert_array_equal(one.poses, pooled.poses)
+
+
 def test_simulated_source_takes_no_path_and_others_need_one():
     with pytest.raises(ValueError, match="takes no path"):
         TrainConfig.model_validate({"data": [{"kind": "sim", "path": "x"}]})

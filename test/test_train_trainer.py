@@ -191,3 +191,32 @@ def test_default_model_is_the_salsa_network_of_the_config(tmp_path):
     state = load_train_state(result.checkpoint)
     assert state.model_config["channels"] == TINY_MODEL["channels"]
     assert result.trained_steps > 0 and np.isfinite(result.final_loss)
+
+
+def test_the_progress_bar_counts_skipped_steps_to_its_total(tmp_path, monkeypatch):
+    import salsa_core.train.trainer as trainer_module
+
+    bars, calls = [], []
+
+    class RecordedBar:
+        def __init__(self, total, initial, **kwargs):
+            self.total, self.counted = total, initial
+            bars.append(self)
+
+        def update(self, n=1):
+            self.counted += n
+
+        def set_postfix(self, *args, **kwargs):
+            pass
+
+        write = close = set_postfix
+
+    def every_other_batch_unusable(*args, **kwargs):
+        calls.append(None)
+        return None if len(calls) % 2 else build_triplet_batch(*args, **kwargs)
+
+    monkeypatch.setattr(trainer_module, "tqdm", RecordedBar)
+    monkeypatch.setattr(trainer_module, "build_triplet_batch", every_other_batch_unusable)
+    result = train(tiny_config(progress=True), TrainingSet([toy_sequence(0)]), tmp_path, model=PointMlpModel())
+    assert 0 < result.trained_steps < result.steps
+    assert [(bar.total, bar.counted) for bar in bars] == [(result.steps, result.steps)]

@@ -206,20 +206,23 @@ def simulation_config(preset: str, seed: int | None, overrides: dict[str, Any] |
     return simulation_for(preset, seed, sensor, overrides)
 
 
-def run_simulate(out: Path, preset: str, seed: int | None, storage: str, overrides: dict[str, Any] | None = None, sensor: str | None = None):
-    """Simulate the preset (with the sensor preset ``sensor``) and write its bag, ground truth and revisits into ``out``."""
+def run_simulate(
+    out: Path, preset: str, seed: int | None, storage: str, overrides: dict[str, Any] | None = None, sensor: str | None = None, workers: int = 1
+):
+    """Simulate the preset (with the sensor preset ``sensor``) and write its bag, ground truth and
+    revisits into ``out``, the scans rendered by ``workers`` processes (0 = one per CPU core)."""
     from salsa_core.sim import simulate_sequence, write_sequence
 
     sequence = simulate_sequence(simulation_config(preset, seed, overrides, sensor))
-    outputs = write_sequence(sequence, out, storage=storage, overwrite=True)
+    outputs = write_sequence(sequence, out, storage=storage, overwrite=True, workers=workers)
     typer.echo(f"simulated {len(sequence.stamps)} scans: bag {outputs.bag}, ground truth {outputs.ground_truth_tum}")
     return outputs
 
 
-def run_demo(out: Path, descriptor: str | None, seed: int | None) -> dict:
-    """Simulate the demo drive into out/sim, replay it with evaluation into out/replay (the
-    simulator stamps each cloud at its sweep's first firing)."""
-    outputs = run_simulate(out / "sim", "demo", seed, "mcap")
+def run_demo(out: Path, descriptor: str | None, seed: int | None, workers: int = 1) -> dict:
+    """Simulate the demo drive into out/sim (rendered by ``workers`` processes), replay it with
+    evaluation into out/replay (the simulator stamps each cloud at its sweep's first firing)."""
+    outputs = run_simulate(out / "sim", "demo", seed, "mcap", workers=workers)
     return run_replay(outputs.bag, out / "replay", "/points", outputs.ground_truth_tum, None, descriptor, "sweep_start")
 
 
@@ -434,22 +437,24 @@ def evaluation_sequence(
     sensor: str | None = None,
     step: int = 1,
     accumulate: int = 1,
+    workers: int = 1,
 ):
     """The sequence with poses to evaluate on: a bag + TUM reference, a KITTI-format folder, or
-    a simulated drive (every ``step``-th sweep rendered into memory); with ``accumulate`` > 1
-    each scan merged with the ``accumulate - 1`` before it through the reference poses."""
+    a simulated drive (every ``step``-th sweep rendered into memory by ``workers`` processes, 0 =
+    one per CPU core); with ``accumulate`` > 1 each scan merged with the ``accumulate - 1`` before
+    it through the reference poses."""
     from salsa_core.train.datasets import MergedScanSequence
 
     if accumulate < 1:
         raise CommandError(f"--accumulate must be >= 1 scan, got {accumulate}")
     if accumulate == 1:
-        return _single_scan_sequence(source, reference, topic, sim_preset, seed, sim_overrides, sensor, step)
+        return _single_scan_sequence(source, reference, topic, sim_preset, seed, sim_overrides, sensor, step, workers)
     # A simulated drive renders every sweep and the merge keeps every step-th; other sources refuse --step themselves.
-    base = _single_scan_sequence(source, reference, topic, sim_preset, seed, sim_overrides, sensor, 1 if sim_preset is not None else step)
+    base = _single_scan_sequence(source, reference, topic, sim_preset, seed, sim_overrides, sensor, 1 if sim_preset is not None else step, workers)
     return MergedScanSequence(base, accumulate, step)
 
 
-def _single_scan_sequence(source, reference, topic, sim_preset, seed, sim_overrides, sensor, step):
+def _single_scan_sequence(source, reference, topic, sim_preset, seed, sim_overrides, sensor, step, workers):
     """:func:`evaluation_sequence`'s input, one scan per frame."""
     from salsa_core.train.bag_data import reference_bag_sequence
     from salsa_core.train.datasets import KittiScanSequence, PcdFolderSequence
@@ -459,10 +464,12 @@ def _single_scan_sequence(source, reference, topic, sim_preset, seed, sim_overri
     if sim_preset is not None:
         if reference is not None:
             raise CommandError("--reference is for bags; a simulated drive has its own ground truth")
+        from salsa_core.sim.render_pool import RenderPool
         from salsa_core.train.sim_data import simulated_sequence
 
         name = f"sim_{sim_preset}" + (f"_{sensor}" if sensor else "") + (f"_seed{seed}" if seed is not None else "")
-        return simulated_sequence(simulation_config(sim_preset, seed, sim_overrides, sensor), name, name, step)
+        with RenderPool(workers) as pool:
+            return simulated_sequence(simulation_config(sim_preset, seed, sim_overrides, sensor), name, name, step, pool=pool)
     if seed is not None or sim_overrides or sensor is not None or step != 1:
         raise CommandError("--seed, --sensor, --step and --set apply to --sim-preset only")
     source = Path(source)

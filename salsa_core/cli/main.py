@@ -38,6 +38,9 @@ def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="debug log
     _setup_logging(verbose)
 
 
+_WORKERS_HELP = "processes that render the simulated scans (0 = one per CPU core; 1 = render in this process); the scans are the same whatever the number"
+
+
 @app.command()
 def simulate(
     out: Path = typer.Option(..., "--out", help="output folder (bag, ground_truth.tum, revisits.csv)"),
@@ -48,11 +51,12 @@ def simulate(
     overrides: Optional[List[str]] = typer.Option(
         None, "--set", metavar="KEY=VALUE", help="override a SimulationConfig field, dotted keys, YAML values (repeatable), e.g. --set max_scans=50 --set sensor.columns=256"
     ),
+    workers: int = typer.Option(0, min=0, help=_WORKERS_HELP),
 ) -> None:
     """Simulate a LiDAR drive and write it as a ROS 2 bag with ground truth."""
     from salsa_core.cli.commands import parse_overrides, run_simulate
 
-    _guard(lambda: run_simulate(out, preset, seed, storage, parse_overrides(overrides), sensor))
+    _guard(lambda: run_simulate(out, preset, seed, storage, parse_overrides(overrides), sensor, workers))
 
 
 @app.command()
@@ -88,11 +92,12 @@ def demo(
     out: Path = typer.Option(Path("runs/demo"), "--out", help="output folder"),
     descriptor: Optional[str] = typer.Option(None, help="override the descriptor: scan_context or salsa"),
     seed: Optional[int] = typer.Option(None, help="simulation seed (default: the demo preset's)"),
+    workers: int = typer.Option(0, min=0, help=_WORKERS_HELP),
 ) -> None:
     """Simulate the built-in drive with revisits, replay it, evaluate it, print a summary."""
     from salsa_core.cli.commands import print_summary, run_demo
 
-    summary = _guard(lambda: run_demo(out, descriptor, seed))
+    summary = _guard(lambda: run_demo(out, descriptor, seed, workers))
     print_summary(summary, out)
 
 
@@ -111,6 +116,7 @@ def evaluate(
     overrides: Optional[List[str]] = typer.Option(None, "--set", metavar="KEY=VALUE", help="SimulationConfig override for --sim-preset (repeatable)"),
     sensor: Optional[str] = typer.Option(None, help="sensor preset of --sim-preset (vlp16, hdl32, hdl64, os1_64, os1_128, livox_avia); default the preset's"),
     step: int = typer.Option(1, min=1, help="--sim-preset: render every step-th sweep"),
+    workers: int = typer.Option(0, min=0, help="--sim-preset: " + _WORKERS_HELP),
     accumulate: int = typer.Option(1, min=1, help="merge each evaluated scan with the N-1 scans before it through the reference poses, as keyframes.accumulate_scans does in the pipeline (scans; 4 for Livox-style sensors)"),
     descriptors: Optional[List[Descriptor]] = typer.Option(None, "--descriptor", help="descriptor to evaluate (repeatable; default both)"),
     config: Optional[Path] = typer.Option(None, help="pipeline YAML: descriptor settings (salsa.checkpoint, scan_context.*, spectral_gv.*)"),
@@ -125,7 +131,7 @@ def evaluate(
     from salsa_core.cli.commands import evaluation_sequence, parse_overrides, run_evaluate
 
     names = [d.value for d in descriptors] if descriptors else [d.value for d in Descriptor]
-    sequence = _guard(lambda: evaluation_sequence(source, reference, topic, sim_preset, seed, parse_overrides(overrides), sensor, step, accumulate))
+    sequence = _guard(lambda: evaluation_sequence(source, reference, topic, sim_preset, seed, parse_overrides(overrides), sensor, step, accumulate, workers))
     _guard(lambda: run_evaluate(sequence, list(dict.fromkeys(names)), config, checkpoint, rerank, map_duration, exclusion, out, verify=verify))
 
 

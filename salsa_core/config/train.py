@@ -167,7 +167,7 @@ class DataSourceConfig(Section):
         return self
 
 
-RESUMABLE_CHANGES = ("device", "num_threads", "checkpoint_every_subsets", "keep_checkpoints", "progress", "distributed_backend", "whitening")
+RESUMABLE_CHANGES = ("device", "num_threads", "render_workers", "checkpoint_every_subsets", "keep_checkpoints", "progress", "distributed_backend", "whitening")
 """TrainConfig fields a resumed run may change: where and how it runs, and the whitening that
 ``salsa fit-pca`` reads after it. The others make up its recipe."""
 
@@ -184,6 +184,12 @@ class TrainConfig(Section):
     seed: int = Field(0, ge=0, le=2**31 - 1, description="seed of every random choice (shuffling, mining samples, augmentation)")
     device: str = Field("cpu", pattern=r"^(cpu|cuda(:\d+)?)$", description="torch device; under torchrun each process uses cuda:LOCAL_RANK")
     num_threads: int | None = Field(None, ge=1, le=256, description="torch CPU threads per process; None = torch default")
+    render_workers: int = Field(
+        0,
+        ge=0,
+        le=256,
+        description="processes that render the simulated drives of data (0 = one per CPU core; 1 = none, the training process renders them; the clouds are the same whatever the number; under torchrun each process renders the whole recipe)",
+    )
     checkpoint_every_subsets: int = Field(1, ge=1, le=1_000_000, description="write a resumable checkpoint after this many mined subsets")
     keep_checkpoints: int = Field(3, ge=1, le=1000, description="periodic checkpoints kept on disk (the final one is always kept)")
     progress: bool = Field(True, description="show a tqdm progress bar with the running losses (rank 0 only)")

@@ -22,6 +22,7 @@ from salsa_core.io.rosbag import BagStorage, BagWriter
 from salsa_core.io.trajectory import StampedPose, write_tum
 from salsa_core.sim.config import SimulationConfig
 from salsa_core.sim.corridor import build_corridor
+from salsa_core.sim.render_pool import render_scans
 from salsa_core.sim.scanner import render_scan
 from salsa_core.sim.scene import Scene
 from salsa_core.sim.sensors import Sensor, make_sensor
@@ -162,7 +163,9 @@ def write_revisits_csv(path: str | Path, revisits: Revisits, stamps: np.ndarray)
     return path
 
 
-def write_sequence(sequence: SimulatedSequence, out_dir: str | Path, storage: BagStorage = "mcap", overwrite: bool = False, time_field: str = "t") -> SequenceFiles:
+def write_sequence(
+    sequence: SimulatedSequence, out_dir: str | Path, storage: BagStorage = "mcap", overwrite: bool = False, time_field: str = "t", workers: int = 1
+) -> SequenceFiles:
     """Render every scan into ``out_dir``/bag and write the ground truth beside it.
 
     Args:
@@ -171,6 +174,8 @@ def write_sequence(sequence: SimulatedSequence, out_dir: str | Path, storage: Ba
         storage: ``mcap`` or ``sqlite3``.
         overwrite: replace an existing bag there.
         time_field: per-point time field of the PointCloud2 (see ``encode_pointcloud2``).
+        workers: render processes (0 = one per CPU core; see ``salsa_core.sim.render_pool``); the
+            bag is the same whatever their number.
 
     Returns:
         The paths written.
@@ -179,7 +184,7 @@ def write_sequence(sequence: SimulatedSequence, out_dir: str | Path, storage: Ba
     out.mkdir(parents=True, exist_ok=True)
     config = sequence.config
     with BagWriter(out / "bag", storage=storage, overwrite=overwrite) as bag:
-        for index, cloud in enumerate(sequence.clouds()):
+        for index, cloud in enumerate(render_scans(sequence, range(len(sequence)), workers)):
             bag.write_pointcloud(POINTS_TOPIC, cloud, time_field=time_field)
             bag.write_odometry(GROUND_TRUTH_TOPIC, cloud.stamp, sequence.poses[index], config.world_frame_id, config.frame_id)
             if (index + 1) % 100 == 0:
@@ -194,6 +199,7 @@ def write_sequence(sequence: SimulatedSequence, out_dir: str | Path, storage: Ba
     return files
 
 
-def simulate_to_bag(config: SimulationConfig, out_dir: str | Path, storage: BagStorage = "mcap", overwrite: bool = False) -> SequenceFiles:
-    """The whole job of ``salsa simulate``: simulate ``config`` and write it to ``out_dir``."""
-    return write_sequence(simulate_sequence(config), out_dir, storage=storage, overwrite=overwrite)
+def simulate_to_bag(config: SimulationConfig, out_dir: str | Path, storage: BagStorage = "mcap", overwrite: bool = False, workers: int = 1) -> SequenceFiles:
+    """The whole job of ``salsa simulate``: simulate ``config`` and write it to ``out_dir`` (see
+    :func:`write_sequence`)."""
+    return write_sequence(simulate_sequence(config), out_dir, storage=storage, overwrite=overwrite, workers=workers)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from salsa_core.config.odometry import OdometryConfig
 from salsa_core.config.train import DataSourceConfig, TrainConfig
+from salsa_core.sim.render_pool import RenderPool
 from salsa_core.stopping import StopRequest
 from salsa_core.train.bag_data import reference_bag_sequence, weak_label_bag_sequence, weak_label_triplets
 from salsa_core.train.datasets import KittiScanSequence, MergedScanSequence, ScanSequence, TrainingSet
@@ -16,16 +17,17 @@ from salsa_core.train.trainer import TrainResult, train
 logger = logging.getLogger(__name__)
 
 
-def load_source(source: DataSourceConfig, odometry: OdometryConfig) -> ScanSequence:
-    """One sequence of the recipe (bags are read into memory; weak labels run KISS-ICP), its
-    clouds merged over ``source.accumulate`` scans when that is above 1."""
+def load_source(source: DataSourceConfig, odometry: OdometryConfig, pool: RenderPool | None = None) -> ScanSequence:
+    """One sequence of the recipe (bags are read into memory; weak labels run KISS-ICP; simulated
+    drives are rendered by ``pool``, None = this process), its clouds merged over
+    ``source.accumulate`` scans when that is above 1."""
     if source.accumulate == 1:
-        return _single_scans(source, odometry, source.step)
+        return _single_scans(source, odometry, source.step, pool)
     step = source.step if source.kind == "sim" else 1
-    return MergedScanSequence(_single_scans(source, odometry, 1), source.accumulate, step)
+    return MergedScanSequence(_single_scans(source, odometry, 1, pool), source.accumulate, step)
 
 
-def _single_scans(source: DataSourceConfig, odometry: OdometryConfig, step: int) -> ScanSequence:
+def _single_scans(source: DataSourceConfig, odometry: OdometryConfig, step: int, pool: RenderPool | None) -> ScanSequence:
     if source.kind == "kitti":
         return KittiScanSequence(source.path, name=source.name, place=source.place)
     if source.kind == "bag":
@@ -33,7 +35,7 @@ def _single_scans(source: DataSourceConfig, odometry: OdometryConfig, step: int)
     if source.kind == "sim":
         config = simulation_for(source.preset, source.seed, source.sensor, source.overrides)
         name = source.name or f"sim_{source.preset}_{source.sensor or 'preset'}_seed{source.seed}"
-        return simulated_sequence(config, name, source.place, step)
+        return simulated_sequence(config, name, source.place, step, pool=pool)
     return weak_label_bag_sequence(source.path, odometry, source.topic, source.name, source.max_points)
 
 
@@ -53,7 +55,8 @@ def build_training_set(config: TrainConfig, odometry: OdometryConfig | None = No
     if not config.data:
         raise ValueError("the training config lists no data; add entries under 'data:' (kind kitti, bag, bag_weak or sim)")
     odometry = odometry or OdometryConfig()
-    sequences = [load_source(source, odometry) for source in config.data]
+    with RenderPool(config.render_workers) as pool:
+        sequences = [load_source(source, odometry, pool) for source in config.data]
     for sequence in sequences:
         logger.info("training sequence %s (place %s): %d scans", sequence.name, sequence.place, len(sequence))
     return TrainingSet(sequences)
