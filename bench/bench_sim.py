@@ -5,7 +5,7 @@ Ouster-like sweep and a 10k-point rosette frame for comparison; then a stretch o
 drive rendered by one process and by one worker process per core (salsa_core.sim.render_pool,
 what `salsa simulate`, `salsa demo`, `salsa evaluate --sim-preset` and training use).
 
-Run:  .venv/bin/python bench/bench_sim.py [--scans 15] [--world-seed 0] [--drive-scans 300]
+Run:  .venv/bin/python bench/bench_sim.py [--scans 15] [--world-seed 0] [--drive-scans 1800]
 
 Wall time is what a caller waits; process CPU time is the better guide when other processes share
 the two cores (both are printed, with the load average).
@@ -42,7 +42,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scans", type=int, default=15, help="sweeps timed per sensor")
     parser.add_argument("--world-seed", type=int, default=0)
-    parser.add_argument("--drive-scans", type=int, default=300, help="demo-drive sweeps rendered by one process and by the worker pool (0 = skip)")
+    parser.add_argument("--drive-scans", type=int, default=1800, help="demo-drive sweeps rendered by one process and by the worker pool (0 = skip)")
     args = parser.parse_args()
 
     config = SimulationConfig(world_seed=args.world_seed)

@@ -7,8 +7,9 @@ import pytest
 from salsa_core.io.rosbag import read_pointclouds
 from salsa_core.sim import simulate_sequence, simulation_preset, write_sequence
 from salsa_core.sim import render_pool
-from salsa_core.sim.render_pool import RenderPool, available_cpus, resolve_workers, worker_count
+from salsa_core.sim.render_pool import RenderPool
 from salsa_core.train.sim_data import simulated_sequence
+from salsa_core.workers import spawn_pool
 
 SMALL = {
     "city": {"blocks_x": 2, "blocks_y": 2, "block_min_m": 45.0, "block_max_m": 55.0, "scenery_ring": False},
@@ -35,12 +36,11 @@ def _assert_same_scans(a, b):
 def test_workers_render_the_same_scans_in_the_asked_order(small, monkeypatch):
     pools = []
 
-    class CountedPool(render_pool.ProcessPoolExecutor):
-        def __init__(self, *args, **kwargs):
-            pools.append(args[0])
-            super().__init__(*args, **kwargs)
+    def counted_pool(workers):
+        pools.append(workers)
+        return spawn_pool(workers)
 
-    monkeypatch.setattr(render_pool, "ProcessPoolExecutor", CountedPool)
+    monkeypatch.setattr(render_pool, "spawn_pool", counted_pool)
     order = [7, 0, 3, 3, 8, 1, 5]
     with RenderPool(2, min_scans_per_worker=1) as pool:
         _assert_same_scans(list(pool.render(small, order)), [small.scan(index) for index in order])
@@ -81,12 +81,6 @@ def test_a_training_sequence_rendered_by_workers_is_the_same(pool_for_few_scans)
     np.testing.assert_array_equal(serial.poses, pooled.poses)
 
 
-def test_worker_count_follows_the_request_and_the_work():
-    assert resolve_workers(0) == available_cpus() and resolve_workers(3) == 3
+def test_negative_workers_are_refused():
     with pytest.raises(ValueError, match="0 \\(one per CPU core\\)"):
         RenderPool(-1)
-    assert worker_count(1, 10_000) == 1
-    assert worker_count(3, 10_000) == 3
-    assert worker_count(8, 120) == 2  # 50 scans per worker at least
-    assert worker_count(8, 49) == 1
-    assert worker_count(8, 5, min_scans_per_worker=1) == 5

@@ -488,9 +488,10 @@ def _single_scan_sequence(source, reference, topic, sim_preset, seed, sim_overri
     return reference_bag_sequence(source, reference, topic)
 
 
-def _descriptors(sequence, extractor, salsa: bool, keep_local: bool) -> list:
+def _descriptors(sequence, extractor, salsa: bool, keep_local: bool, workers: int = 1) -> list:
     """Per scan: a PlaceDescriptor; for SALSA without ``keep_local`` only its global descriptors
-    (local features of a whole sequence take a lot of memory; only re-ranking needs them)."""
+    (local features of a whole sequence take a lot of memory; only re-ranking needs them), computed
+    by up to ``workers`` processes (0 = one per CPU core)."""
     from tqdm import tqdm
 
     count = len(sequence)
@@ -501,9 +502,11 @@ def _descriptors(sequence, extractor, salsa: bool, keep_local: bool) -> list:
                 described.append(extractor.compute(sequence.load(index)))
                 bar.update(1)
             return described
-        for start in range(0, count, DESCRIPTOR_BATCH):
-            batch = extractor.compute_batch([sequence.load(i) for i in range(start, min(count, start + DESCRIPTOR_BATCH))])
-            described += batch if keep_local else [d.without_local_features() for d in batch]
+        from salsa_core.descriptor.describe_pool import describe_batches
+
+        batches = ([sequence.load(i) for i in range(start, min(count, start + DESCRIPTOR_BATCH))] for start in range(0, count, DESCRIPTOR_BATCH))
+        for batch in describe_batches(extractor, batches, count, workers, keep_local):
+            described += batch
             bar.update(len(batch))
         return described
 
@@ -531,8 +534,10 @@ def run_evaluate(
     exclusion_s: float,
     out: Path | None,
     verify: bool = False,
+    workers: int = 1,
 ) -> dict:
-    """Recall@1/5 at 5 and 20 m, MRR and F1max of each descriptor on ``sequence``; prints the
+    """Recall@1/5 at 5 and 20 m, MRR and F1max of each descriptor on ``sequence`` (SALSA's
+    descriptors computed by up to ``workers`` processes, 0 = one per CPU core); prints the
     table and, when ``out`` is given, writes ``out/retrieval.json``, ``out/retrieval.csv``,
     ``out/queries.csv`` (one row per query and descriptor), ``out/recall_curve.png`` and
     ``out/precision_recall.png``. With ``verify`` also the loops the pipeline's verifier
@@ -550,7 +555,7 @@ def run_evaluate(
     for name in descriptors:
         config = base.model_copy(update={"descriptor": name})
         extractor = make_extractor(config)
-        per_scan = _descriptors(sequence, extractor, salsa=name == "salsa", keep_local=rerank or verify)
+        per_scan = _descriptors(sequence, extractor, salsa=name == "salsa", keep_local=rerank or verify, workers=workers)
         if verify:
             verified.append(verify_map_queries(
                 per_scan, sequence, split_by_time(sequence.stamps, map_duration_s), make_verifier(config),

@@ -116,7 +116,9 @@ def evaluate(
     overrides: Optional[List[str]] = typer.Option(None, "--set", metavar="KEY=VALUE", help="SimulationConfig override for --sim-preset (repeatable)"),
     sensor: Optional[str] = typer.Option(None, help="sensor preset of --sim-preset (vlp16, hdl32, hdl64, os1_64, os1_128, livox_avia); default the preset's"),
     step: int = typer.Option(1, min=1, help="--sim-preset: render every step-th sweep"),
-    workers: int = typer.Option(0, min=0, help="--sim-preset: " + _WORKERS_HELP),
+    workers: int = typer.Option(
+        0, min=0, help="processes that render the --sim-preset scans and compute the SALSA descriptors (0 = one per CPU core; 1 = this process alone); the figures are the same whatever the number"
+    ),
     accumulate: int = typer.Option(1, min=1, help="merge each evaluated scan with the N-1 scans before it through the reference poses, as keyframes.accumulate_scans does in the pipeline (scans; 4 for Livox-style sensors)"),
     descriptors: Optional[List[Descriptor]] = typer.Option(None, "--descriptor", help="descriptor to evaluate (repeatable; default both)"),
     config: Optional[Path] = typer.Option(None, help="pipeline YAML: descriptor settings (salsa.checkpoint, scan_context.*, spectral_gv.*)"),
@@ -132,7 +134,7 @@ def evaluate(
 
     names = [d.value for d in descriptors] if descriptors else [d.value for d in Descriptor]
     sequence = _guard(lambda: evaluation_sequence(source, reference, topic, sim_preset, seed, parse_overrides(overrides), sensor, step, accumulate, workers))
-    _guard(lambda: run_evaluate(sequence, list(dict.fromkeys(names)), config, checkpoint, rerank, map_duration, exclusion, out, verify=verify))
+    _guard(lambda: run_evaluate(sequence, list(dict.fromkeys(names)), config, checkpoint, rerank, map_duration, exclusion, out, verify=verify, workers=workers))
 
 
 _BAG_HELP = "bag added to the config's data recipe (repeatable): weak labels from its own odometry, or with --reference a reference trajectory"
