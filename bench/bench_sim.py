@@ -23,7 +23,8 @@ import numpy as np
 
 from salsa_core.sim.config import NoiseConfig, SimulationConfig, sensor_preset, simulation_preset
 from salsa_core.sim.export import simulate_sequence
-from salsa_core.sim.render_pool import available_cpus, render_scans
+from salsa_core.sim.render_pool import render_scans
+from salsa_core.workers import available_cpus
 from salsa_core.sim.scanner import render_scan
 from salsa_core.sim.sensors import make_sensor
 from salsa_core.sim.trajectory import plan_city_route

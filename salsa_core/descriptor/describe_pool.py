@@ -21,7 +21,8 @@ from salsa_core.workers import ordered_map, resolve_workers, spawn_pool, worker_
 
 MIN_SCANS_PER_WORKER = 40
 """Scans (each) below which fewer workers are started, or none: a worker's start (torch and the
-weights, about 3 s on this project's CPU) costs about as much as describing 15 to 25 scans."""
+weights, 1.7 s on this project's CPU) costs about as much as describing 10 scans, a quarter of
+this share."""
 
 BATCHES_IN_FLIGHT_PER_WORKER = 2
 """Batches handed out per worker ahead of the one being yielded (the rest stay unread)."""

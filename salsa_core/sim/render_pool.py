@@ -22,8 +22,8 @@ if TYPE_CHECKING:
 
 MIN_SCANS_PER_WORKER = 50
 """Scans (each) below which a drive is rendered with fewer workers, or in the caller alone: a
-worker's start and world build (about 2 s on this project's CPU) cost about as much as
-rendering 50 to 80 sweeps of 16 beams."""
+worker's start and world build (2.5 s on this project's CPU) cost about as much as rendering 50
+to 100 sweeps of 16 beams."""
 
 CHUNKS_PER_WORKER = 4
 """A drive's scans are handed out in about this many chunks per worker (fewer, larger messages)."""
