@@ -109,6 +109,8 @@ def main() -> None:
     print(f"{source}, {args.threads} torch threads, median of {args.repeats} steps (one triplet = 3 clouds each)")
     for cap in args.max_voxels:
         bench(json.loads(args.model), cap or None, args.crop or None, args.repeats, training_set)
+    caps = " ".join(str(cap) for cap in args.max_voxels)
+    print(f"rerun: .venv/bin/python bench/bench_train.py --threads {args.threads} --repeats {args.repeats} --max-voxels {caps} --crop {args.crop} --model '{args.model}'")
 
 
 if __name__ == "__main__":
