@@ -25,14 +25,16 @@ MIN_SCANS_PER_WORKER = 50
 worker's start and world build (2.5 s on this project's CPU) cost about as much as rendering 50
 to 100 sweeps of 16 beams."""
 
-CHUNKS_PER_WORKER = 4
-"""A drive's scans are handed out in about this many chunks per worker (fewer, larger messages)."""
+SCANS_PER_CHUNK = 8
+"""Scans handed to a worker at a time: large enough that messages stay few, small enough that a
+Ctrl-C, which waits for the chunks being rendered, ends within about a second."""
 
 
 class RenderPool:
-    """Up to ``workers`` processes (0 = one per available core; 1 = none) that render the scans
-    of any number of drives; started at the first drive that is long enough (see
-    ``min_scans_per_worker``), stopped by :meth:`close` or at the end of a ``with`` block.
+    """``workers`` processes (0 = one per available core; 1 = none) that render the scans of any
+    number of drives: started at the first drive with ``min_scans_per_worker`` scans for two of
+    them (shorter drives are rendered in the caller), stopped by :meth:`close` or at the end of a
+    ``with`` block.
 
     Args:
         workers: the most worker processes.
@@ -67,7 +69,7 @@ class RenderPool:
         if self._executor is None:
             self._executor = spawn_pool(self.workers)
         render = functools.partial(_render, sequence.config, len(sequence))
-        yield from self._executor.map(render, indices, chunksize=max(1, len(indices) // (count * CHUNKS_PER_WORKER)))
+        yield from self._executor.map(render, indices, chunksize=SCANS_PER_CHUNK)
 
     def close(self) -> None:
         """Stop the workers (waiting for the scans they render now; the queued ones are dropped)."""
