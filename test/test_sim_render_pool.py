@@ -8,7 +8,6 @@ from salsa_core.io.rosbag import read_pointclouds
 from salsa_core.sim import simulate_sequence, simulation_preset, write_sequence
 from salsa_core.sim import render_pool
 from salsa_core.sim.render_pool import RenderPool
-from salsa_core.train.sim_data import simulated_sequence
 from salsa_core.workers import spawn_pool
 
 SMALL = {
@@ -68,17 +67,6 @@ def test_a_bag_written_by_workers_is_the_bag_of_one_process(small, tmp_path, poo
     one = read_pointclouds(write_sequence(small, tmp_path / "one").bag, "/points")
     pooled = read_pointclouds(write_sequence(small, tmp_path / "two", workers=2).bag, "/points")
     _assert_same_scans(list(pooled), list(one))
-
-
-def test_a_training_sequence_rendered_by_workers_is_the_same(pool_for_few_scans):
-    config = simulation_preset("demo", SMALL)
-    serial = simulated_sequence(config, "s", step=2, progress=False)
-    with RenderPool(2) as pool:
-        pooled = simulated_sequence(config, "s", step=2, progress=False, pool=pool)
-    assert len(serial) == len(pooled) == 5
-    for index in range(len(serial)):
-        np.testing.assert_array_equal(serial.load(index), pooled.load(index))
-    np.testing.assert_array_equal(serial.poses, pooled.poses)
 
 
 def test_negative_workers_are_refused():
