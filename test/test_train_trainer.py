@@ -165,7 +165,7 @@ def test_a_run_resumes_with_other_run_settings_to_the_same_weights(tmp_path):
     for later in periodic_checkpoints(run / "checkpoints")[1:]:
         later.unlink()
     moved = config.model_validate(
-        {**config.model_dump(mode="json"), "keep_checkpoints": 7, "checkpoint_every_subsets": 2, "whitening": {"method": "learned"}}
+        {**config.model_dump(mode="json"), "keep_checkpoints": 7, "checkpoint_every_subsets": 2, "render_workers": 3, "whitening": {"method": "learned"}}
     )
     resumed = train(moved, training_set, run, model=fresh())
     assert_same_weights(resumed, straight)
