@@ -23,12 +23,12 @@ import numpy as np
 
 from salsa_core.sim.config import NoiseConfig, SimulationConfig, sensor_preset, simulation_preset
 from salsa_core.sim.export import simulate_sequence
-from salsa_core.sim.render_pool import render_scans
-from salsa_core.workers import available_cpus
+from salsa_core.sim.render_pool import MIN_SCANS_PER_WORKER, render_scans
 from salsa_core.sim.scanner import render_scan
 from salsa_core.sim.sensors import make_sensor
 from salsa_core.sim.trajectory import plan_city_route
 from salsa_core.sim.world import build_city
+from salsa_core.workers import available_cpus
 
 COMMAND = ".venv/bin/python bench/bench_sim.py"
 
@@ -84,7 +84,7 @@ def _drive(scans: int) -> None:
     pooled, _, _ = _timed(lambda: sum(1 for _ in render_scans(sequence, indices, workers=workers)))
     print(
         f"demo drive, {len(indices)} sweeps: {one:.1f} s wall in one process, {pooled:.1f} s with {workers} worker processes "
-        f"(workers start only with at least 50 sweeps each): {one / pooled:.2f}x"
+        f"(workers start only with at least {MIN_SCANS_PER_WORKER} sweeps each): {one / pooled:.2f}x"
     )
 
 

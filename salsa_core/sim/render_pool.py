@@ -84,8 +84,8 @@ def render_scans(sequence: SimulatedSequence, indices: Iterable[int], workers: i
         yield from pool.render(sequence, indices)
 
 
-_drive: tuple[str, SimulatedSequence] | None = None
-"""In a worker: the drive it rendered last, with its config as JSON."""
+_drive: tuple[SimulationConfig, SimulatedSequence] | None = None
+"""In a worker: the drive it rendered last, with its config."""
 
 
 def _render(config: SimulationConfig, expected_scans: int, index: int) -> PointCloud:
@@ -93,9 +93,8 @@ def _render(config: SimulationConfig, expected_scans: int, index: int) -> PointC
     from salsa_core.sim.export import simulate_sequence
 
     global _drive
-    key = config.model_dump_json()
-    if _drive is None or _drive[0] != key:
-        _drive = (key, simulate_sequence(config))
+    if _drive is None or _drive[0] != config:
+        _drive = (config, simulate_sequence(config))
     sequence = _drive[1]
     if len(sequence) != expected_scans:
         raise RuntimeError(f"a render worker rebuilt {len(sequence)} scans from the drive's config where the caller has {expected_scans}")

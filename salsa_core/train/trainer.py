@@ -347,10 +347,11 @@ class _Trainer:
         return self._agreed(self.stop.reason() is not None)
 
     def _agreed(self, stopping: bool) -> str | None:
-        """Every process's say on ``stopping`` reduced: the reason when any of them stops, else None."""
+        """Every process's say on ``stopping`` reduced: the reason when any of them stops, else None
+        (called only with a ``stop``)."""
         if all_true(not stopping, self.context):
             return None
-        self.stopped = (self.stop.reason() if self.stop is not None else None) or "another process stopped"
+        self.stopped = self.stop.reason() or "another process stopped"
         return self.stopped
 
     def _interrupts_mining(self) -> bool:
