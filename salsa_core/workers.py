@@ -25,15 +25,21 @@ def available_cpus() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
+def local_processes() -> int:
+    """Processes that share this machine's cores under torchrun (its ``LOCAL_WORLD_SIZE``), else 1."""
+    return max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+
+
 def resolve_workers(requested: int) -> int:
-    """``requested`` worker processes, with 0 meaning one per available core.
+    """``requested`` worker processes, with 0 meaning one per available core, or under torchrun
+    one per core of this process's share (the cores divided by :func:`local_processes`, at least 1).
 
     Raises:
         ValueError: ``requested`` is negative.
     """
     if requested < 0:
         raise ValueError(f"workers must be 0 (one per CPU core) or more, got {requested}")
-    return available_cpus() if requested == 0 else requested
+    return max(1, available_cpus() // local_processes()) if requested == 0 else requested
 
 
 def worker_count(workers: int, items: int, min_items_per_worker: int) -> int:

@@ -112,6 +112,37 @@ def test_writer_refuses_to_overwrite_unless_asked(tmp_path):
     assert (keep / "data.txt").is_file()
 
 
+def test_an_interrupted_write_leaves_the_path_as_it_was(tmp_path):
+    path = _write_bag(tmp_path / "bag", "mcap", frames=2)
+    before = {f.name: f.read_bytes() for f in path.iterdir()}
+    with pytest.raises(KeyboardInterrupt):
+        with BagWriter(path, overwrite=True) as bag:
+            bag.write_odometry("/odom", 5.0, np.eye(4), "odom", "base")
+            assert bag.staging.is_dir() and bag_topics(path) != {"/odom": "nav_msgs/msg/Odometry"}
+            raise KeyboardInterrupt
+    assert {f.name: f.read_bytes() for f in path.iterdir()} == before
+    with pytest.raises(RuntimeError):
+        with BagWriter(tmp_path / "new"):
+            raise RuntimeError("render failed")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bag"]
+
+
+def test_a_killed_writers_staging_folder_is_cleared_but_foreign_files_are_kept(tmp_path):
+    path = tmp_path / "bag"
+    stale = tmp_path / ".bag.partial"
+    (stale / "bag").mkdir(parents=True)
+    (stale / "bag" / "bag.mcap").write_bytes(b"half a bag")
+    with BagWriter(path) as bag:
+        bag.write_odometry("/odom", 1.0, np.eye(4), "odom", "base")
+    assert not stale.exists() and (path / "bag.mcap").is_file() and count_messages(path, "/odom") == 1
+    stale.mkdir()
+    (stale / "notes.txt").write_text("mine")
+    with pytest.raises(BagError, match="not only an unfinished bag"):
+        with BagWriter(tmp_path / "bag", overwrite=True):
+            pass
+    assert (stale / "notes.txt").is_file() and count_messages(path, "/odom") == 1
+
+
 def test_writer_errors(tmp_path):
     with pytest.raises(BagError, match="storage 'zip'"):
         BagWriter(tmp_path / "b", storage="zip")

@@ -6,7 +6,8 @@ import torch
 
 from salsa_core.config.train import TrainConfig
 from salsa_core.descriptor.model import VoxelBatch
-from salsa_core.train.batches import describe_frames, prepare_cloud
+from salsa_core.train.batches import prepare_cloud
+from salsa_core.train.frame_descriptors import describe_frames
 from salsa_core.train.datasets import ArraySequence, TrainingSet
 from salsa_core.train.feature_cache import cache_local_features, cached_triplet_loss, describe_cached, draw_views
 from salsa_core.train.mining import Triplet

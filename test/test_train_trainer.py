@@ -165,11 +165,25 @@ def test_a_run_resumes_with_other_run_settings_to_the_same_weights(tmp_path):
     for later in periodic_checkpoints(run / "checkpoints")[1:]:
         later.unlink()
     moved = config.model_validate(
-        {**config.model_dump(mode="json"), "keep_checkpoints": 7, "checkpoint_every_subsets": 2, "render_workers": 3, "whitening": {"method": "learned"}}
+        {**config.model_dump(mode="json"), "keep_checkpoints": 7, "checkpoint_every_subsets": 2, "render_workers": 3, "describe_workers": 2, "whitening": {"method": "learned"}}
     )
     resumed = train(moved, training_set, run, model=fresh())
     assert_same_weights(resumed, straight)
     assert load_train_state(resumed.checkpoint).train_config["keep_checkpoints"] == 7
+
+
+def test_mining_by_worker_processes_trains_the_same_weights(tmp_path, monkeypatch):
+    from salsa_core.train import frame_descriptors
+
+    monkeypatch.setattr(frame_descriptors, "MIN_FRAMES_PER_WORKER", 4)
+    training_set = TrainingSet([toy_sequence(0, scans=16)])
+    fresh = copies_of(PointMlpModel)
+    results = [
+        train(tiny_config(optim={"epochs": 1}, triplets={"queries_per_subset": 8}, describe_workers=workers), training_set, tmp_path / str(workers), model=fresh())
+        for workers in (1, 2)
+    ]
+    assert results[0].trained_steps > 0
+    assert_same_weights(results[1], results[0])
 
 
 def test_no_positive_is_refused(tmp_path):

@@ -19,6 +19,16 @@ def test_worker_count_follows_the_request_and_the_work():
     assert worker_count(8, 5, 1) == 5
 
 
+def test_under_torchrun_each_process_takes_its_share_of_the_cores(monkeypatch):
+    monkeypatch.setattr("salsa_core.workers.available_cpus", lambda: 16)
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "4")
+    assert resolve_workers(0) == 4 and resolve_workers(3) == 3
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "32")
+    assert resolve_workers(0) == 1
+    monkeypatch.delenv("LOCAL_WORLD_SIZE")
+    assert resolve_workers(0) == 16
+
+
 class _Recorded:
     """A pool stand-in that runs each item when it is submitted and records the order."""
 

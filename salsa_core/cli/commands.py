@@ -377,8 +377,10 @@ def run_fit_pca(
     max_frames: int | None,
     batch_size: int,
     device: str | None,
+    workers: int = 1,
 ):
-    """Fit the PCA whitening of a training state or model checkpoint on training data; write ``out``."""
+    """Fit the PCA whitening of a training state or model checkpoint on training data (described by
+    up to ``workers`` processes on the CPU, 0 = one per core); write ``out``."""
     from salsa_core.train.pca import fit_pca
     from salsa_core.train.sources import build_training_set
 
@@ -396,7 +398,7 @@ def run_fit_pca(
     argv += ["--max-frames", max_frames] if max_frames else []
     fit = fit_pca(
         checkpoint, build_training_set(config), out, max_frames=max_frames, batch_size=batch_size, device=device or config.device,
-        command=_command_line(*argv), whitening=config.whitening,
+        command=_command_line(*argv), whitening=config.whitening, workers=workers,
     )
     pairs = f" and {fit.num_pairs} pairs of one place" if fit.method == "learned" else ""
     typer.echo(f"{fit.method} whitening {fit.in_dim} -> {fit.out_dim} fitted on {fit.num_descriptors} descriptors{pairs}; wrote {fit.checkpoint}")

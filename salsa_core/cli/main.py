@@ -38,7 +38,8 @@ def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="debug log
     _setup_logging(verbose)
 
 
-_WORKERS_HELP = "processes that render the simulated scans (0 = one per CPU core; 1 = render in this process); the scans are the same whatever the number"
+_RENDER_WORKERS_HELP = "processes that render the simulated scans (0 = one per CPU core; 1 = render in this process); the scans are the same whatever the number"
+_DESCRIBE_RENDER_WORKERS_HELP = "processes that describe the frames on the CPU (0 = one per CPU core; 1 = describe in this process); the descriptors are the same whatever the number"
 
 
 @app.command()
@@ -51,7 +52,7 @@ def simulate(
     overrides: Optional[List[str]] = typer.Option(
         None, "--set", metavar="KEY=VALUE", help="override a SimulationConfig field, dotted keys, YAML values (repeatable), e.g. --set max_scans=50 --set sensor.columns=256"
     ),
-    workers: int = typer.Option(0, min=0, help=_WORKERS_HELP),
+    workers: int = typer.Option(0, min=0, help=_RENDER_WORKERS_HELP),
 ) -> None:
     """Simulate a LiDAR drive and write it as a ROS 2 bag with ground truth."""
     from salsa_core.cli.commands import parse_overrides, run_simulate
@@ -92,7 +93,7 @@ def demo(
     out: Path = typer.Option(Path("runs/demo"), "--out", help="output folder"),
     descriptor: Optional[str] = typer.Option(None, help="override the descriptor: scan_context or salsa"),
     seed: Optional[int] = typer.Option(None, help="simulation seed (default: the demo preset's)"),
-    workers: int = typer.Option(0, min=0, help=_WORKERS_HELP),
+    workers: int = typer.Option(0, min=0, help=_RENDER_WORKERS_HELP),
 ) -> None:
     """Simulate the built-in drive with revisits, replay it, evaluate it, print a summary."""
     from salsa_core.cli.commands import print_summary, run_demo
@@ -198,11 +199,12 @@ def fit_pca(
     max_frames: Optional[int] = typer.Option(None, min=1, help="fit on a random subset of this many frames (default all)"),
     batch_size: int = typer.Option(16, min=1, help="clouds per forward pass"),
     device: Optional[str] = typer.Option(None, help="torch device (default: the config's)"),
+    workers: int = typer.Option(0, min=0, help=_DESCRIBE_RENDER_WORKERS_HELP),
 ) -> None:
     """Fit the PCA whitening of a trained model on its training descriptors and store it in a checkpoint."""
     from salsa_core.cli.commands import run_fit_pca
 
-    _guard(lambda: run_fit_pca(checkpoint, config, out, bags or [], references or [], topic, max_frames, batch_size, device))
+    _guard(lambda: run_fit_pca(checkpoint, config, out, bags or [], references or [], topic, max_frames, batch_size, device, workers))
 
 
 @app.command("export-weights")

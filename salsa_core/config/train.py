@@ -167,7 +167,7 @@ class DataSourceConfig(Section):
         return self
 
 
-RESUMABLE_CHANGES = ("device", "num_threads", "render_workers", "checkpoint_every_subsets", "keep_checkpoints", "progress", "distributed_backend", "whitening")
+RESUMABLE_CHANGES = ("device", "num_threads", "render_workers", "describe_workers", "checkpoint_every_subsets", "keep_checkpoints", "progress", "distributed_backend", "whitening")
 """TrainConfig fields a resumed run may change: where and how it runs, and the whitening that
 ``salsa fit-pca`` reads after it. The others make up its recipe."""
 
@@ -188,7 +188,13 @@ class TrainConfig(Section):
         0,
         ge=0,
         le=256,
-        description="processes that render the simulated drives of data (0 = one per CPU core; 1 = none, the training process renders them; the clouds are the same whatever the number; under torchrun each process renders the whole recipe)",
+        description="processes that render the simulated drives of data (0 = one per CPU core; 1 = none, the training process renders them; the clouds are the same whatever the number; under torchrun each process renders the whole recipe, 0 = one per core of its share of the node's cores)",
+    )
+    describe_workers: int = Field(
+        0,
+        ge=0,
+        le=256,
+        description="processes that describe the frames of each mining pass on the CPU (0 = one per CPU core; 1 = none, the training process describes them; the descriptors are the same whatever the number; under torchrun per process, 0 = one per core of its share of the node's cores; unused on CUDA and with frozen_backbone)",
     )
     checkpoint_every_subsets: int = Field(1, ge=1, le=1_000_000, description="write a resumable checkpoint after this many mined subsets")
     keep_checkpoints: int = Field(3, ge=1, le=1000, description="periodic checkpoints kept on disk (the final one is always kept)")

@@ -139,11 +139,16 @@ def read_odometry(path: str | Path, topic: str) -> list[StampedPose]:
 class BagWriter:
     """Write a ROS 2 bag; use as a context manager.
 
+    The bag is written into a hidden folder beside ``path`` (``.NAME.partial``) and moved to
+    ``path`` only when the ``with`` block ends without an exception. One that raises (Ctrl-C
+    included) removes what was written and leaves ``path`` as it was, an existing bag there
+    included.
+
     Args:
         path: the bag folder to create.
         storage: ``mcap`` or ``sqlite3``.
-        overwrite: replace an existing bag at ``path`` (only a folder holding metadata.yaml is
-            ever removed).
+        overwrite: replace an existing bag at ``path`` once the new one is complete (only a folder
+            holding metadata.yaml is ever removed).
 
     Example:
         with BagWriter("out_bag") as bag:
@@ -157,6 +162,7 @@ class BagWriter:
         self.path = Path(path)
         self.storage = storage
         self.overwrite = overwrite
+        self.staging = self.path.parent / f".{self.path.name}.partial"
         self._writer: Writer | None = None
         self._connections: dict[str, Connection] = {}
 
@@ -166,17 +172,45 @@ class BagWriter:
                 raise BagError(f"{self.path} exists; pass overwrite=True to replace it or choose another path")
             if not (self.path / "metadata.yaml").is_file():
                 raise BagError(f"{self.path} exists and is not a bag (no metadata.yaml); refusing to delete it")
-            shutil.rmtree(self.path)
-        self._writer = Writer(self.path, version=Writer.VERSION_LATEST, storage_plugin=_STORAGE_PLUGINS[self.storage])
+        self._clear_staging()
+        self.staging.mkdir()
+        self._writer = Writer(self.staging / self.path.name, version=Writer.VERSION_LATEST, storage_plugin=_STORAGE_PLUGINS[self.storage])
         self._writer.open()
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
-        if self._writer is not None:
-            self._writer.close()
-            self._writer = None
-            logger.info("wrote bag %s (%s): topics %s", self.path, self.storage, sorted(self._connections))
+        writer, self._writer = self._writer, None
+        topics = sorted(self._connections)
         self._connections.clear()
+        if writer is None:
+            return
+        try:
+            writer.close()
+            if exc_type is None:
+                self._move_into_place()
+        finally:
+            shutil.rmtree(self.staging, ignore_errors=True)
+        if exc_type is None:
+            logger.info("wrote bag %s (%s): topics %s", self.path, self.storage, topics)
+        else:
+            left = "the bag already there is kept" if self.path.exists() else "nothing is left there"
+            logger.warning("bag %s not written (%s): %s", self.path, exc_type.__name__, left)
+
+    def _move_into_place(self) -> None:
+        """The finished bag from the staging folder to ``path``, replacing the bag there (checked on entry)."""
+        if self.path.exists():
+            shutil.rmtree(self.path)
+        (self.staging / self.path.name).rename(self.path)
+        self.staging.rmdir()
+
+    def _clear_staging(self) -> None:
+        """Remove the staging folder a killed writer left (it holds at most the bag folder)."""
+        if not self.staging.exists():
+            return
+        left = sorted(child.name for child in self.staging.iterdir())
+        if left not in ([], [self.path.name]):
+            raise BagError(f"{self.staging} holds {left}, not only an unfinished bag; move them away or delete the folder")
+        shutil.rmtree(self.staging)
 
     def write_message(self, topic: str, msgtype: str, msg: Any, stamp: float) -> None:
         """Serialise ``msg`` (a Jazzy typestore object of ``msgtype``) on ``topic`` at bag time ``stamp`` (s)."""

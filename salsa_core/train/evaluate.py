@@ -28,7 +28,7 @@ from salsa_core.eval.retrieval import (
     split_by_time,
 )
 from salsa_core.eval.text_table import text_table
-from salsa_core.train.batches import describe_frames
+from salsa_core.train.frame_descriptors import describe_frames
 from salsa_core.train.datasets import ScanSequence, TrainingSet
 from salsa_core.types import PlaceDescriptor
 from salsa_core.verification.salsa_verifier import score_through_views

@@ -13,7 +13,7 @@ from torch import nn
 
 from salsa_core.config.train import TrainConfig, TrainPreprocessConfig, WhiteningConfig
 from salsa_core.descriptor.checkpoint import STORED_DTYPES, save_checkpoint, to_stored_precision
-from salsa_core.train.batches import describe_frames
+from salsa_core.train.frame_descriptors import describe_frames
 from salsa_core.train.checkpoint import chain_commands, is_train_state, load_model_weights, load_trained_model, save_train_state
 from salsa_core.train.datasets import TrainingSet
 
@@ -76,6 +76,7 @@ def fit_model_pca(
     device: torch.device | str = "cpu",
     seed: int = 0,
     whitening: WhiteningConfig = WhiteningConfig(),
+    workers: int = 1,
 ) -> PcaFit:
     """Describe training frames (no augmentation) and fit ``model.pca`` on them, in place.
 
@@ -88,9 +89,12 @@ def fit_model_pca(
         device: where the forward passes run.
         seed: seed of the frame subset.
         whitening: PCA whitening, or the learned one on :func:`whitening_pairs` of the frames.
+        workers: processes that describe the frames on the CPU (0 = one per core; see
+            :func:`~salsa_core.train.frame_descriptors.describe_frames`).
 
     Raises:
-        ValueError: fewer frames than the PCA output size + 1, or no pair for the learned whitening.
+        ValueError: fewer frames than the PCA output size + 1, no pair for the learned whitening,
+            or negative ``workers``.
     """
     frames = np.arange(len(training_set))
     if max_frames is not None and max_frames < len(frames):
@@ -107,7 +111,7 @@ def fit_model_pca(
                 f"{whitening.min_pair_time_gap_s:g} s apart; add data with revisits or set whitening.method: pca"
             )
     model.to(device)
-    descriptors = describe_frames(model, training_set, frames, preprocess, batch_size, device, progress="PCA descriptors")
+    descriptors = describe_frames(model, training_set, frames, preprocess, batch_size, device, progress="PCA descriptors", workers=workers)
     if pairs is None:
         model.pca.fit(descriptors)
     else:
@@ -126,8 +130,10 @@ def fit_pca(
     device: str = "cpu",
     command: str = "",
     whitening: WhiteningConfig = WhiteningConfig(),
+    workers: int = 1,
 ) -> PcaFit:
-    """Load a trained model, fit its whitening on ``training_set``, write the result to ``out``.
+    """Load a trained model, fit its whitening on ``training_set`` (described by up to ``workers``
+    processes, see :func:`fit_model_pca`), write the result to ``out``.
 
     ``checkpoint`` is a training state or a model checkpoint (e.g. the shipped weights, refitted
     on the user's own sensor data without training). A training state gives a training state like
@@ -141,20 +147,20 @@ def fit_pca(
         ValueError: too few frames, or no pair for the learned whitening.
     """
     if not is_train_state(checkpoint):
-        return _fit_model_checkpoint_pca(checkpoint, training_set, out, max_frames, batch_size, device, command, whitening)
+        return _fit_model_checkpoint_pca(checkpoint, training_set, out, max_frames, batch_size, device, command, whitening, workers)
     model, state = load_trained_model(checkpoint)
     preprocess = TrainConfig.model_validate(state.train_config).preprocess
-    fit = fit_model_pca(model, training_set, preprocess, max_frames, batch_size, device, whitening=whitening)
+    fit = fit_model_pca(model, training_set, preprocess, max_frames, batch_size, device, whitening=whitening, workers=workers)
     metadata = {**state.metadata, "pca": fit.record(training_set, command)}
     written = save_train_state(out, replace(state, model_state={k: v.cpu() for k, v in model.state_dict().items()}, metadata=metadata))
     return replace(fit, checkpoint=written)
 
 
-def _fit_model_checkpoint_pca(checkpoint, training_set, out, max_frames, batch_size, device, command, whitening) -> PcaFit:
+def _fit_model_checkpoint_pca(checkpoint, training_set, out, max_frames, batch_size, device, command, whitening, workers) -> PcaFit:
     """:func:`fit_pca` of a model checkpoint."""
     loaded = load_model_weights(checkpoint)
     preprocess = TrainPreprocessConfig.model_validate(loaded.metadata.preprocess)
-    fit = fit_model_pca(loaded.model, training_set, preprocess, max_frames, batch_size, device, whitening=whitening)
+    fit = fit_model_pca(loaded.model, training_set, preprocess, max_frames, batch_size, device, whitening=whitening, workers=workers)
     metadata = replace(
         loaded.metadata,
         command=chain_commands(loaded.metadata.command, command),

@@ -40,7 +40,8 @@ from salsa_core.config.train import RESUMABLE_CHANGES, TrainConfig, training_rec
 from salsa_core.descriptor.checkpoint import load_checkpoint, load_weights
 from salsa_core.descriptor.model import SalsaModelConfig, build_model
 from salsa_core.stopping import StopRequest
-from salsa_core.train.batches import DescriptionInterrupted, TripletBatch, build_triplet_batch, describe_frames
+from salsa_core.train.batches import TripletBatch, build_triplet_batch
+from salsa_core.train.frame_descriptors import DescriptionInterrupted, describe_frames
 from salsa_core.train.checkpoint import (
     SubsetResume,
     TrainProgress,
@@ -392,7 +393,7 @@ class _Trainer:
         label = "mine" if self.config.progress and self.context.is_main else None
         return describe_frames(
             self.model, self.training_set, frames, self.config.preprocess, batch_size, self.context.device,
-            progress=label, interrupted=self._interrupts_mining,
+            progress=label, interrupted=self._interrupts_mining, workers=self.config.describe_workers,
         )
 
     def _losses(self, batch: list[Triplet], rng: np.random.Generator, generator: torch.Generator) -> tuple[torch.Tensor, StepLosses] | None:

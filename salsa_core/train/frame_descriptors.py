@@ -1,0 +1,175 @@
+"""Global descriptors of training frames, for hard negative mining and the whitening fit, described
+in this process or by worker processes.
+
+A worker holds a copy of the caller's model as it is at the call (its weights pickled once per
+worker start) in eval mode, and describes whole batches of clouds as the caller hands them out,
+so every descriptor is the one the caller's model gives for that batch. CPU only: a model on CUDA
+describes every batch in the caller's process. See salsa_core.workers for how the workers start.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import pickle
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from salsa_core.config.train import TrainPreprocessConfig
+from salsa_core.descriptor.model import VoxelBatch
+from salsa_core.train.batches import prepare_cloud
+from salsa_core.train.datasets import TrainingSet
+from salsa_core.workers import ordered_map, resolve_workers, spawn_pool, worker_count
+
+logger = logging.getLogger(__name__)
+
+MIN_FRAMES_PER_WORKER = 40
+"""Frames (each) below which fewer workers are started, or none: a worker's start (torch and the
+model) costs about as much as describing 10 frames (salsa_core.descriptor.describe_pool measured
+1.7 s for the pipeline's extractor), a quarter of this share."""
+
+BATCHES_IN_FLIGHT_PER_WORKER = 2
+"""Batches handed out per worker ahead of the one being yielded (the rest stay unread)."""
+
+_model: nn.Module | None = None
+"""In a worker: its copy of the caller's model."""
+
+
+class DescriptionInterrupted(Exception):
+    """:func:`describe_frames` was asked to stop before its last frame."""
+
+
+@dataclass(frozen=True)
+class DescribedBatch:
+    """The global descriptors of one batch of clouds.
+
+    Attributes:
+        present: positions in the batch of the clouds that have a voxel after preprocessing.
+        descriptors: (len(present), D) float32 descriptors of those clouds, in that order (CPU).
+    """
+
+    present: tuple[int, ...]
+    descriptors: torch.Tensor
+
+
+@torch.no_grad()
+def describe_clouds(
+    model: nn.Module, clouds: Sequence[np.ndarray], preprocess: TrainPreprocessConfig, device: torch.device | str, whitened: bool
+) -> DescribedBatch:
+    """Preprocess (``prepare_cloud``) and describe one batch of (N, 3+) sensor-frame clouds (m) with
+    ``model`` (SalsaModel interface: VoxelBatch -> SalsaOutput) as it is (the caller sets eval mode): raw (pre-PCA) or whitened global descriptors."""
+    voxelized = [prepare_cloud(points, preprocess) for points in clouds]
+    present = tuple(i for i, cloud in enumerate(voxelized) if len(cloud))
+    if not present:
+        return DescribedBatch(present, torch.zeros((0, 0)))
+    output = model(VoxelBatch.from_clouds([voxelized[i] for i in present], device))
+    return DescribedBatch(present, (output.global_descriptor if whitened else output.raw_global).float().cpu())
+
+
+def describe_frames(
+    model: nn.Module,
+    training_set: TrainingSet,
+    frames: np.ndarray,
+    preprocess: TrainPreprocessConfig,
+    batch_size: int,
+    device: torch.device | str = "cpu",
+    whitened: bool = False,
+    progress: str | None = None,
+    interrupted: Callable[[], bool] | None = None,
+    workers: int = 1,
+) -> np.ndarray:
+    """Global descriptors of ``frames``, without augmentation, in eval mode.
+
+    ``whitened`` False gives the raw (pre-PCA) descriptors mining and PCA fitting use; True the
+    PCA-whitened descriptors the pipeline retrieves with. ``progress``, when given, is the label
+    of a progress bar over the frames. ``interrupted``, when given, is asked before each batch is
+    handed out; once it says True the description ends with :class:`DescriptionInterrupted`.
+    ``workers`` processes describe the batches (0 = one per available core; 1 = this process;
+    fewer when each would get fewer than :data:`MIN_FRAMES_PER_WORKER` frames; always this
+    process on CUDA).
+
+    Frames whose cloud has no voxel get a zero descriptor (squared distance 1 to every unit
+    descriptor) and a warning.
+
+    Returns:
+        (F, D) float32, row i describes ``frames[i]``; (0, 0) for no frame.
+
+    Raises:
+        ValueError: ``frames`` is not empty but none has a voxel after preprocessing, or
+            ``workers`` is negative.
+        DescriptionInterrupted: ``interrupted`` said True.
+    """
+    frames = np.asarray(frames, dtype=np.int64)
+    count = worker_count(resolve_workers(workers), len(frames), MIN_FRAMES_PER_WORKER)
+    if frames.size == 0:
+        return np.zeros((0, 0), dtype=np.float32)
+    starts = range(0, len(frames), batch_size)
+
+    def batches() -> Iterator[list[np.ndarray]]:
+        for start in starts:
+            if interrupted is not None and interrupted():
+                raise DescriptionInterrupted(f"described {start} of {len(frames)} frames")
+            yield [training_set.load(int(f)) for f in frames[start : start + batch_size]]
+
+    rows: list[int] = []
+    blocks: list[torch.Tensor] = []
+    was_training = model.training
+    model.eval()
+    bar = tqdm(total=len(frames), desc=progress, unit="scan", leave=False, disable=progress is None)
+    try:
+        described = _described(model, batches(), preprocess, device, whitened, count)
+        for start, batch in zip(starts, described):
+            if batch.present:
+                blocks.append(batch.descriptors)
+                rows.extend(start + i for i in batch.present)
+            bar.update(min(batch_size, len(frames) - start))
+    finally:
+        bar.close()
+        model.train(was_training)
+    if rows and len(rows) < len(frames):
+        logger.warning("%d frames have no voxel after preprocessing; they get zero descriptors", len(frames) - len(rows))
+    return rows_into_frames(len(frames), rows, blocks)
+
+
+def rows_into_frames(num_frames: int, rows: Sequence[int], blocks: Sequence[torch.Tensor]) -> np.ndarray:
+    """(num_frames, D) float32 descriptors: the rows of ``blocks`` (concatenated, (len(rows), D))
+    at the positions ``rows``, zeros for the frames without a voxel.
+
+    Raises:
+        ValueError: no frame had a voxel (``rows`` is empty).
+    """
+    if not rows:
+        raise ValueError(f"none of {num_frames} frames has a voxel after preprocessing; check ground_height_m and crop_radius_m")
+    described = torch.cat(list(blocks)).numpy()
+    descriptors = np.zeros((num_frames, described.shape[1]), dtype=np.float32)
+    descriptors[list(rows)] = described
+    return descriptors
+
+
+def _described(
+    model: nn.Module, batches: Iterable[list[np.ndarray]], preprocess: TrainPreprocessConfig, device: torch.device | str, whitened: bool, workers: int
+) -> Iterator[DescribedBatch]:
+    """:func:`describe_clouds` of each batch, in order, here or by ``workers`` processes."""
+    if workers == 1 or torch.device(device).type != "cpu":
+        for clouds in batches:
+            yield describe_clouds(model, clouds, preprocess, device, whitened)
+        return
+    threads = max(1, torch.get_num_threads() // workers)
+    with spawn_pool(workers, _start_worker, (pickle.dumps(model), threads)) as pool:
+        describe = functools.partial(_describe, preprocess, whitened)
+        yield from ordered_map(pool, describe, batches, workers * BATCHES_IN_FLIGHT_PER_WORKER)
+
+
+def _start_worker(pickled_model: bytes, threads: int) -> None:
+    global _model
+    torch.set_num_threads(threads)
+    _model = pickle.loads(pickled_model).eval()
+
+
+def _describe(preprocess: TrainPreprocessConfig, whitened: bool, clouds: list[np.ndarray]) -> DescribedBatch:
+    return describe_clouds(_model, clouds, preprocess, "cpu", whitened)
