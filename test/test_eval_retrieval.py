@@ -77,20 +77,32 @@ def test_recall_curve_and_top1_entries_follow_the_ranks():
     assert np.all(result.top1_distance_m[2:] > 90.0)
 
 
+def per_job(hook):
+    """A re-ranking hook that applies ``hook(query, candidates)`` to each job, recording each call's jobs."""
+
+    def rerank(jobs):
+        rerank.calls.append([q for q, _ in jobs])
+        return [hook(q, c) for q, c in jobs]
+
+    rerank.calls = []
+    return rerank
+
+
 def test_rerank_hook_changes_the_order():
     map_d, map_p, query_d, query_p, _ = one_hot_ranking_case()
-    calls = []
 
     def oracle(query_index, candidates):
-        calls.append(query_index)
         true = [c for c in candidates if np.linalg.norm(map_p[c] - query_p[query_index]) <= 5.0]
         return true + [c for c in candidates if c not in true]
 
-    result = evaluate_map_query(map_d, map_p, query_d, query_p, rerank=oracle)
-    assert calls == list(range(7))  # only evaluated queries, by query-set index
+    rerank = per_job(oracle)
+    result = evaluate_map_query(map_d, map_p, query_d, query_p, rerank=rerank)
+    assert rerank.calls == [list(range(7))]  # one call, only evaluated queries, by query-set index
     assert result.recall_at_1_5m == pytest.approx(6 / 7)  # the rank-25 one is outside the top 20
     with pytest.raises(ValueError, match="subset"):
-        evaluate_map_query(map_d, map_p, query_d, query_p, rerank=lambda q, c: [999])
+        evaluate_map_query(map_d, map_p, query_d, query_p, rerank=per_job(lambda q, c: [999]))
+    with pytest.raises(ValueError, match="shorter"):
+        evaluate_map_query(map_d, map_p, query_d, query_p, rerank=lambda jobs: [c for _, c in jobs][:-1])
 
 
 def test_recall_radius_20m_counts_nearby_places():
@@ -189,7 +201,9 @@ def test_sequential_reranking_chooses_the_top1_and_its_acceptance_distance():
         best = int(np.argmin(offsets))
         return RerankedMatch(match_index=candidates[best], acceptance_distance=float(offsets[best]))
 
-    reranked = sequential_retrieval(descriptors, positions, stamps, exclusion_s=30.0, rerank=oracle, top=20)
+    rerank = per_job(oracle)
+    reranked = sequential_retrieval(descriptors, positions, stamps, exclusion_s=30.0, rerank=rerank, top=20)
+    assert len(rerank.calls) == 1
     back = np.arange(85, 120)
     assert np.all(plain.match_distance_m[back] > 5.0)
     np.testing.assert_allclose(reranked.match_distance_m[back], 0.5)
@@ -198,7 +212,7 @@ def test_sequential_reranking_chooses_the_top1_and_its_acceptance_distance():
     strict = {"tp_radius_m": 3.0, "fp_radius_m": 5.0}  # so that the 10 m matches count as false
     assert f1_max(reranked, **strict).f1_max == 1.0 and f1_max(plain, **strict).f1_max < 0.5
 
-    declined = sequential_retrieval(descriptors, positions, stamps, exclusion_s=30.0, rerank=lambda q, c: None)
+    declined = sequential_retrieval(descriptors, positions, stamps, exclusion_s=30.0, rerank=per_job(lambda q, c: None))
     assert np.all(declined.match_index == -1) and np.all(np.isinf(declined.acceptance_distance))
     with pytest.raises(ValueError, match="must choose one of the candidates"):
-        sequential_retrieval(descriptors, positions, stamps, exclusion_s=30.0, rerank=lambda q, c: RerankedMatch(q, 0.0))
+        sequential_retrieval(descriptors, positions, stamps, exclusion_s=30.0, rerank=per_job(lambda q, c: RerankedMatch(q, 0.0)))

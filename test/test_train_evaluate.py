@@ -45,8 +45,8 @@ def test_spectral_gv_reranking_prefers_the_geometric_match_over_the_nearer_descr
     reranking = SpectralGVReranking(scans, positions)
     scores = reranking.score(2, [1, 0]).scores
     assert scores[1] > 3 * scores[0] > 0
-    chosen = reranking.sequential()(2, [1, 0])
+    chosen, declined = reranking.sequential()([(2, [1, 0]), (1, [])])
     assert chosen.match_index == 0 and chosen.acceptance_distance == pytest.approx(-scores[1])
-    assert reranking.sequential()(2, []) is None
+    assert declined is None
     map_query = reranking.map_query(np.array([0.0, 1.0, 100.0]), map_duration_s=50.0)  # map = scans 0, 1
-    assert map_query(0, [1, 0]) == [0, 1]
+    assert list(map_query([(0, [1, 0]), (0, [])])) == [[0, 1], []]

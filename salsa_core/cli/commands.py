@@ -539,10 +539,10 @@ def run_evaluate(
     workers: int = 1,
 ) -> dict:
     """Recall@1/5 at 5 and 20 m, MRR and F1max of each descriptor on ``sequence`` (SALSA's
-    descriptors computed by up to ``workers`` processes, 0 = one per CPU core); prints the
-    table and, when ``out`` is given, writes ``out/retrieval.json``, ``out/retrieval.csv``,
-    ``out/queries.csv`` (one row per query and descriptor), ``out/recall_curve.png`` and
-    ``out/precision_recall.png``. With ``verify`` also the loops the pipeline's verifier
+    descriptors and SpectralGV's scores computed by up to ``workers`` processes, 0 = one per CPU
+    core); prints the table and, when ``out`` is given, writes ``out/retrieval.json``,
+    ``out/retrieval.csv``, ``out/queries.csv`` (one row per query and descriptor),
+    ``out/recall_curve.png`` and ``out/precision_recall.png``. With ``verify`` also the loops the pipeline's verifier
     accepts per query scan (salsa_core.eval.verified_loops): a second table, ``verified`` in
     retrieval.json and ``out/verified.csv``."""
     from salsa_core.eval.retrieval import split_by_time
@@ -568,11 +568,11 @@ def run_evaluate(
             notes.append(salsa_weights_note(extractor))
             evaluations.append(evaluate_descriptors(per_scan, sequence, name, **options))
             if rerank:
-                reranking = SpectralGVReranking(per_scan, sequence.poses[:, :3, 3], base.spectral_gv)
-                evaluations.append(evaluate_descriptors(
-                    per_scan, sequence, "salsa+sgv",
-                    rerank=reranking.map_query(sequence.stamps, map_duration_s), sequential_rerank=reranking.sequential(), **options,
-                ))
+                with SpectralGVReranking(per_scan, sequence.poses[:, :3, 3], base.spectral_gv, workers=workers) as reranking:
+                    evaluations.append(evaluate_descriptors(
+                        per_scan, sequence, "salsa+sgv",
+                        rerank=reranking.map_query(sequence.stamps, map_duration_s), sequential_rerank=reranking.sequential(), **options,
+                    ))
             del per_scan
         else:
             if rerank:

@@ -118,7 +118,7 @@ def evaluate(
     sensor: Optional[str] = typer.Option(None, help="sensor preset of --sim-preset (vlp16, hdl32, hdl64, os1_64, os1_128, livox_avia); default the preset's"),
     step: int = typer.Option(1, min=1, help="--sim-preset: render every step-th sweep"),
     workers: int = typer.Option(
-        0, min=0, help="processes that render the --sim-preset scans and compute the SALSA descriptors (0 = one per CPU core; 1 = this process alone); the figures are the same whatever the number"
+        0, min=0, help="processes that render the --sim-preset scans and compute the SALSA descriptors and the SpectralGV scores of --rerank (0 = one per CPU core; 1 = this process alone); the figures are the same whatever the number"
     ),
     accumulate: int = typer.Option(1, min=1, help="merge each evaluated scan with the N-1 scans before it through the reference poses, as keyframes.accumulate_scans does in the pipeline (scans; 4 for Livox-style sensors)"),
     descriptors: Optional[List[Descriptor]] = typer.Option(None, "--descriptor", help="descriptor to evaluate (repeatable; default both)"),

@@ -9,7 +9,7 @@ DescriptorDatabase, so it uses the same pre-selection and comparison as the pipe
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,9 +23,13 @@ from salsa_core.types import DescriptorMatch, PlaceDescriptor
 
 logger = logging.getLogger(__name__)
 
-Reranker = Callable[[int, list[int]], Sequence[int]]
-"""Re-orders one query's candidates: (query index in the query set, candidate map indices, best
-first) -> the same or a subset of those indices in the new order (e.g. by SpectralGV score)."""
+RerankJob = tuple[int, list[int]]
+"""One query's candidates for a re-ranking hook: (query index, candidate indices, best first)."""
+
+Reranker = Callable[[Sequence[RerankJob]], Iterable[Sequence[int]]]
+"""Re-orders queries' candidates: jobs of (query index in the query set, candidate map indices,
+best first) -> per job, in order, the same or a subset of those indices in the new order (e.g. by
+SpectralGV score). Every job comes in one call, so that a hook may work on them in parallel."""
 
 
 @dataclass(frozen=True)
@@ -42,10 +46,10 @@ class RerankedMatch:
     acceptance_distance: float
 
 
-SequentialReranker = Callable[[int, list[int]], "RerankedMatch | None"]
-"""Picks one query's top-1 in sequential retrieval: (query scan index, candidate scan indices by
-descriptor distance, best first) -> the chosen candidate and its acceptance distance, or None to
-accept nothing for this query."""
+SequentialReranker = Callable[[Sequence[RerankJob]], Iterable["RerankedMatch | None"]]
+"""Picks queries' top-1 in sequential retrieval: jobs of (query scan index, candidate scan indices
+by descriptor distance, best first) -> per job, in order, the chosen candidate and its acceptance
+distance, or None to accept nothing for that query. Every job comes in one call."""
 
 
 @dataclass(frozen=True)
@@ -228,8 +232,9 @@ def evaluate_map_query(
     evaluated = np.flatnonzero(nearest_m <= true_radius_m)
     lists = retrieve(map_descriptors, [queries[i] for i in evaluated], top=top, preselect=preselect)
     if rerank is not None:
-        pairs = tqdm(zip(evaluated, lists), total=len(lists), desc="re-rank", unit="query", leave=False)
-        lists = [_reranked(rerank, int(q), candidates) for q, candidates in pairs]
+        jobs = [(int(q), [int(c) for c in candidates]) for q, candidates in zip(evaluated, lists)]
+        reordered = tqdm(rerank(jobs), total=len(jobs), desc="re-rank", unit="query", leave=False)
+        lists = [_reranked(job, order) for job, order in zip(jobs, reordered, strict=True)]
 
     radii = sorted({float(r) for r in recall_radii_m} | {float(true_radius_m)})
     ranks = {r: np.full(evaluated.size, -1, dtype=np.int64) for r in radii}
@@ -291,8 +296,9 @@ def evaluate_retrieval(
     )
 
 
-def _reranked(rerank: Reranker, query_index: int, candidates: list[int]) -> list[int]:
-    reordered = [int(c) for c in rerank(query_index, list(candidates))]
+def _reranked(job: RerankJob, order: Sequence[int]) -> list[int]:
+    candidates = job[1]
+    reordered = [int(c) for c in order]
     if not set(reordered) <= set(candidates) or len(set(reordered)) != len(reordered):
         raise ValueError(
             f"the re-ranking hook must return a subset of the candidates without repeats; "
@@ -360,18 +366,19 @@ def sequential_retrieval(
     n = len(scans)
     distance = np.full(n, np.inf)
     match = np.full(n, -1, dtype=np.int64)
-    bar = tqdm(scans, desc="sequential re-rank", unit="scan", leave=False, disable=rerank is None)
-    for i, descriptor in enumerate(bar):
+    jobs: list[RerankJob] = []
+    for i, descriptor in enumerate(scans):
         candidates = database.query(i, float(stamps[i]), descriptor)
-        if candidates:
-            chosen = (
-                RerankedMatch(candidates[0].match_id, candidates[0].match.distance)
-                if rerank is None
-                else _chosen(rerank, i, [c.match_id for c in candidates])
-            )
-            if chosen is not None:
-                distance[i], match[i] = chosen.acceptance_distance, chosen.match_index
+        if candidates and rerank is None:
+            distance[i], match[i] = candidates[0].match.distance, candidates[0].match_id
+        elif candidates:
+            jobs.append((i, [int(c.match_id) for c in candidates]))
         database.add(i, float(stamps[i]), descriptor)
+    if rerank is not None:
+        chosen = tqdm(rerank(jobs), total=len(jobs), desc="sequential re-rank", unit="scan", leave=False)
+        for job, pick in zip(jobs, chosen, strict=True):
+            if _chosen(job, pick) is not None:
+                distance[job[0]], match[job[0]] = pick.acceptance_distance, pick.match_index
     found = match >= 0
     match_m = np.full(n, np.inf)
     match_m[found] = np.linalg.norm(positions[found] - positions[match[found]], axis=1)
@@ -384,8 +391,8 @@ def sequential_retrieval(
     )
 
 
-def _chosen(rerank: SequentialReranker, query_index: int, candidates: list[int]) -> RerankedMatch | None:
-    chosen = rerank(query_index, list(candidates))
+def _chosen(job: RerankJob, chosen: RerankedMatch | None) -> RerankedMatch | None:
+    query_index, candidates = job
     if chosen is not None and int(chosen.match_index) not in candidates:
         raise ValueError(
             f"the sequential re-ranking hook must choose one of the candidates {candidates} of scan {query_index}; "

@@ -7,8 +7,9 @@ window (see design/EVALUATION.md; the metrics are salsa_core.eval.retrieval's).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from types import TracebackType
 
 import numpy as np
 import torch
@@ -20,6 +21,7 @@ from salsa_core.eval.retrieval import (
     F1Result,
     RerankedMatch,
     Reranker,
+    RerankJob,
     RetrievalResult,
     SequentialReranker,
     evaluate_retrieval,
@@ -28,11 +30,11 @@ from salsa_core.eval.retrieval import (
     split_by_time,
 )
 from salsa_core.eval.text_table import text_table
-from salsa_core.train.frame_descriptors import describe_frames
 from salsa_core.train.datasets import ScanSequence, TrainingSet
+from salsa_core.train.frame_descriptors import describe_frames
+from salsa_core.train.sgv_scores import SpectralGVScores
 from salsa_core.types import PlaceDescriptor
-from salsa_core.verification.salsa_verifier import score_through_views
-from salsa_core.verification.spectral_gv import SpectralGV, SpectralGVResult
+from salsa_core.verification.spectral_gv import SpectralGVResult
 
 
 @dataclass(frozen=True)
@@ -116,18 +118,34 @@ class SpectralGVReranking:
         descriptors: per scan of the sequence, a SalsaDescriptor (with local features).
         positions: (N, 3) the scans' positions (m), the map's poses that the guard reads.
         config: SpectralGV settings; None = defaults.
+        workers: processes that score the hooks' jobs (0 = one per CPU core; see
+            :class:`~salsa_core.train.sgv_scores.SpectralGVScores`), started once for both hooks;
+            the scores are the same whatever the number. Use as a context manager (or ``close``)
+            to end them.
     """
 
-    def __init__(self, descriptors: Sequence, positions: np.ndarray, config: SpectralGVConfig | None = None):
-        self.descriptors = descriptors
+    def __init__(self, descriptors: Sequence, positions: np.ndarray, config: SpectralGVConfig | None = None, workers: int = 1):
         self.positions = np.asarray(positions, dtype=np.float64)
-        self.scorer = SpectralGV(config)
+        self.scores = SpectralGVScores(descriptors, config, workers)
 
     def score(self, query_scan: int, candidate_scans: Sequence[int]) -> SpectralGVResult:
         """SpectralGV scores of the candidate scans (C of them) against the query scan."""
-        query = self.descriptors[int(query_scan)]
-        matches = [self.descriptors[int(c)] for c in candidate_scans]
-        return score_through_views(self.scorer, query, [query.compare(m).yaw_rad for m in matches], matches).sgv
+        return next(self.scores.score([(query_scan, candidate_scans)]))
+
+    def close(self) -> None:
+        """End the scoring workers, if any started."""
+        self.scores.close()
+
+    def __enter__(self) -> SpectralGVReranking:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+        self.close()
+
+    def _rankings(self, jobs: Sequence[tuple[int, Sequence[int]]]) -> Iterator[tuple[SpectralGVResult, np.ndarray]]:
+        """Per (query scan, candidate scans) job, in order: its scores and its ranking (candidate positions)."""
+        for (_, candidates), result in zip(jobs, self.scores.score(jobs)):
+            yield result, result.ranking(self.positions[np.asarray(candidates, dtype=np.int64)])
 
     def map_query(self, stamps: np.ndarray, map_duration_s: float = 170.0) -> Reranker:
         """A ``rerank`` hook for :func:`evaluate_descriptors`: each query's retrieved map entries
@@ -135,12 +153,11 @@ class SpectralGVReranking:
         split as :func:`evaluate_descriptors`."""
         split = split_by_time(stamps, map_duration_s)
 
-        def rerank(query_index: int, candidates: list[int]) -> list[int]:
-            if not candidates:
-                return []
-            scans = split.map_indices[candidates]
-            result = self.score(split.query_indices[query_index], scans)
-            return [candidates[i] for i in result.ranking(self.positions[scans])]
+        def rerank(jobs: Sequence[RerankJob]) -> Iterator[list[int]]:
+            scored = [(int(split.query_indices[q]), [int(split.map_indices[c]) for c in candidates]) for q, candidates in jobs if candidates]
+            rankings = self._rankings(scored)
+            for _, candidates in jobs:
+                yield [candidates[i] for i in next(rankings)[1]] if candidates else []
 
         return rerank
 
@@ -148,12 +165,15 @@ class SpectralGVReranking:
         """A ``sequential_rerank`` hook for :func:`evaluate_descriptors`: the first-ranked
         candidate, with minus its score as its acceptance distance."""
 
-        def rerank(query_scan: int, candidates: list[int]) -> RerankedMatch | None:
-            if not candidates:
-                return None
-            result = self.score(query_scan, candidates)
-            best = int(result.ranking(self.positions[candidates])[0])
-            return RerankedMatch(match_index=candidates[best], acceptance_distance=-float(result.scores[best]))
+        def rerank(jobs: Sequence[RerankJob]) -> Iterator[RerankedMatch | None]:
+            rankings = self._rankings([job for job in jobs if job[1]])
+            for _, candidates in jobs:
+                if not candidates:
+                    yield None
+                    continue
+                result, ranking = next(rankings)
+                best = int(ranking[0])
+                yield RerankedMatch(match_index=candidates[best], acceptance_distance=-float(result.scores[best]))
 
         return rerank
 

@@ -13,9 +13,9 @@ from torch import nn
 
 from salsa_core.config.train import TrainConfig, TrainPreprocessConfig, WhiteningConfig
 from salsa_core.descriptor.checkpoint import STORED_DTYPES, save_checkpoint, to_stored_precision
-from salsa_core.train.frame_descriptors import describe_frames
 from salsa_core.train.checkpoint import chain_commands, is_train_state, load_model_weights, load_trained_model, save_train_state
 from salsa_core.train.datasets import TrainingSet
+from salsa_core.train.frame_descriptors import describe_frames
 
 logger = logging.getLogger(__name__)
 

@@ -41,7 +41,6 @@ from salsa_core.descriptor.checkpoint import load_checkpoint, load_weights
 from salsa_core.descriptor.model import SalsaModelConfig, build_model
 from salsa_core.stopping import StopRequest
 from salsa_core.train.batches import TripletBatch, build_triplet_batch
-from salsa_core.train.frame_descriptors import DescriptionInterrupted, describe_frames
 from salsa_core.train.checkpoint import (
     SubsetResume,
     TrainProgress,
@@ -66,6 +65,7 @@ from salsa_core.train.distributed import (
     shutdown_distributed,
 )
 from salsa_core.train.feature_cache import LocalFeatureCache, cache_local_features, cached_triplet_loss, describe_cached
+from salsa_core.train.frame_descriptors import DescriptionInterrupted, describe_frames
 from salsa_core.train.losses import hardest_contrastive_loss, stacked_triplet_loss
 from salsa_core.train.mining import MiningResult, Triplet, mine_triplets, plan_subset
 from salsa_core.train.triplets import build_triplet_index
