@@ -25,6 +25,19 @@ def available_cpus() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
+def available_memory_bytes() -> int:
+    """Memory the system can give without swapping (``MemAvailable`` of /proc/meminfo; elsewhere
+    the free pages)."""
+    try:
+        with open("/proc/meminfo") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
+
+
 def local_processes() -> int:
     """Processes that share this machine's cores under torchrun (its ``LOCAL_WORLD_SIZE``), else 1."""
     return max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))

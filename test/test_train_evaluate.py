@@ -43,7 +43,8 @@ def test_spectral_gv_reranking_prefers_the_geometric_match_over_the_nearer_descr
              replace(pair.query, global_descriptor=(0.4 * unit[0] + 0.9 * unit[1]) / np.hypot(0.4, 0.9))]
     positions = np.array([[0.0, 0.0, 0.0], [80.0, 0.0, 0.0], [3.0, -1.0, 0.0]])
     reranking = SpectralGVReranking(scans, positions)
-    scores = reranking.score(2, [1, 0]).scores
+    (result,) = reranking.scores.score([(2, [1, 0])])
+    scores = result.scores
     assert scores[1] > 3 * scores[0] > 0
     chosen, declined = reranking.sequential()([(2, [1, 0]), (1, [])])
     assert chosen.match_index == 0 and chosen.acceptance_distance == pytest.approx(-scores[1])

@@ -6,10 +6,11 @@ import torch
 
 from salsa_core.config.train import TrainConfig
 from salsa_core.descriptor.model import VoxelBatch
+from salsa_core.train import model_workers
 from salsa_core.train.batches import prepare_cloud
-from salsa_core.train.frame_descriptors import describe_frames
 from salsa_core.train.datasets import ArraySequence, TrainingSet
 from salsa_core.train.feature_cache import cache_local_features, cached_triplet_loss, describe_cached, draw_views
+from salsa_core.train.frame_descriptors import describe_frames
 from salsa_core.train.mining import Triplet
 from salsa_core.train.toy import PointMlpModel, toy_sequence
 
@@ -42,9 +43,11 @@ def test_view_zero_is_the_scan_as_seen_and_the_others_are_augmented(setup):
             assert augmented.shape != expected.shape or not torch.allclose(augmented.float(), expected, atol=1e-2), f"view {view} is augmented"
 
 
-def test_the_cache_is_reproducible(setup):
+@pytest.mark.parametrize("workers", [1, 2])
+def test_the_cache_is_reproducible_by_any_number_of_workers(setup, workers, monkeypatch):
+    monkeypatch.setattr(model_workers, "MIN_FRAMES_PER_WORKER", 1)
     model, training_set, cache = setup
-    again = cache_local_features(model, training_set, config())
+    again = cache_local_features(model, training_set, config(), workers=workers)
     for view in range(cache.num_views):
         for frame in range(cache.num_frames):
             assert torch.equal(again.views[view][frame], cache.views[view][frame])

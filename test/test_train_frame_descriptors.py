@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from salsa_core.config.train import TrainPreprocessConfig
-from salsa_core.train import frame_descriptors
+from salsa_core.train import model_workers
 from salsa_core.train.datasets import ArraySequence, TrainingSet
 from salsa_core.train.frame_descriptors import DescriptionInterrupted, describe_frames
 from salsa_core.train.pca import fit_model_pca
@@ -17,7 +17,7 @@ PREPROCESS = TrainPreprocessConfig(ground_height_m=None)
 
 @pytest.fixture
 def workers_for_few_frames(monkeypatch):
-    monkeypatch.setattr(frame_descriptors, "MIN_FRAMES_PER_WORKER", 1)
+    monkeypatch.setattr(model_workers, "MIN_FRAMES_PER_WORKER", 1)
 
 
 @pytest.fixture(scope="module")

@@ -9,9 +9,9 @@ from salsa_core.config.train import TrainConfig
 from salsa_core.descriptor.model import SalsaModel, SalsaModelConfig, VoxelBatch
 from salsa_core.descriptor.checkpoint import STORED_DTYPES
 from salsa_core.train.batches import prepare_cloud
-from salsa_core.train.frame_descriptors import describe_frames
 from salsa_core.train.checkpoint import TrainProgress, TrainState, load_train_state, model_config_of, save_train_state
 from salsa_core.train.datasets import ArraySequence, TrainingSet
+from salsa_core.train.frame_descriptors import describe_frames
 from salsa_core.train.pca import fit_pca
 from salsa_core.train.toy import toy_sequence
 from salsa_core.train.trainer import build_training_model

@@ -67,3 +67,13 @@ def test_reranking_hooks_with_workers_rank_as_in_one_process(workers_for_few_job
         rankings.append(list(reranking.map_query(stamps[order], map_duration_s=50.0)(jobs)))
     assert rankings[0] == rankings[1]
     assert rankings[0][0][0] == 0 and rankings[0][1][0] == 1 and rankings[0][2] == []
+
+
+def test_workers_are_fewer_where_their_copies_would_not_fit_in_memory(workers_for_few_jobs, monkeypatch):
+    scans = _scans()
+    copy_bytes = sum(v.keypoints.nbytes + v.local_features.nbytes + v.global_descriptor.nbytes for d in scans for v in (d, *d.turned))
+    monkeypatch.setattr(sgv_scores, "available_memory_bytes", lambda: int(6 * copy_bytes))
+    assert SpectralGVScores(scans, workers=8).workers == 3  # half the memory holds 3 copies
+    monkeypatch.setattr(sgv_scores, "available_memory_bytes", lambda: int(3 * copy_bytes))
+    assert SpectralGVScores(scans, workers=8).workers == 1
+    assert SpectralGVScores(scans, workers=1).workers == 1

@@ -173,9 +173,9 @@ def test_a_run_resumes_with_other_run_settings_to_the_same_weights(tmp_path):
 
 
 def test_mining_by_worker_processes_trains_the_same_weights(tmp_path, monkeypatch):
-    from salsa_core.train import frame_descriptors
+    from salsa_core.train import model_workers
 
-    monkeypatch.setattr(frame_descriptors, "MIN_FRAMES_PER_WORKER", 4)
+    monkeypatch.setattr(model_workers, "MIN_FRAMES_PER_WORKER", 4)
     training_set = TrainingSet([toy_sequence(0, scans=16)])
     fresh = copies_of(PointMlpModel)
     results = [

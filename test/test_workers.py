@@ -5,7 +5,7 @@ import signal
 
 import pytest
 
-from salsa_core.workers import available_cpus, ordered_map, resolve_workers, spawn_pool, worker_count
+from salsa_core.workers import available_cpus, available_memory_bytes, ordered_map, resolve_workers, spawn_pool, worker_count
 
 
 def test_worker_count_follows_the_request_and_the_work():
@@ -17,6 +17,7 @@ def test_worker_count_follows_the_request_and_the_work():
     assert worker_count(8, 120, 50) == 2
     assert worker_count(8, 49, 50) == 1
     assert worker_count(8, 5, 1) == 5
+    assert 0 < available_memory_bytes() < 2**50
 
 
 def test_under_torchrun_each_process_takes_its_share_of_the_cores(monkeypatch):

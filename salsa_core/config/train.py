@@ -194,7 +194,7 @@ class TrainConfig(Section):
         0,
         ge=0,
         le=256,
-        description="processes that describe the frames of each mining pass on the CPU (0 = one per CPU core; 1 = none, the training process describes them; the descriptors are the same whatever the number; under torchrun per process, 0 = one per core of its share of the node's cores; unused on CUDA and with frozen_backbone)",
+        description="processes that describe the frames of each mining pass, and with frozen_backbone cache its local features, on the CPU (0 = one per CPU core; 1 = none, the training process does it; the results are the same whatever the number; under torchrun per process, 0 = one per core of its share of the node's cores; unused on CUDA)",
     )
     checkpoint_every_subsets: int = Field(1, ge=1, le=1_000_000, description="write a resumable checkpoint after this many mined subsets")
     keep_checkpoints: int = Field(3, ge=1, le=1000, description="periodic checkpoints kept on disk (the final one is always kept)")

@@ -122,15 +122,14 @@ class SpectralGVReranking:
             :class:`~salsa_core.train.sgv_scores.SpectralGVScores`), started once for both hooks;
             the scores are the same whatever the number. Use as a context manager (or ``close``)
             to end them.
+
+    Attributes:
+        scores: the SpectralGVScores of ``descriptors`` that both hooks use.
     """
 
     def __init__(self, descriptors: Sequence, positions: np.ndarray, config: SpectralGVConfig | None = None, workers: int = 1):
         self.positions = np.asarray(positions, dtype=np.float64)
         self.scores = SpectralGVScores(descriptors, config, workers)
-
-    def score(self, query_scan: int, candidate_scans: Sequence[int]) -> SpectralGVResult:
-        """SpectralGV scores of the candidate scans (C of them) against the query scan."""
-        return next(self.scores.score([(query_scan, candidate_scans)]))
 
     def close(self) -> None:
         """End the scoring workers, if any started."""

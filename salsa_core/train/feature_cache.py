@@ -9,6 +9,7 @@ trains the global head for many epochs.
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ from salsa_core.train.frame_descriptors import rows_into_frames
 from salsa_core.train.datasets import TrainingSet
 from salsa_core.train.losses import stacked_triplet_loss
 from salsa_core.train.mining import Triplet
+from salsa_core.train.model_workers import model_map, model_workers
 
 logger = logging.getLogger(__name__)
 
@@ -52,11 +54,39 @@ class LocalFeatureCache:
 
 
 @torch.no_grad()
-def cache_local_features(model: nn.Module, training_set: TrainingSet, config: TrainConfig, device: torch.device | str = "cpu", progress: bool = False) -> LocalFeatureCache:
+def frame_views(model: nn.Module, frame: tuple[int, np.ndarray], config: TrainConfig, device: torch.device | str = "cpu") -> list[torch.Tensor]:
+    """The backbone's local features of one frame's views (see :func:`cache_local_features`).
+
+    Args:
+        model: a model with the SalsaModel interface, in the mode to use (eval).
+        frame: (frame index, (N, 3) float sensor-frame points in metres).
+        config: ``frozen_backbone.views``, ``augment``, ``preprocess`` and ``seed``.
+        device: where the backbone runs.
+
+    Returns:
+        Per view, (N_v, D) float16 features on the CPU; (0, D) for a view without voxels.
+    """
+    index, points = frame
+    features = []
+    for view in range(config.frozen_backbone.views):
+        rng = np.random.default_rng([config.seed, index, view])
+        cloud_points = points if view == 0 else augment_cloud(points, config.augment, rng).points
+        cloud = prepare_cloud(cloud_points, config.preprocess, int(rng.integers(SEED_LIMIT)))
+        if len(cloud) == 0:
+            features.append(torch.zeros((0, model.aggregator.pooling.queries.shape[1]), dtype=torch.float16))
+        else:
+            features.append(model.local_features(VoxelBatch.from_clouds([cloud], device)).to("cpu", torch.float16))
+    return features
+
+
+def cache_local_features(
+    model: nn.Module, training_set: TrainingSet, config: TrainConfig, device: torch.device | str = "cpu", progress: bool = False, workers: int = 1
+) -> LocalFeatureCache:
     """Run the model's backbone (``model.local_features``, eval mode) on every frame's views.
 
     View v > 0 of a frame is augmented by ``config.augment`` with a generator seeded from
-    ``(config.seed, frame, v)``, so a resumed run caches the same views.
+    ``(config.seed, frame, v)``, so a resumed run caches the same views, and so does any number
+    of workers.
 
     Args:
         model: a model with the SalsaModel interface (``local_features(VoxelBatch)``).
@@ -64,25 +94,25 @@ def cache_local_features(model: nn.Module, training_set: TrainingSet, config: Tr
         config: ``frozen_backbone.views``, ``augment`` and ``preprocess``.
         device: where the backbone runs.
         progress: show a progress bar over the frames.
+        workers: processes that run the backbone on the CPU (0 = one per core; see
+            :func:`~salsa_core.train.model_workers.model_workers`).
+
+    Raises:
+        ValueError: ``workers`` is negative.
     """
+    count = model_workers(workers, len(training_set), device)
     was_training = model.training
     model.eval()
     views: list[list[torch.Tensor]] = [[] for _ in range(config.frozen_backbone.views)]
-    empty = 0
+    frames = ((frame, training_set.load(frame)) for frame in range(len(training_set)))
     try:
-        for frame in tqdm(range(len(training_set)), desc="cache local features", unit="scan", disable=not progress):
-            points = training_set.load(frame)
-            for view, features in enumerate(views):
-                rng = np.random.default_rng([config.seed, frame, view])
-                cloud_points = points if view == 0 else augment_cloud(points, config.augment, rng).points
-                cloud = prepare_cloud(cloud_points, config.preprocess, int(rng.integers(SEED_LIMIT)))
-                if len(cloud) == 0:
-                    empty += 1
-                    features.append(torch.zeros((0, model.aggregator.pooling.queries.shape[1]), dtype=torch.float16))
-                    continue
-                features.append(model.local_features(VoxelBatch.from_clouds([cloud], device)).to("cpu", torch.float16))
+        cached = model_map(model, functools.partial(frame_views, config=config, device=device), frames, count)
+        for frame_features in tqdm(cached, total=len(training_set), desc="cache local features", unit="scan", disable=not progress):
+            for view, features in zip(views, frame_features, strict=True):
+                view.append(features)
     finally:
         model.train(was_training)
+    empty = sum(len(features) == 0 for view in views for features in view)
     if empty:
         logger.warning("%d cached views have no voxel after preprocessing; triplets drawing them are skipped", empty)
     return LocalFeatureCache(tuple(tuple(v) for v in views))
@@ -97,7 +127,7 @@ def _stack(cache: LocalFeatureCache, picks: Sequence[tuple[int, int]], device: t
 @torch.no_grad()
 def describe_cached(aggregator: nn.Module, cache: LocalFeatureCache, frames: np.ndarray, batch_size: int, device: torch.device | str = "cpu") -> np.ndarray:
     """(F, D) float32 raw global descriptors of view 0 of ``frames`` (eval mode); zero rows for
-    frames without voxels, as :func:`salsa_core.train.batches.describe_frames` gives."""
+    frames without voxels, as :func:`salsa_core.train.frame_descriptors.describe_frames` gives."""
     frames = np.asarray(frames, dtype=np.int64)
     rows = [i for i, frame in enumerate(frames) if len(cache.views[0][int(frame)])]
     was_training = aggregator.training

@@ -1,18 +1,17 @@
 """Global descriptors of training frames, for hard negative mining and the whitening fit, described
 in this process or by worker processes.
 
-A worker holds a copy of the caller's model as it is at the call (its weights pickled once per
-worker start) in eval mode, and describes whole batches of clouds as the caller hands them out,
-so every descriptor is the one the caller's model gives for that batch. CPU only: a model on CUDA
-describes every batch in the caller's process. See salsa_core.workers for how the workers start.
+A worker holds a copy of the caller's model as it is at the call (salsa_core.train.model_workers)
+and describes whole batches of clouds as the caller hands them out, so every descriptor is the one
+the caller's model gives for that batch. CPU only: a model on CUDA describes every batch in the
+caller's process.
 """
 
 from __future__ import annotations
 
 import functools
 import logging
-import pickle
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,20 +23,9 @@ from salsa_core.config.train import TrainPreprocessConfig
 from salsa_core.descriptor.model import VoxelBatch
 from salsa_core.train.batches import prepare_cloud
 from salsa_core.train.datasets import TrainingSet
-from salsa_core.workers import ordered_map, resolve_workers, spawn_pool, worker_count
+from salsa_core.train.model_workers import model_map, model_workers
 
 logger = logging.getLogger(__name__)
-
-MIN_FRAMES_PER_WORKER = 40
-"""Frames (each) below which fewer workers are started, or none: a worker's start (torch and the
-model) costs about as much as describing 10 frames (salsa_core.descriptor.describe_pool measured
-1.7 s for the pipeline's extractor), a quarter of this share."""
-
-BATCHES_IN_FLIGHT_PER_WORKER = 2
-"""Batches handed out per worker ahead of the one being yielded (the rest stay unread)."""
-
-_model: nn.Module | None = None
-"""In a worker: its copy of the caller's model."""
 
 
 class DescriptionInterrupted(Exception):
@@ -90,8 +78,7 @@ def describe_frames(
     of a progress bar over the frames. ``interrupted``, when given, is asked before each batch is
     handed out; once it says True the description ends with :class:`DescriptionInterrupted`.
     ``workers`` processes describe the batches (0 = one per available core; 1 = this process;
-    fewer when each would get fewer than :data:`MIN_FRAMES_PER_WORKER` frames; always this
-    process on CUDA).
+    see :func:`~salsa_core.train.model_workers.model_workers`; always this process on CUDA).
 
     Frames whose cloud has no voxel get a zero descriptor (squared distance 1 to every unit
     descriptor) and a warning.
@@ -105,7 +92,7 @@ def describe_frames(
         DescriptionInterrupted: ``interrupted`` said True.
     """
     frames = np.asarray(frames, dtype=np.int64)
-    count = worker_count(resolve_workers(workers), len(frames), MIN_FRAMES_PER_WORKER)
+    count = model_workers(workers, len(frames), device)
     if frames.size == 0:
         return np.zeros((0, 0), dtype=np.float32)
     starts = range(0, len(frames), batch_size)
@@ -122,7 +109,8 @@ def describe_frames(
     model.eval()
     bar = tqdm(total=len(frames), desc=progress, unit="scan", leave=False, disable=progress is None)
     try:
-        described = _described(model, batches(), preprocess, device, whitened, count)
+        describe = functools.partial(describe_clouds, preprocess=preprocess, device=device, whitened=whitened)
+        described = model_map(model, describe, batches(), count)
         for start, batch in zip(starts, described):
             if batch.present:
                 blocks.append(batch.descriptors)
@@ -149,27 +137,3 @@ def rows_into_frames(num_frames: int, rows: Sequence[int], blocks: Sequence[torc
     descriptors = np.zeros((num_frames, described.shape[1]), dtype=np.float32)
     descriptors[list(rows)] = described
     return descriptors
-
-
-def _described(
-    model: nn.Module, batches: Iterable[list[np.ndarray]], preprocess: TrainPreprocessConfig, device: torch.device | str, whitened: bool, workers: int
-) -> Iterator[DescribedBatch]:
-    """:func:`describe_clouds` of each batch, in order, here or by ``workers`` processes."""
-    if workers == 1 or torch.device(device).type != "cpu":
-        for clouds in batches:
-            yield describe_clouds(model, clouds, preprocess, device, whitened)
-        return
-    threads = max(1, torch.get_num_threads() // workers)
-    with spawn_pool(workers, _start_worker, (pickle.dumps(model), threads)) as pool:
-        describe = functools.partial(_describe, preprocess, whitened)
-        yield from ordered_map(pool, describe, batches, workers * BATCHES_IN_FLIGHT_PER_WORKER)
-
-
-def _start_worker(pickled_model: bytes, threads: int) -> None:
-    global _model
-    torch.set_num_threads(threads)
-    _model = pickle.loads(pickled_model).eval()
-
-
-def _describe(preprocess: TrainPreprocessConfig, whitened: bool, clouds: list[np.ndarray]) -> DescribedBatch:
-    return describe_clouds(_model, clouds, preprocess, "cpu", whitened)

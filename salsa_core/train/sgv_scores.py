@@ -10,6 +10,7 @@ indices. Scores go through the query's turned views as the pipeline's verifier d
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from types import TracebackType
@@ -20,12 +21,18 @@ from salsa_core.config.verification import SpectralGVConfig
 from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
 from salsa_core.verification.salsa_verifier import score_through_views
 from salsa_core.verification.spectral_gv import SpectralGV, SpectralGVResult
-from salsa_core.workers import ordered_map, resolve_workers, spawn_pool, worker_count
+from salsa_core.workers import available_memory_bytes, ordered_map, resolve_workers, spawn_pool, worker_count
+
+logger = logging.getLogger(__name__)
 
 MIN_SCANS_PER_WORKER = 150
 """Scans (each) below which fewer workers are started, or none. A sequence has about one job per
 scan; a worker's start (torch, and a copy of every descriptor: 0.38 MB per scan with the 180° view)
 took 4-5 s on this project's CPU, as long as scoring 150 jobs of 20 candidates (30 ms each)."""
+
+MEMORY_SHARE = 0.5
+"""Share of the available memory that the workers' copies of the descriptors may take together;
+fewer workers are started where more would need more."""
 
 JOBS_IN_FLIGHT_PER_WORKER = 4
 """Jobs handed out per worker ahead of the one being yielded."""
@@ -49,7 +56,8 @@ class SpectralGVScores:
     """Scores jobs over ``descriptors`` (per scan, a SalsaDescriptor with local features) with the
     SpectralGV settings ``config`` (None = defaults), by up to ``workers`` processes (0 = one per
     available core; 1 = this process; fewer when each would get fewer than
-    :data:`MIN_SCANS_PER_WORKER` scans). The scores are the same whatever the number. Use as a
+    :data:`MIN_SCANS_PER_WORKER` scans, or when their copies of the descriptors would take more
+    than :data:`MEMORY_SHARE` of the available memory). The scores are the same whatever the number. Use as a
     context manager, or call ``close``.
 
     Raises:
@@ -60,6 +68,8 @@ class SpectralGVScores:
         self.descriptors = descriptors
         self.config = config
         self.workers = worker_count(resolve_workers(workers), len(descriptors), MIN_SCANS_PER_WORKER)
+        if self.workers > 1:
+            self.workers = min(self.workers, _workers_in_memory(descriptors))
         self._scorer = SpectralGV(config)
         self._pool: ProcessPoolExecutor | None = None
 
@@ -85,6 +95,19 @@ class SpectralGVScores:
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
         self.close()
+
+
+def _workers_in_memory(descriptors: Sequence[SalsaDescriptor]) -> int:
+    """How many workers' copies of ``descriptors`` fit in :data:`MEMORY_SHARE` of the available memory (at least 1)."""
+    copy_bytes = sum(
+        view.keypoints.nbytes + view.local_features.nbytes + view.global_descriptor.nbytes
+        for descriptor in descriptors
+        for view in (descriptor, *descriptor.turned)
+    )
+    fitting = int(MEMORY_SHARE * available_memory_bytes() // max(1, copy_bytes))
+    if fitting < 2:
+        logger.info("SpectralGV scores in this process: a worker's copy of the descriptors (%.0f MB) does not fit in memory", copy_bytes / 1e6)
+    return max(1, fitting)
 
 
 def _start_worker(descriptors: list[SalsaDescriptor], config: SpectralGVConfig | None, threads: int) -> None:

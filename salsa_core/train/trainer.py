@@ -271,7 +271,9 @@ class _Trainer:
         if config.frozen_backbone.enabled:
             for name, parameter in self.model.named_parameters():
                 parameter.requires_grad_(name.startswith("aggregator."))
-            self.cache = cache_local_features(self.model, training_set, config, context.device, progress=config.progress and context.is_main)
+            self.cache = cache_local_features(
+                self.model, training_set, config, context.device, progress=config.progress and context.is_main, workers=config.describe_workers
+            )
             trained = self.model.aggregator
         self.total_steps = _total_steps(self.queries, config)
         self.optimizer, self.scheduler = make_optimizer(self.model, config, self.total_steps)
