@@ -125,6 +125,9 @@ def test_an_interrupted_write_leaves_the_path_as_it_was(tmp_path):
         with BagWriter(tmp_path / "new"):
             raise RuntimeError("render failed")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bag"]
+    with BagWriter(tmp_path / "runs" / "day1" / "bag") as bag:  # missing parents are made
+        bag.write_odometry("/odom", 1.0, np.eye(4), "odom", "base")
+    assert sorted(p.name for p in (tmp_path / "runs" / "day1").iterdir()) == ["bag"]
 
 
 def test_a_killed_writers_staging_folder_is_cleared_but_foreign_files_are_kept(tmp_path):

@@ -173,7 +173,7 @@ class BagWriter:
             if not (self.path / "metadata.yaml").is_file():
                 raise BagError(f"{self.path} exists and is not a bag (no metadata.yaml); refusing to delete it")
         self._clear_staging()
-        self.staging.mkdir()
+        self.staging.mkdir(parents=True)
         self._writer = Writer(self.staging / self.path.name, version=Writer.VERSION_LATEST, storage_plugin=_STORAGE_PLUGINS[self.storage])
         self._writer.open()
         return self

@@ -23,8 +23,8 @@ from salsa_core.config.train import TrainConfig
 from salsa_core.descriptor.model import VoxelBatch
 from salsa_core.train.augmentation import augment_cloud
 from salsa_core.train.batches import SEED_LIMIT, prepare_cloud
-from salsa_core.train.frame_descriptors import rows_into_frames
 from salsa_core.train.datasets import TrainingSet
+from salsa_core.train.frame_descriptors import rows_into_frames
 from salsa_core.train.losses import stacked_triplet_loss
 from salsa_core.train.mining import Triplet
 from salsa_core.train.model_workers import model_map, model_workers

@@ -144,7 +144,7 @@ def fit_pca(
 
     Raises:
         TrainStateError: ``checkpoint`` is neither a training state of a SALSA model nor a model checkpoint.
-        ValueError: too few frames, or no pair for the learned whitening.
+        ValueError: too few frames, no pair for the learned whitening, or negative ``workers``.
     """
     if not is_train_state(checkpoint):
         return _fit_model_checkpoint_pca(checkpoint, training_set, out, max_frames, batch_size, device, command, whitening, workers)
