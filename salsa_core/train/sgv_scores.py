@@ -57,8 +57,8 @@ class SpectralGVScores:
     SpectralGV settings ``config`` (None = defaults), by up to ``workers`` processes (0 = one per
     available core; 1 = this process; fewer when each would get fewer than
     :data:`MIN_SCANS_PER_WORKER` scans, or when their copies of the descriptors would take more
-    than :data:`MEMORY_SHARE` of the available memory). The scores are the same whatever the number. Use as a
-    context manager, or call ``close``.
+    than :data:`MEMORY_SHARE` of the available memory). The scores are the same whatever the
+    number. Use as a context manager, or call ``close``.
 
     Raises:
         ValueError: ``workers`` is negative.
