@@ -14,6 +14,12 @@
 #   single 48.4 / 61.3 -> 54.8 / 71.0%; 4 merged keyframes with the Livox config 35.5 / 71.0 -> 45.2 / 74.2%
 #   (Scan Context 71.0 on both). A later run that wants to ship a Livox checkpoint should first name
 #   a second Livox-like validation world (a seed never used) and decide on it.
+# That world, named after the hku2 run and evaluated once (2026-12-24): world 106, livox_avia, 226
+# queries, Scan Context / SALSA / SALSA + SGV Recall@1 at 5 m, shipped -> this:
+#   single sweeps:                     77.0 / 63.7 / 77.0 -> 77.0 / 66.8 / 80.1% (MRR 79.3 -> 82.0);
+#   4 merged sweeps, Livox config:     80.1 / 79.6 / 83.2 -> 80.1 / 78.8 / 83.2%.
+# With single sweeps it gains on both validation worlds (+2.2 and +3.1 re-ranked); with the merged
+# keyframes the pipeline's Livox config uses, it does not (-1.4 and 0). Not shipped this session.
 # Reproduce:  .venv/bin/salsa train --config config/train_salsa_livox_wide.yaml --out runs/train_salsa_livox_wide
 #             .venv/bin/salsa fit-pca runs/train_salsa_livox_wide/checkpoints/final.pt --config config/train_salsa_livox_wide.yaml --out runs/train_salsa_livox_wide/salsa_pca.pt
 #             then the evaluate commands of config/train_salsa_livox.yaml's header with this checkpoint
