@@ -34,12 +34,12 @@ def test_workers_give_this_processes_scores_in_job_order_with_one_start(workers_
     jobs = [(1, [0, 2, 4]), (3, [2, 0]), (5, [4, 2, 0, 1]), (0, [1]), (2, [3, 5])]
     config = SpectralGVConfig()
     started = []
+    original_spawn_pool = sgv_scores.spawn_pool
 
     def spawn_pool(workers, *args):
         started.append(workers)
-        return sgv_scores_spawn_pool(workers, *args)
+        return original_spawn_pool(workers, *args)
 
-    sgv_scores_spawn_pool = sgv_scores.spawn_pool
     monkeypatch.setattr(sgv_scores, "spawn_pool", spawn_pool)
     here = list(SpectralGVScores(scans, config, workers=1).score(jobs))
     assert started == []

@@ -542,9 +542,9 @@ def run_evaluate(
     descriptors and SpectralGV's scores computed by up to ``workers`` processes, 0 = one per CPU
     core); prints the table and, when ``out`` is given, writes ``out/retrieval.json``,
     ``out/retrieval.csv``, ``out/queries.csv`` (one row per query and descriptor),
-    ``out/recall_curve.png`` and ``out/precision_recall.png``. With ``verify`` also the loops the pipeline's verifier
-    accepts per query scan (salsa_core.eval.verified_loops): a second table, ``verified`` in
-    retrieval.json and ``out/verified.csv``."""
+    ``out/recall_curve.png`` and ``out/precision_recall.png``. With ``verify`` also the loops the
+    pipeline's verifier accepts per query scan (salsa_core.eval.verified_loops): a second table,
+    ``verified`` in retrieval.json and ``out/verified.csv``."""
     from salsa_core.eval.retrieval import split_by_time
     from salsa_core.eval.verified_loops import VERIFIED_QUERY_FIELDS, format_verified_table, verify_map_queries
     from salsa_core.factories import make_extractor, make_verifier

@@ -39,7 +39,7 @@ def _main(verbose: bool = typer.Option(False, "--verbose", "-v", help="debug log
 
 
 _RENDER_WORKERS_HELP = "processes that render the simulated scans (0 = one per CPU core; 1 = render in this process); the scans are the same whatever the number"
-_DESCRIBE_RENDER_WORKERS_HELP = "processes that describe the frames on the CPU (0 = one per CPU core; 1 = describe in this process); the descriptors are the same whatever the number"
+_DESCRIBE_WORKERS_HELP = "processes that describe the frames on the CPU (0 = one per CPU core; 1 = describe in this process); the descriptors are the same whatever the number"
 
 
 @app.command()
@@ -199,7 +199,7 @@ def fit_pca(
     max_frames: Optional[int] = typer.Option(None, min=1, help="fit on a random subset of this many frames (default all)"),
     batch_size: int = typer.Option(16, min=1, help="clouds per forward pass"),
     device: Optional[str] = typer.Option(None, help="torch device (default: the config's)"),
-    workers: int = typer.Option(0, min=0, help=_DESCRIBE_RENDER_WORKERS_HELP),
+    workers: int = typer.Option(0, min=0, help=_DESCRIBE_WORKERS_HELP),
 ) -> None:
     """Fit the PCA whitening of a trained model on its training descriptors and store it in a checkpoint."""
     from salsa_core.cli.commands import run_fit_pca

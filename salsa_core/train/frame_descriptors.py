@@ -50,7 +50,8 @@ def describe_clouds(
     model: nn.Module, clouds: Sequence[np.ndarray], preprocess: TrainPreprocessConfig, device: torch.device | str, whitened: bool
 ) -> DescribedBatch:
     """Preprocess (``prepare_cloud``) and describe one batch of (N, 3+) sensor-frame clouds (m) with
-    ``model`` (SalsaModel interface: VoxelBatch -> SalsaOutput) as it is (the caller sets eval mode): raw (pre-PCA) or whitened global descriptors."""
+    ``model`` (SalsaModel interface: VoxelBatch -> SalsaOutput) as it is (the caller sets eval
+    mode): raw (pre-PCA) or whitened global descriptors."""
     voxelized = [prepare_cloud(points, preprocess) for points in clouds]
     present = tuple(i for i, cloud in enumerate(voxelized) if len(cloud))
     if not present:
