@@ -5,7 +5,7 @@ PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 PYTEST_ENV := ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-77}
 
-.PHONY: setup demo test test-all bench weights refit-whitening reevaluate-weights evaluate-weights evaluate-validation clean
+.PHONY: setup demo test test-all bench weights refit-whitening reevaluate-weights evaluate-weights evaluate-validation offline-wheels clean
 
 $(STAMP): requirements.txt constraints.txt setup.py
 	python3 -m venv $(VENV)
@@ -80,6 +80,16 @@ evaluate-validation: setup
 
 bench: setup
 	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
+
+# Wheels, at this venv's versions, of the packages that a machine with PyTorch but no network
+# lacks for training (tools/train_on_offline_gpu.sh), for its Python (OFFLINE_PYTHON) on x86-64 Linux, into a fresh .whl/.
+OFFLINE_PYTHON ?= 3.12
+OFFLINE_PACKAGES := annotated-doc|annotated-types|apsw|backports.zstd|kiss-icp|lz4|natsort|pydantic|pydantic-settings|pydantic_core|pyquaternion|python-dotenv|rosbags|ruamel.yaml|typer|typing-inspection
+offline-wheels: setup
+	rm -rf .whl
+	$(PIP) download -q --no-deps --only-binary=:all: --python-version $(OFFLINE_PYTHON) --implementation cp \
+		--platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 -d .whl \
+		$$($(PIP) freeze | grep -iE '^($(OFFLINE_PACKAGES))==')
 
 clean:
 	rm -rf $(VENV) runs build install log

@@ -1,0 +1,63 @@
+"""tools/train_on_offline_gpu.sh: its arguments are checked, and (slow) a whole run on the CPU
+trains, whitens and exports weights that load, with the training log beside them."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from salsa_core.descriptor.checkpoint import load_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "tools" / "train_on_offline_gpu.sh"
+TINY_MODEL = {"channels": [16, 16], "head_dim": 8, "block_reps": 1, "num_tokens": 16, "fuser_depth": 1, "mixer_tokens": 8, "mixer_channels": 4, "local_dim": 8, "pca_dim": 6, "drop_path_rate": 0.0}
+
+
+def run_script(*args: str, **env: str) -> subprocess.CompletedProcess:
+    environment = {**os.environ, "PYTHON": sys.executable, "DEVICE": "cpu", **env}
+    return subprocess.run(["bash", str(SCRIPT), *args], cwd=ROOT, env=environment, capture_output=True, text=True, timeout=900)
+
+
+def test_wrong_arguments_print_the_usage_and_exit_2():
+    result = run_script("only-a-config.yaml")
+    assert result.returncode == 2
+    assert "usage:" in result.stderr
+
+
+def test_a_budget_that_leaves_no_training_time_is_refused(tmp_path):
+    result = run_script("config/train_salsa_gpu.yaml", "10", str(tmp_path / "out"), FIT_RESERVE_S="3600")
+    assert result.returncode == 2
+    assert "no time left to train" in result.stdout  # once the log is open, stderr goes with stdout into it
+    assert (tmp_path / "out" / "train_on_offline_gpu.log").is_file()
+
+
+@pytest.mark.slow
+def test_a_cpu_run_exports_weights_that_load(tmp_path):
+    config = tmp_path / "tiny.yaml"
+    config.write_text(
+        yaml.safe_dump(
+            {
+                "seed": 0,
+                "num_threads": 1,
+                "render_workers": 1,
+                "describe_workers": 1,
+                "progress": False,
+                "model": TINY_MODEL,
+                "data": [{"kind": "sim", "preset": "demo", "seed": 11, "sensor": "vlp16", "step": 30, "overrides": {"route": {"duration_s": 100}}}],
+                "triplets": {"positive_radius_m": 3.0, "negative_radius_m": 8.0, "queries_per_subset": 6, "negatives_per_subset": 8, "mining_margin": 4.0},
+                "loss": {"max_positive_pairs": 64, "hard_negative_samples": 64},
+                "optim": {"epochs": 1, "batch_size": 3},
+            }
+        )
+    )
+    out = tmp_path / "out"
+    result = run_script(str(config), "900", str(out), RUN=str(tmp_path / "run"), FIT_RESERVE_S="120")
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    weights = load_checkpoint(out / "salsa.pt")
+    assert weights.metadata.pca_fitted
+    assert weights.metadata.extra["trained_steps"] == weights.metadata.extra["total_steps"] == 2
+    assert (out / "train_log.csv").read_text().count("\n") >= 3
+    assert "== done" in (out / "train_on_offline_gpu.log").read_text()
