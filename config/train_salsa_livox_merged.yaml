@@ -9,6 +9,16 @@
 # Recall@1 at 5 m with 4 merged sweeps and config/pipeline_livox.yaml is at least the shipped
 # weights' on both validation worlds 104 and 106 (81.0 and 83.2%) and above it on one of them;
 # hku2 is measured after the decision.
+# NOT SHIPPED. 300 steps, 80.1 min wall on the 2 cores (rendering included; beside one-off tests for
+# its first 20 min), 2026-12-24; centred triplet loss 0.539 -> 0.342, local loss 2.105 -> 2.085 (mean
+# of the first and last 25 steps). Whitening: learned, on the run's 2400 frames and 1462 pairs.
+# Validation, 4 merged sweeps with config/pipeline_livox.yaml, SALSA / SALSA + SGV Recall@1 at 5 m,
+# shipped -> this:
+#   world 104: 78.7 / 81.0 -> 77.4 / 80.1% (Scan Context 77.8);
+#   world 106: 79.6 / 83.2 -> 79.6 / 83.2% (Scan Context 80.1).
+# Two queries fewer on world 104 and the same on world 106: the rule is not met, not shipped.
+# For the record (run after the decision), hku2 with 4 merged keyframes and the Livox config:
+#   shipped 35.5 / 71.0 -> 24-world specialist 45.2 / 74.2 -> this 41.9 / 67.7% (Scan Context 71.0).
 # Reproduce:  (config/train_salsa_livox_wide.yaml's run first)
 #             .venv/bin/salsa train --config config/train_salsa_livox_merged.yaml --out runs/train_salsa_livox_merged
 #             .venv/bin/salsa fit-pca runs/train_salsa_livox_merged/checkpoints/final.pt --config config/train_salsa_livox_merged.yaml --out runs/train_salsa_livox_merged/salsa_pca.pt
