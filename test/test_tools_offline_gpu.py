@@ -17,7 +17,8 @@ TINY_MODEL = {"channels": [16, 16], "head_dim": 8, "block_reps": 1, "num_tokens"
 
 
 def run_script(*args: str, **env: str) -> subprocess.CompletedProcess:
-    environment = {**os.environ, "PYTHON": sys.executable, "DEVICE": "cpu", **env}
+    """The script on the CPU with this interpreter, which has every package (no wheels installed)."""
+    environment = {**os.environ, "PYTHON": sys.executable, "DEVICE": "cpu", "WHEELS": "/nonexistent", **env}
     return subprocess.run(["bash", str(SCRIPT), *args], cwd=ROOT, env=environment, capture_output=True, text=True, timeout=900)
 
 

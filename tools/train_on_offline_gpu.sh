@@ -10,11 +10,11 @@
 #            whitening, as salsa_core/weights/salsa.pt), train_log.csv, train_curves.png,
 #            train_config.yaml and this script's log, train_on_offline_gpu.log
 # Environment: DEVICE (default cuda), PYTHON (default python3), RUN (the run folder, default
-# /tmp/salsa_gpu_run: the same command again continues that run), FIT_RESERVE_S.
-# Packages the machine lacks (pydantic, kiss-icp, rosbags and what they need) travel as wheels in
-# .whl/, made by `make offline-wheels OFFLINE_PYTHON=X.Y` on a machine with the package registries;
-# they are installed into /tmp/salsa_site. torch, numpy, scipy, pyyaml, tqdm, typer, matplotlib
-# and pytest must be there already.
+# /tmp/salsa_gpu_run: the same command again continues that run), FIT_RESERVE_S, WHEELS (default .whl).
+# Packages the machine lacks (pydantic, typer, kiss-icp, rosbags and what they need) travel as wheels
+# in WHEELS, made by `make offline-wheels OFFLINE_PYTHON=X.Y` on a machine with the package registries;
+# they are installed into /tmp/salsa_site. torch, numpy, scipy, pyyaml, tqdm, rich, shellingham,
+# typing-extensions, matplotlib and pytest must be there already (a CUDA image with PyTorch has them).
 set -euo pipefail
 
 if [ $# -ne 3 ]; then
@@ -22,7 +22,7 @@ if [ $# -ne 3 ]; then
   exit 2
 fi
 config=$1 budget_s=$2 out=$3
-device=${DEVICE:-cuda} python=${PYTHON:-python3} run=${RUN:-/tmp/salsa_gpu_run} reserve_s=${FIT_RESERVE_S:-150}
+device=${DEVICE:-cuda} python=${PYTHON:-python3} run=${RUN:-/tmp/salsa_gpu_run} reserve_s=${FIT_RESERVE_S:-150} wheels=${WHEELS:-.whl}
 started=$SECONDS
 mkdir -p "$out"
 exec > >(tee -a "$out/train_on_offline_gpu.log") 2>&1
@@ -33,8 +33,8 @@ no_time_left() {
 [ "$budget_s" -gt "$reserve_s" ] || no_time_left ""
 
 export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
-if compgen -G ".whl/*.whl" > /dev/null; then
-  "$python" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/salsa_site .whl/*.whl
+if compgen -G "$wheels/*.whl" > /dev/null; then
+  "$python" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/salsa_site "$wheels"/*.whl
   export PYTHONPATH=/tmp/salsa_site:$PYTHONPATH
 fi
 salsa() { "$python" -m salsa_core.cli.main "$@"; }
