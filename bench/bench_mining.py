@@ -10,11 +10,16 @@ the shipped weights and their preprocessing, on each of its frames:
 each once in this process at --threads torch threads (the training recipes use 1) and once by
 --workers processes (0 = one per core). Prints the times, their ratios and whether the results are
 the same bit for bit; nothing is asserted.
+OMP_WAIT_POLICY defaults to PASSIVE here, set before torch is imported; rerun with
+OMP_WAIT_POLICY=ACTIVE to see the difference when the cores are shared.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads its OpenMP runtime (as salsa_core sets it)
 import time
 from collections.abc import Callable
 

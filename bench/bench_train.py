@@ -6,11 +6,16 @@ Uses the KITTI 00 scans of ../shared/data (a triplet: scans 94, 95 and 198) when
 random cloud. Prints medians (ms) over the repeats; nothing is asserted. max-voxels 0 = no cap.
 Each line is followed by the same step with the backbone frozen (frozen_backbone.enabled): the
 one-off cost of caching a view's local features, and the aggregator's step on cached features.
+OMP_WAIT_POLICY defaults to PASSIVE here, set before torch is imported; rerun with
+OMP_WAIT_POLICY=ACTIVE to see the difference when the cores are shared.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads its OpenMP runtime (as salsa_core sets it)
 import json
 import time
 from pathlib import Path
