@@ -10,10 +10,10 @@ import pytest
 import yaml
 
 from salsa_core.descriptor.checkpoint import load_checkpoint
+from test_cli import tiny_train_config
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "tools" / "train_on_offline_gpu.sh"
-TINY_MODEL = {"channels": [16, 16], "head_dim": 8, "block_reps": 1, "num_tokens": 16, "fuser_depth": 1, "mixer_tokens": 8, "mixer_channels": 4, "local_dim": 8, "pca_dim": 6, "drop_path_rate": 0.0}
 
 
 def run_script(*args: str, **env: str) -> subprocess.CompletedProcess:
@@ -38,22 +38,8 @@ def test_a_budget_that_leaves_no_training_time_is_refused(tmp_path):
 @pytest.mark.slow
 def test_a_cpu_run_exports_weights_that_load(tmp_path):
     config = tmp_path / "tiny.yaml"
-    config.write_text(
-        yaml.safe_dump(
-            {
-                "seed": 0,
-                "num_threads": 1,
-                "render_workers": 1,
-                "describe_workers": 1,
-                "progress": False,
-                "model": TINY_MODEL,
-                "data": [{"kind": "sim", "preset": "demo", "seed": 11, "sensor": "vlp16", "step": 30, "overrides": {"route": {"duration_s": 100}}}],
-                "triplets": {"positive_radius_m": 3.0, "negative_radius_m": 8.0, "queries_per_subset": 6, "negatives_per_subset": 8, "mining_margin": 4.0},
-                "loss": {"max_positive_pairs": 64, "hard_negative_samples": 64},
-                "optim": {"epochs": 1, "batch_size": 3},
-            }
-        )
-    )
+    simulated = {"kind": "sim", "preset": "demo", "seed": 11, "sensor": "vlp16", "step": 30, "overrides": {"route": {"duration_s": 100}}}
+    config.write_text(yaml.safe_dump({**tiny_train_config([simulated]), "render_workers": 1, "describe_workers": 1}))
     out = tmp_path / "out"
     result = run_script(str(config), "900", str(out), RUN=str(tmp_path / "run"), FIT_RESERVE_S="120")
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]

@@ -54,8 +54,17 @@ salsa train --config "$config" --out "$run" --resume --device "$device" --time-l
 if [ "$status" -ne 0 ] && [ "$status" -ne 75 ]; then
   exit "$status"
 fi
-trained=$run/checkpoints/final.pt
-[ -f "$trained" ] || trained=$(ls -t "$run"/checkpoints/step_*.pt | head -n 1)
+trained=$("$python" - "$run/checkpoints" <<'PYTHON'
+import sys
+from pathlib import Path
+
+from salsa_core.train.checkpoint import periodic_checkpoints
+from salsa_core.train.trainer import FINAL_CHECKPOINT
+
+final = Path(sys.argv[1]) / FINAL_CHECKPOINT
+print(final if final.is_file() else periodic_checkpoints(sys.argv[1])[-1])
+PYTHON
+)
 echo "== whitening on $trained (training exit $status: 75 = stopped by the time limit, resumable)"
 salsa fit-pca "$trained" --out "$run/salsa_pca.pt" --device "$device"
 salsa export-weights "$run/salsa_pca.pt" --out "$out/salsa.pt"
