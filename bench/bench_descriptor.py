@@ -22,7 +22,7 @@ import argparse
 import itertools
 import os
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads its OpenMP runtime
+import salsa_core  # noqa: F401  first: it sets OMP_WAIT_POLICY=PASSIVE before torch loads OpenMP
 import resource
 import statistics
 import sys

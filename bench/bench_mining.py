@@ -17,9 +17,8 @@ OMP_WAIT_POLICY=ACTIVE to see the difference when the cores are shared.
 from __future__ import annotations
 
 import argparse
-import os
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads its OpenMP runtime (as salsa_core sets it)
+import salsa_core  # noqa: F401  first: it sets OMP_WAIT_POLICY=PASSIVE before torch loads OpenMP
 import time
 from collections.abc import Callable
 

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch loads its OpenMP runtime
+import salsa_core  # noqa: F401  first: it sets OMP_WAIT_POLICY=PASSIVE before torch loads OpenMP
 
 import argparse
 import statistics

@@ -8,7 +8,7 @@ import pytest
 
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 os.environ.setdefault("ROS_DOMAIN_ID", "77")
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as salsa_core sets it; test modules may load torch first
+import salsa_core  # noqa: E402,F401  before any test module loads torch: it sets OMP_WAIT_POLICY=PASSIVE
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"

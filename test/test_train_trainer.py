@@ -207,6 +207,8 @@ def test_default_model_is_the_salsa_network_of_the_config(tmp_path):
     assert result.trained_steps > 0 and np.isfinite(result.final_loss)
 
 
+# Its first batch is skipped: the schedule steps before the optimizer ever has, which torch warns of.
+@pytest.mark.filterwarnings("error:Detected call of:UserWarning")
 def test_the_progress_bar_counts_skipped_steps_to_its_total(tmp_path, monkeypatch):
     import salsa_core.train.trainer as trainer_module
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import math
+import warnings
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -453,7 +454,7 @@ class _Trainer:
             generator = torch.Generator().manual_seed(int(rng.integers(2**31)))
             lr = self.scheduler.get_last_lr()[0]
             losses = self._step(batches[number], rng, generator)
-            self.scheduler.step()
+            self._advance_schedule(1)
             self.progress = TrainProgress(epoch, index, self.progress.step + 1)
             if losses is not None:
                 self._record(losses, epoch, index, lr, len(batches[number]), mined, log, bar)
@@ -463,13 +464,24 @@ class _Trainer:
                 self.progress = TrainProgress(epoch, index, self.progress.step, number + 1)
                 return _Pause(SubsetResume(mined, gather_objects(_rng_state(self.context.device), self.context)))
         skipped_steps = budget - trained
-        for _ in range(skipped_steps):
-            self.scheduler.step()
+        self._advance_schedule(skipped_steps)
         self.progress = TrainProgress(epoch, index, self.progress.step + skipped_steps)
         if bar is not None and skipped_steps:
             bar.update(skipped_steps)
         logger.debug("epoch %d subset %d: %d mined, %d skipped queries, %d idle steps", epoch, index, len(mined.triplets), mined.num_skipped, skipped_steps)
         return None
+
+    def _advance_schedule(self, steps: int) -> None:
+        """Step the one-cycle schedule ``steps`` times, trained batches and skipped ones alike.
+
+        A skipped batch (no hard negative) takes no optimizer step but keeps its place in the
+        schedule, so torch's warning about a scheduler step before the first optimizer step is
+        expected when a run's first batches are skipped, and is silenced here only.
+        """
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=r"Detected call of `lr_scheduler\.step\(\)` before `optimizer\.step\(\)`")
+            for _ in range(steps):
+                self.scheduler.step()
 
     def _record(
         self, losses: StepLosses, epoch: int, index: int, lr: float, triplets: int, mined: MiningResult, log: TrainingLog | None, bar: tqdm | None
