@@ -109,6 +109,7 @@
       nearest_score_ratio: 0.9
       nearest_max_offset_m: 10.0
       pose_weight_ratio: 0.5
+      overlap_radius_m: 1.0
     ransac:
       num_points: 2000
       edge_ratio: 0.8

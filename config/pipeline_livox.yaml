@@ -25,3 +25,9 @@ salsa:
 # in a run before loops to a joined map got the graph's prediction; figures in the README).
 salsa_gates:
   icp_when_ransac_fails: true
+# SpectralGV ranks by its score alone here (upstream), not weighted by the overlap under its pose: on the
+# validation worlds 104 and 106 with these merged keyframes the weighting lost one query each (Recall@1
+# at 5 m 81.0 -> 80.5 and 83.2 -> 82.7), where it gained with single sweeps (docs/EXPERIMENTS.md,
+# "SpectralGV overlap").
+spectral_gv:
+  overlap_radius_m: null

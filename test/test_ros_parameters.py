@@ -142,8 +142,9 @@ def test_loop_node_livox_yaml_carries_the_livox_pipeline_settings():
         "config/loop_node_livox.yaml is out of date with config/pipeline_livox.yaml; regenerate it with `.venv/bin/python -m "
         "salsa_ros.parameters --pipeline-config config/pipeline_livox.yaml --write config/loop_node_livox.yaml`"
     )
+    specs = {spec.name: spec for spec in pipeline_specs()}
     for name, value in _flatten(yaml.safe_load((ROOT / "config" / "pipeline_livox.yaml").read_text())).items():
-        assert written[name] == value, name
+        assert specs[name].from_ros(written[name]) == value, name  # a None setting as its ROS stand-in
     defaults = _flatten(yaml.safe_load((ROOT / "config" / "loop_node.yaml").read_text())["/**"]["ros__parameters"])
     assert written["worker"] == "process" and written["descriptor"] != defaults["descriptor"]
 

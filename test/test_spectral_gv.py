@@ -1,5 +1,5 @@
-"""SpectralGV: the score formula, ranking of true matches, the implied sensor distance and the
-nearest-first ranking, uniform subsampling, bounded memory."""
+"""SpectralGV: the score formula, ranking of true matches, the implied sensor distance, the
+overlap under it and the nearest-first ranking, uniform subsampling, bounded memory."""
 
 import numpy as np
 import pytest
@@ -81,7 +81,7 @@ def test_ranking_puts_the_nearest_of_the_alike_scores_first():
     scores = np.array([0.30, 0.50, 0.47, 0.20, 0.46])
     distances = np.array([1.0, 6.0, 2.0, 0.5, np.inf])
     def ranking(ratio, positions=None, offset_m=10.0):
-        return SpectralGVResult(scores, distances, 100, ratio, offset_m).ranking(positions).tolist()
+        return SpectralGVResult(scores, distances, np.ones(5), 100, ratio, offset_m).ranking(positions).tolist()
     assert ranking(0.9) == [2, 1, 4, 0, 3]  # 0.47 and 0.46 are within 90% of 0.50; 4 has no distance
     assert ranking(1.0) == [1, 2, 4, 0, 3]  # by score alone
     assert ranking(0.3) == [3, 0, 2, 1, 4]
@@ -90,8 +90,40 @@ def test_ranking_puts_the_nearest_of_the_alike_scores_first():
     assert ranking(0.9, positions) == [1, 4, 2, 0, 3]
     assert ranking(0.3, positions) == [3, 0, 1, 4, 2]
     assert ranking(0.3, positions, offset_m=None) == ranking(0.3)
-    assert SpectralGVResult(np.zeros(3), distances[:3], 0, 0.9, 10.0).ranking().tolist() == [0, 1, 2]
-    assert SpectralGVResult(np.zeros(0), np.zeros(0), 0, 0.9, 10.0).ranking().tolist() == []
+    assert SpectralGVResult(np.zeros(3), distances[:3], np.ones(3), 0, 0.9, 10.0).ranking().tolist() == [0, 1, 2]
+    assert SpectralGVResult(np.zeros(0), np.zeros(0), np.zeros(0), 0, 0.9, 10.0).ranking().tolist() == []
+
+
+def test_ranking_weighs_each_score_by_its_overlap():
+    scores = np.array([0.50, 0.30, 0.40])
+    overlaps = np.array([0.3, 0.9, 0.2])
+    result = SpectralGVResult(scores, np.array([1.0, 2.0, 3.0]), overlaps, 100, 1.0, None)
+    np.testing.assert_allclose(result.ranking_scores, [0.15, 0.27, 0.08])
+    assert result.ranking().tolist() == [1, 0, 2]
+
+
+def test_a_look_alike_that_does_not_overlap_the_query_ranks_below_the_place(scene_points):
+    """The look-alike shares 60% of the query's keypoints (right features, one rigid motion) and
+    carries as many again that lie elsewhere; the scan of the place overlaps the query wholly
+    but only 35% of its features are right. The look-alike scores higher, the place ranks first."""
+    rng = np.random.default_rng(9)
+    query_points = scene_points[rng.choice(len(scene_points), size=1500, replace=False)]
+    query_features = rng.normal(size=(1500, 16)).astype(np.float32)
+    T_place_query, T_alike_query = planar_pose(2.0, 1.0, 0.3), planar_pose(-3.0, 4.0, -1.0)
+    place_features = np.where((rng.random(1500) < 0.35)[:, None], query_features, rng.normal(size=(1500, 16))).astype(np.float32)
+    shared = rng.random(1500) < 0.6
+    elsewhere = scene_points[rng.choice(len(scene_points), size=int(shared.sum()), replace=False)] + np.array([200.0, 0.0, 0.0], np.float32)
+    alike_points = np.vstack([transform_points(T_alike_query, query_points[shared]), elsewhere]).astype(np.float32)
+    alike_features = np.vstack([query_features[shared], rng.normal(size=(len(elsewhere), 16))]).astype(np.float32)
+    candidates = [transform_points(T_place_query, query_points).astype(np.float32), alike_points]
+    features = [place_features, alike_features]
+    result = SpectralGV().score(query_points, query_features, candidates, features)
+    assert result.scores[1] > result.scores[0]
+    assert result.overlaps[0] > 0.95 and result.overlaps[1] == pytest.approx(0.5, abs=0.05)
+    assert result.ranking().tolist() == [0, 1]
+    by_score = SpectralGV(SpectralGVConfig(overlap_radius_m=None)).score(query_points, query_features, candidates, features)
+    np.testing.assert_array_equal(by_score.scores, result.scores)
+    assert by_score.overlaps.tolist() == [1.0, 1.0] and by_score.ranking().tolist() == [1, 0]
 
 
 def test_the_nearer_scan_of_one_place_ranks_first(scene_points):

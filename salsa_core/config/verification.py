@@ -91,6 +91,14 @@ class SpectralGVConfig(Section):
         "candidate's (a scan of the same place, not a look-alike elsewhere) (m); None = no check",
     )
     pose_weight_ratio: float = Field(0.5, gt=0.0, le=1.0, description="correspondences whose eigenvector weight is at least this fraction of the largest fit the rigid motion that gives a candidate's distance")
+    overlap_radius_m: float | None = Field(
+        1.0,
+        gt=0.0,
+        le=10.0,
+        description="a candidate ranks by its score times the share of its keypoints that lie within this of a query keypoint once "
+        "moved by that rigid motion, so that a look-alike agreeing on a few structures ranks below the scan of the same place (m); "
+        "None = by the score alone (upstream SpectralGV)",
+    )
 
 
 class RansacConfig(Section):

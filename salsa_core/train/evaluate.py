@@ -162,7 +162,7 @@ class SpectralGVReranking:
 
     def sequential(self) -> SequentialReranker:
         """A ``sequential_rerank`` hook for :func:`evaluate_descriptors`: the first-ranked
-        candidate, with minus its score as its acceptance distance."""
+        candidate, with minus its ranking score (score times overlap) as its acceptance distance."""
 
         def rerank(jobs: Sequence[RerankJob]) -> Iterator[RerankedMatch | None]:
             rankings = self._rankings([job for job in jobs if job[1]])
@@ -172,7 +172,7 @@ class SpectralGVReranking:
                     continue
                 result, ranking = next(rankings)
                 best = int(ranking[0])
-                yield RerankedMatch(match_index=candidates[best], acceptance_distance=-float(result.scores[best]))
+                yield RerankedMatch(match_index=candidates[best], acceptance_distance=-float(result.ranking_scores[best]))
 
         return rerank
 

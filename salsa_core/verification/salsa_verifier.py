@@ -95,16 +95,18 @@ def score_through_views(scorer: SpectralGV, query: SalsaDescriptor, yaws: Sequen
     views: list[SalsaDescriptor] = [query] * len(matches)
     scores = np.zeros(len(matches))
     distances = np.full(len(matches), np.inf)
+    overlaps = np.ones(len(matches))
     correspondences = []
     for yaw, indices in groups.items():
         view = query.view(yaw)
         result = scorer.score(view.keypoints, view.local_features, [matches[i].keypoints for i in indices], [matches[i].local_features for i in indices])
         scores[indices] = result.scores
         distances[indices] = result.distances_m
+        overlaps[indices] = result.overlaps
         correspondences.append(result.num_correspondences)
         for i in indices:
             views[i] = view
-    return ViewScores(views, scorer.result(scores, distances, min(correspondences, default=0)))
+    return ViewScores(views, scorer.result(scores, distances, overlaps, min(correspondences, default=0)))
 
 
 class SalsaVerifier:
@@ -155,7 +157,7 @@ class SalsaVerifier:
         for position, slot in enumerate(ranked):
             index = plausible[slot]
             match, candidate = candidates[index]
-            scores = {**prior_scores[index], "sgv_score": float(sgv.scores[slot]), "sgv_rank": float(position)}
+            scores = {**prior_scores[index], "sgv_score": float(sgv.scores[slot]), "sgv_overlap": float(sgv.overlaps[slot]), "sgv_rank": float(position)}
             if np.isfinite(sgv.distances_m[slot]):
                 scores["sgv_distance_m"] = float(sgv.distances_m[slot])
             failure = self._ranking_failure(scores["sgv_score"], position)

@@ -6,12 +6,18 @@ motion could map one onto the other: M_ij = max(0, 1 - (||p_i - p_j|| - ||q_i - 
 The leading eigenvector v of M (power iteration from ones) weights the consistent cluster and
 the score is v^T M v / N. A true revisit has a large consistent cluster; a distractor does not.
 
+Overlap (a departure from upstream): a look-alike elsewhere can agree on a few repeated
+structures and score high, yet its scan, moved by the rigid motion of that cluster (Kabsch on the
+correspondences that carry it), does not lie on the query's. Each candidate's ranking score is
+its score times that overlap: the share of its keypoints within ``overlap_radius_m`` of a query
+keypoint once moved (``overlap_radius_m: null`` ranks by the score alone).
+
 Ranking (a departure from upstream, which orders by score alone): several scans of one place
 score alike, and the score does not say which lies nearest. So the correspondences that carry
 the cluster (weight >= ``pose_weight_ratio`` x the largest) fit a rigid motion (Kabsch), whose
-translation is the distance between the two sensors; the candidates scoring at least
-``nearest_score_ratio`` x the best, and lying (by the map) within ``nearest_max_offset_m`` of the
-top-scoring one, come first, nearest first, then the rest by score.
+translation is the distance between the two sensors; the candidates whose ranking score is at
+least ``nearest_score_ratio`` x the best, and lying (by the map) within ``nearest_max_offset_m``
+of the top-ranked one, come first, nearest first, then the rest by ranking score.
 
 Bounded cost: the query is subsampled uniformly (seeded, whatever the input order) to
 N = ``num_points`` keypoints and each candidate to ``candidate_points``; the query's (N, N)
@@ -34,6 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from salsa_core.config.verification import SpectralGVConfig
 from salsa_core.verification.kabsch import kabsch_transform
@@ -49,32 +56,42 @@ class SpectralGVResult:
         scores: (B,) float64 v^T M v / N per candidate (0 for a candidate without keypoints).
         distances_m: (B,) float64 distance between the query and candidate sensors implied by
             the candidate's consistent correspondences (m); inf when fewer than 3 carry it.
+        overlaps: (B,) float64 share in [0, 1] of the candidate's keypoints within
+            ``SpectralGVConfig.overlap_radius_m`` of a query keypoint once moved by that motion
+            (0 without one); all 1 when the overlap is not computed.
         num_correspondences: N, correspondences per candidate (query keypoints used).
-        nearest_score_ratio: candidates scoring at least this fraction of the best are ranked
-            nearest first (``SpectralGVConfig.nearest_score_ratio``).
-        nearest_max_offset_m: ...and only those within this of the top-scoring candidate on the
+        nearest_score_ratio: candidates whose ranking score is at least this fraction of the best
+            are ranked nearest first (``SpectralGVConfig.nearest_score_ratio``).
+        nearest_max_offset_m: ...and only those within this of the top-ranked candidate on the
             map (m; ``SpectralGVConfig.nearest_max_offset_m``); None = no check.
     """
 
     scores: np.ndarray
     distances_m: np.ndarray
+    overlaps: np.ndarray
     num_correspondences: int
     nearest_score_ratio: float
     nearest_max_offset_m: float | None
 
+    @property
+    def ranking_scores(self) -> np.ndarray:
+        """(B,) float64 what the ranking orders by: each score times its overlap."""
+        return self.scores * self.overlaps
+
     def ranking(self, candidate_positions: np.ndarray | None = None) -> np.ndarray:
-        """(B,) int64 candidate indices, best first: those scoring at least
-        ``nearest_score_ratio`` x the best score (and, with ``candidate_positions``, lying within
-        ``nearest_max_offset_m`` of the top-scoring candidate) by ascending ``distances_m``, then
-        the others by descending score (stable for ties).
+        """(B,) int64 candidate indices, best first: those whose ``ranking_scores`` are at least
+        ``nearest_score_ratio`` x the best (and, with ``candidate_positions``, lying within
+        ``nearest_max_offset_m`` of the top-ranked candidate) by ascending ``distances_m``, then
+        the others by descending ranking score (stable for ties).
 
         Args:
             candidate_positions: optional (B, 3) candidate positions in one map frame (m).
         """
-        by_score = np.argsort(-self.scores, kind="stable").astype(np.int64)
-        if len(by_score) == 0 or self.scores[by_score[0]] <= 0.0:
+        scores = self.ranking_scores
+        by_score = np.argsort(-scores, kind="stable").astype(np.int64)
+        if len(by_score) == 0 or scores[by_score[0]] <= 0.0:
             return by_score
-        close = self.scores[by_score] >= self.nearest_score_ratio * self.scores[by_score[0]]
+        close = scores[by_score] >= self.nearest_score_ratio * scores[by_score[0]]
         if candidate_positions is not None and self.nearest_max_offset_m is not None:
             positions = np.asarray(candidate_positions, dtype=np.float64)[by_score]
             close &= np.linalg.norm(positions - positions[0], axis=1) <= self.nearest_max_offset_m
@@ -146,15 +163,22 @@ def _power_scores(compatibility: torch.Tensor, row_sums: torch.Tensor, iteration
     return scores, vector[:, :, 0]
 
 
-def _sensor_distance(query_points: np.ndarray, matched_points: np.ndarray, weights: np.ndarray, weight_ratio: float) -> float:
-    """Distance (m) between the two sensors: the translation of the rigid motion (Kabsch) that maps
-    the (N, 3) matched candidate points onto the (N, 3) query points, fitted on the pairs whose
-    (N,) eigenvector weight is at least ``weight_ratio`` x the largest; inf when fewer than 3."""
+def _consistent_motion(query_points: np.ndarray, matched_points: np.ndarray, weights: np.ndarray, weight_ratio: float) -> np.ndarray | None:
+    """(4, 4) ``T_query_candidate``: the rigid motion (Kabsch) that maps the (N, 3) matched
+    candidate points onto the (N, 3) query points, fitted on the pairs whose (N,) eigenvector
+    weight is at least ``weight_ratio`` x the largest; None when fewer than 3."""
     keep = weights >= weight_ratio * weights.max()
     if weights.max() <= 0.0 or np.count_nonzero(keep) < 3:
-        return float("inf")
-    T_query_candidate = kabsch_transform(matched_points[keep], query_points[keep])
-    return float(np.linalg.norm(T_query_candidate[:3, 3]))
+        return None
+    return kabsch_transform(matched_points[keep], query_points[keep])
+
+
+def _overlap(query_tree: cKDTree, candidate_points: np.ndarray, T_query_candidate: np.ndarray, radius_m: float) -> float:
+    """Share of the (M, 3) candidate points (candidate frame) that lie within ``radius_m`` of a
+    point of ``query_tree`` (query frame) once mapped by ``T_query_candidate``."""
+    moved = candidate_points @ T_query_candidate[:3, :3].T + T_query_candidate[:3, 3]
+    distances, _ = query_tree.query(moved, distance_upper_bound=radius_m)
+    return float(np.mean(np.isfinite(distances)))
 
 
 class SpectralGV:
@@ -163,9 +187,9 @@ class SpectralGV:
     def __init__(self, config: SpectralGVConfig | None = None):
         self.config = config or SpectralGVConfig()
 
-    def result(self, scores: np.ndarray, distances_m: np.ndarray, num_correspondences: int) -> SpectralGVResult:
-        """A result of this scorer: the given (B,) scores, (B,) distances (m) and N, with its ranking settings."""
-        return SpectralGVResult(scores, distances_m, num_correspondences, self.config.nearest_score_ratio, self.config.nearest_max_offset_m)
+    def result(self, scores: np.ndarray, distances_m: np.ndarray, overlaps: np.ndarray, num_correspondences: int) -> SpectralGVResult:
+        """A result of this scorer: the given (B,) scores, (B,) distances (m), (B,) overlaps and N, with its ranking settings."""
+        return SpectralGVResult(scores, distances_m, overlaps, num_correspondences, self.config.nearest_score_ratio, self.config.nearest_max_offset_m)
 
     def score(
         self,
@@ -192,31 +216,39 @@ class SpectralGV:
         count = len(candidate_keypoints)
         scores = np.zeros(count)
         distances = np.full(count, np.inf)
+        overlaps = np.ones(count) if config.overlap_radius_m is None else np.zeros(count)
         keep = uniform_subsample(len(query_keypoints), config.num_points, rng)
         n = int(keep.shape[0])
         if n == 0:
-            return self.result(scores, distances, 0)
+            return self.result(scores, distances, overlaps, 0)
+        query_tree = None if config.overlap_radius_m is None else cKDTree(np.asarray(query_keypoints, dtype=np.float64))
         query_points = torch.from_numpy(np.asarray(query_keypoints, dtype=np.float32)[keep])
         features = normalize_features(query_features[keep])
         query_distances = _scaled_distances(query_points[None], config.distance_m)[0]  # (N, N)
 
-        matched = []  # (index, (N, 3) matched candidate keypoints)
+        matched = []  # (index, (Mc', 3) subsampled candidate keypoints, (N, 3) those matched to the query keypoints)
         for index, (keypoints, candidate) in enumerate(zip(candidate_keypoints, candidate_features)):
             if len(keypoints) == 0:
                 continue
             subset = uniform_subsample(len(keypoints), config.candidate_points, rng)
             nearest = nearest_neighbours(features, normalize_features(candidate[subset]))
-            matched.append((index, np.asarray(keypoints, dtype=np.float32)[subset][nearest]))
+            points = np.asarray(keypoints, dtype=np.float32)[subset]
+            matched.append((index, points, points[nearest]))
 
         buffer = torch.empty(min(config.batch_size, max(len(matched), 1)), n, n)
         for start in range(0, len(matched), config.batch_size):
             block = matched[start:start + config.batch_size]
             compatibility = buffer[: len(block)]
-            block_points = torch.from_numpy(np.stack([matched_points for _, matched_points in block]))
+            block_points = torch.from_numpy(np.stack([matched_points for _, _, matched_points in block]))
             row_sums = _compatibility(query_distances, block_points, config.distance_m, compatibility)
             block_scores, vectors = _power_scores(compatibility, row_sums, config.power_iterations)
-            for (index, matched_points), value, weights in zip(block, block_scores.tolist(), vectors.numpy()):
+            for (index, points, matched_points), value, weights in zip(block, block_scores.tolist(), vectors.numpy()):
                 scores[index] = value
-                distances[index] = _sensor_distance(query_points.numpy(), matched_points, weights, config.pose_weight_ratio)
-        return self.result(scores, distances, n)
+                T_query_candidate = _consistent_motion(query_points.numpy(), matched_points, weights, config.pose_weight_ratio)
+                if T_query_candidate is None:
+                    continue
+                distances[index] = float(np.linalg.norm(T_query_candidate[:3, 3]))
+                if query_tree is not None:
+                    overlaps[index] = _overlap(query_tree, points, T_query_candidate, config.overlap_radius_m)
+        return self.result(scores, distances, overlaps, n)
 
