@@ -1,7 +1,8 @@
 """Verification benchmark: latency of SpectralGV / RANSAC / ICP, and metric localisation.
 
 Latency (synthetic keyframes: a box scene seen from two poses, SALSA-like keypoints with 50%
-true features): SpectralGV over the top-k candidates, mutual-NN matching + RANSAC, and ICP per
+true features): SpectralGV over the top-k candidates (as configured, and ranked by the score alone
+without the overlap weighting), mutual-NN matching + RANSAC, and ICP per
 candidate, with the point counts used.
 
 Metric localisation (simulated revisits, salsa_core.sim ``demo`` city and route): revisit pairs
@@ -133,6 +134,8 @@ def latency(repeats: int, top_k: int, keypoints: int, scan_points: int, sgv_conf
     candidates_kp = [match.keypoints] + [rng.permutation(match.keypoints) for _ in range(top_k - 1)]
     candidates_f = [match.local_features] * top_k
     sgv_ms = _median_ms(lambda: sgv.score(query.keypoints, query.local_features, candidates_kp, candidates_f), repeats)
+    by_score = SpectralGV(sgv_config.model_copy(update={"overlap_radius_m": None}))
+    by_score_ms = _median_ms(lambda: by_score.score(query.keypoints, query.local_features, candidates_kp, candidates_f), repeats)
 
     ransac_config = RansacConfig()
     result = match_keypoints(query, match, ransac_config)
@@ -159,6 +162,7 @@ def latency(repeats: int, top_k: int, keypoints: int, scan_points: int, sgv_conf
           f"correspondences, candidates {keypoints} -> {min(keypoints, sgv_config.candidate_points)} searched; "
           f"batch_size {sgv_config.batch_size}: compatibility memory (batch_size + 1) N^2 4 B = "
           f"{(min(sgv_config.batch_size, top_k) + 1) * n ** 2 * 4 / 2**20:.1f} MiB)")
+    print(f"  SpectralGV, top {top_k}, ranked by the score alone (overlap_radius_m null; {sgv_config.overlap_radius_m} m above): {by_score_ms}")
     print(f"  RANSAC per candidate (mutual NN of {min(keypoints, ransac_config.num_points)} query keypoints against {keypoints} and back "
           f"against {keypoints}, then hypotheses): {ransac_ms}  ({result.num_correspondences} correspondences, "
           f"{result.num_inliers} inliers, {result.iterations} hypotheses)")
