@@ -22,7 +22,7 @@ import argparse
 import itertools
 import os
 
-import salsa_core  # noqa: F401  first: it sets OMP_WAIT_POLICY=PASSIVE before torch loads OpenMP
+import salsa_core  # noqa: F401  before numpy and torch: it sets OMP_WAIT_POLICY=PASSIVE before OpenMP loads
 import resource
 import statistics
 import sys

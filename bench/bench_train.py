@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import argparse
 
-import salsa_core  # noqa: F401  first: it sets OMP_WAIT_POLICY=PASSIVE before torch loads OpenMP
+import salsa_core  # noqa: F401  before numpy and torch: it sets OMP_WAIT_POLICY=PASSIVE before OpenMP loads
 import json
 import time
 from pathlib import Path

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import os
 
-import salsa_core  # noqa: F401  first: it sets OMP_WAIT_POLICY=PASSIVE before torch loads OpenMP
+import salsa_core  # noqa: F401  before numpy and torch: it sets OMP_WAIT_POLICY=PASSIVE before OpenMP loads
 
 import argparse
 import statistics
