@@ -110,6 +110,7 @@
       nearest_max_offset_m: 10.0
       pose_weight_ratio: 0.5
       overlap_radius_m: 0.0
+      overlap_points: 500
     ransac:
       num_points: 2000
       edge_ratio: 0.8

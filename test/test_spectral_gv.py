@@ -126,6 +126,24 @@ def test_a_look_alike_that_does_not_overlap_the_query_ranks_below_the_place(scen
     assert by_score.overlaps.tolist() == [1.0, 1.0] and by_score.ranking().tolist() == [1, 0]
 
 
+def test_the_overlap_of_a_subsample_estimates_that_of_all_keypoints_and_leaves_the_scores(scene_points):
+    """The candidate lies half on the query's scan and half 200 m away: its overlap is 0.5,
+    measured on all 3000 keypoints or on 300 of them, and the scores do not depend on how many."""
+    rng = np.random.default_rng(4)
+    query_points = scene_points[rng.choice(len(scene_points), size=1500, replace=False)]
+    query_features = rng.normal(size=(1500, 16)).astype(np.float32)
+    T_candidate_query = planar_pose(1.0, -2.0, 0.5)
+    elsewhere = scene_points[rng.choice(len(scene_points), size=1500, replace=False)] + np.array([200.0, 0.0, 0.0], np.float32)
+    candidate = np.vstack([transform_points(T_candidate_query, query_points), elsewhere]).astype(np.float32)
+    candidate_features = np.vstack([query_features, rng.normal(size=(1500, 16))]).astype(np.float32)
+    everything = SpectralGV(SpectralGVConfig(overlap_points=3000)).score(query_points, query_features, [candidate], [candidate_features])
+    sample = SpectralGV(SpectralGVConfig(overlap_points=300)).score(query_points, query_features, [candidate], [candidate_features])
+    assert everything.overlaps[0] == pytest.approx(0.5, abs=0.01)
+    assert sample.overlaps[0] == pytest.approx(0.5, abs=0.1) and sample.overlaps[0] != everything.overlaps[0]
+    np.testing.assert_array_equal(sample.scores, everything.scores)
+    np.testing.assert_array_equal(sample.distances_m, everything.distances_m)
+
+
 def test_the_nearer_scan_of_one_place_ranks_first(scene_points):
     """Two scans of the query's place, 1 m and 7 m away, score alike; the nearer comes first
     unless the ranking is by score alone."""

@@ -99,6 +99,13 @@ class SpectralGVConfig(Section):
         "moved by that rigid motion, so that a look-alike agreeing on a few structures ranks below the scan of the same place (m); "
         "None = by the score alone (upstream SpectralGV)",
     )
+    overlap_points: int = Field(
+        500,
+        ge=10,
+        le=100_000,
+        description="the overlap is measured on this many of the candidate's keypoints (of its candidate_points), subsampled "
+        "uniformly: one KD-tree query each",
+    )
 
 
 class RansacConfig(Section):

@@ -9,8 +9,9 @@ the score is v^T M v / N. A true revisit has a large consistent cluster; a distr
 Overlap (a departure from upstream): a look-alike elsewhere can agree on a few repeated
 structures and score high, yet its scan, moved by the rigid motion of that cluster (Kabsch on the
 correspondences that carry it), does not lie on the query's. Each candidate's ranking score is
-its score times that overlap: the share of its keypoints within ``overlap_radius_m`` of a query
-keypoint once moved (``overlap_radius_m: null`` ranks by the score alone).
+its score times that overlap: the share of its keypoints (a uniform ``overlap_points`` of them)
+within ``overlap_radius_m`` of a query keypoint once moved (``overlap_radius_m: null`` ranks by
+the score alone).
 
 Ranking (a departure from upstream, which orders by score alone): several scans of one place
 score alike, and the score does not say which lies nearest. So the correspondences that carry
@@ -56,7 +57,7 @@ class SpectralGVResult:
         scores: (B,) float64 v^T M v / N per candidate (0 for a candidate without keypoints).
         distances_m: (B,) float64 distance between the query and candidate sensors implied by
             the candidate's consistent correspondences (m); inf when fewer than 3 carry it.
-        overlaps: (B,) float64 share in [0, 1] of the candidate's keypoints within
+        overlaps: (B,) float64 share in [0, 1] of the candidate's keypoints (``overlap_points`` of them) within
             ``SpectralGVConfig.overlap_radius_m`` of a query keypoint once moved by that motion
             (0 without one); all 1 when the overlap is not computed.
         num_correspondences: N, correspondences per candidate (query keypoints used).
@@ -213,6 +214,7 @@ class SpectralGV:
             raise ValueError(f"{len(candidate_keypoints)} candidate keypoint sets but {len(candidate_features)} feature sets")
         config = self.config
         rng = np.random.default_rng(config.seed)
+        overlap_rng = np.random.default_rng([config.seed, 1])  # its own stream: the scores' subsamples stay as without the overlap
         count = len(candidate_keypoints)
         scores = np.zeros(count)
         distances = np.full(count, np.inf)
@@ -249,6 +251,7 @@ class SpectralGV:
                     continue
                 distances[index] = float(np.linalg.norm(T_query_candidate[:3, 3]))
                 if query_tree is not None:
-                    overlaps[index] = _overlap(query_tree, points, T_query_candidate, config.overlap_radius_m)
+                    sample = points[uniform_subsample(len(points), config.overlap_points, overlap_rng)]
+                    overlaps[index] = _overlap(query_tree, sample, T_query_candidate, config.overlap_radius_m)
         return self.result(scores, distances, overlaps, n)
 
