@@ -117,11 +117,12 @@ def test_a_look_alike_that_does_not_overlap_the_query_ranks_below_the_place(scen
     alike_features = np.vstack([query_features[shared], rng.normal(size=(len(elsewhere), 16))]).astype(np.float32)
     candidates = [transform_points(T_place_query, query_points).astype(np.float32), alike_points]
     features = [place_features, alike_features]
-    result = SpectralGV().score(query_points, query_features, candidates, features)
+    by_ranking_score = SpectralGVConfig(nearest_score_ratio=1.0)  # no nearest-first group: the overlap alone reorders
+    result = SpectralGV(by_ranking_score).score(query_points, query_features, candidates, features)
     assert result.scores[1] > result.scores[0]
     assert result.overlaps[0] > 0.95 and result.overlaps[1] == pytest.approx(0.5, abs=0.05)
     assert result.ranking().tolist() == [0, 1]
-    by_score = SpectralGV(SpectralGVConfig(overlap_radius_m=None)).score(query_points, query_features, candidates, features)
+    by_score = SpectralGV(by_ranking_score.model_copy(update={"overlap_radius_m": None})).score(query_points, query_features, candidates, features)
     np.testing.assert_array_equal(by_score.scores, result.scores)
     assert by_score.overlaps.tolist() == [1.0, 1.0] and by_score.ranking().tolist() == [1, 0]
 

@@ -8,8 +8,8 @@ trained SALSA weights). Odometry drifts by 1% of the path and 0.2 deg per 10 m.
 
 A false loop is an accepted decision whose T_match_query is more than 1 m or 5 deg from the truth.
 With the odometry-implied poses (same session, as the pipeline passes them) no false loop passes
-either verifier; without them (another session) only the ambiguity gate remains, and the SALSA
-verifier lets one bay-aliased loop through (recorded as an expected failure).
+either verifier; without them (another session) only the ambiguity gate remains, and neither
+lets a bay-aliased loop through (the SALSA verifier did, with its earlier SpectralGV ranking).
 """
 
 from dataclasses import dataclass
@@ -141,10 +141,11 @@ def test_the_corridor_is_hard_without_the_gates(corridor):
     assert false > 0
 
 
-@pytest.mark.xfail(strict=True, reason="known limit: without an odometry prior (another session) the SALSA verifier with "
-                   "FPFH stand-in features accepts one bay-aliased loop here, its only accepted candidate, so the "
-                   "ambiguity gate has nothing to compare it with")
 def test_no_false_loop_without_odometry_salsa(corridor):
+    """With ``spectral_gv.nearest_score_ratio`` at 0.9 (the default until 2026-12-24) this verifier
+    accepted one bay-aliased loop here, its only accepted candidate, so the ambiguity gate had
+    nothing to compare it with. At the default it accepts none here: this fixture's outcome, not a
+    proof that the ambiguity gate alone tells aliased bays apart."""
     false, _ = _run(SalsaVerifier(), corridor, with_odometry=False)
     assert false == 0
 

@@ -78,11 +78,12 @@ class SpectralGVConfig(Section):
     batch_size: int = Field(1, ge=1, le=100, description="candidates whose (N, N) compatibility matrices are held at once: memory batch_size * N^2 * 4 bytes")
     seed: int = Field(0, ge=0, description="random seed of the uniform subsample")
     nearest_score_ratio: float = Field(
-        0.9,
+        0.5,
         gt=0.0,
         le=1.0,
-        description="candidates scoring at least this fraction of the best score are ranked first, nearest first by the sensor "
-        "distance their consistent correspondences imply; 1 = by score alone (upstream SpectralGV)",
+        description="candidates whose ranking score is at least this fraction of the best are ranked first, nearest first by the "
+        "sensor distance their consistent correspondences imply; 1 = by ranking score alone (upstream SpectralGV, "
+        "without the overlap)",
     )
     nearest_max_offset_m: float | None = Field(
         10.0,
