@@ -95,7 +95,7 @@ def relative_times(values: np.ndarray, convention: TimeConvention) -> np.ndarray
     return seconds
 
 
-def uniform_subsample(num_points: int, max_points: int) -> np.ndarray:
+def evenly_spaced_indices(num_points: int, max_points: int) -> np.ndarray:
     """(max_points,) int64 indices spread evenly over ``range(num_points)`` (first and last kept)."""
     return np.linspace(0, num_points - 1, max_points).round().astype(np.int64)
 
@@ -145,7 +145,7 @@ def cloud_from_fields(
     keep: np.ndarray | slice = slice(None) if num_valid == valid.size else np.flatnonzero(valid)
     if max_points is not None and num_valid > max_points:
         logger.warning("%s has %d valid points; keeping %d by uniform subsampling (max_points)", source, num_valid, max_points)
-        keep = np.arange(valid.size)[keep][uniform_subsample(num_valid, max_points)]
+        keep = np.arange(valid.size)[keep][evenly_spaced_indices(num_valid, max_points)]
     intensity_name = intensity_field(names)
     intensity = flat[intensity_name][keep].astype(np.float32) if intensity_name else None
     times = relative_times(raw_times[keep], convention) if convention else None
