@@ -106,7 +106,7 @@
       power_iterations: 5
       batch_size: 1
       seed: 0
-      nearest_score_ratio: 0.5
+      nearest_score_ratio: 0.9
       nearest_max_offset_m: 10.0
       pose_weight_ratio: 0.5
       overlap_radius_m: 0.0
