@@ -51,3 +51,27 @@ def test_spectral_gv_reranking_prefers_the_geometric_match_over_the_nearer_descr
     assert declined is None
     map_query = reranking.map_query(np.array([0.0, 1.0, 100.0]), map_duration_s=50.0)  # map = scans 0, 1
     assert list(map_query([(0, [1, 0]), (0, [])])) == [[0, 1], []]
+
+
+def test_sequential_acceptance_is_the_best_ranking_score_when_a_nearer_scan_ranks_first():
+    """Two map scans of the query's place, 7 m and 1 m away; the nearer one has a few features
+    fewer and scores a little less. It ranks first (nearest first), and the query's acceptance
+    distance is minus the best ranking score, the farther scan's, not the first-ranked's."""
+    rng = np.random.default_rng(8)
+    scene = box_scene(np.random.default_rng(0)).astype(np.float32)
+    T_far_query = planar_pose(7.0, 0.0, 0.2)
+    far = keypoint_pairs(scene, T_far_query, rng, count=1500, outlier_fraction=0.5)
+    near_features = far.match.local_features.copy()
+    near_features[rng.random(len(near_features)) < 0.05] = rng.normal(size=16)
+    T_near_far = planar_pose(1.0, 0.0, 0.1) @ np.linalg.inv(T_far_query)
+    near_keypoints = (far.match.keypoints @ T_near_far[:3, :3].T + T_near_far[:3, 3]).astype(np.float32)
+    unit = np.eye(256, dtype=np.float32)
+    scans = [replace(far.match, global_descriptor=unit[0]), replace(far.match, keypoints=near_keypoints, local_features=near_features, global_descriptor=unit[1]),
+             replace(far.query, global_descriptor=unit[2])]
+    positions = np.array([[7.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    reranking = SpectralGVReranking(scans, positions)
+    (result,) = reranking.scores.score([(2, [0, 1])])
+    assert result.ranking_scores[1] < result.ranking_scores[0]
+    (chosen,) = reranking.sequential()([(2, [0, 1])])
+    assert chosen.match_index == 1
+    assert chosen.acceptance_distance == pytest.approx(-result.ranking_scores[0])

@@ -587,7 +587,8 @@ def run_evaluate(
         notes.append(
             "salsa+sgv: the top 20 of each query re-ordered by SpectralGV as the verifier ranks them (scores within "
             f"{base.spectral_gv.nearest_score_ratio:g} of the best nearest first; Recall and MRR); "
-            "F1max of the sequential top 20's first-ranked candidate, thresholded on its SpectralGV ranking score (score times overlap)"
+            "F1max of the sequential top 20's first-ranked candidate, thresholded on the best SpectralGV ranking score "
+            "(score times overlap) of that top 20"
         )
     table = format_table(evaluations)
     typer.echo(f"{sequence.name}: {len(sequence)} scans, map = first {map_duration_s:g} s, F1max exclusion window {exclusion_s:g} s")

@@ -162,7 +162,9 @@ class SpectralGVReranking:
 
     def sequential(self) -> SequentialReranker:
         """A ``sequential_rerank`` hook for :func:`evaluate_descriptors`: the first-ranked
-        candidate, with minus its ranking score (score times overlap) as its acceptance distance."""
+        candidate, with minus the best ranking score (score times overlap) of the query's
+        candidates as its acceptance distance: that score says whether the query revisits a
+        place, the ranking which scan of it lies nearest (the first-ranked may score less)."""
 
         def rerank(jobs: Sequence[RerankJob]) -> Iterator[RerankedMatch | None]:
             rankings = self._rankings([job for job in jobs if job[1]])
@@ -172,7 +174,7 @@ class SpectralGVReranking:
                     continue
                 result, ranking = next(rankings)
                 best = int(ranking[0])
-                yield RerankedMatch(match_index=candidates[best], acceptance_distance=-float(result.ranking_scores[best]))
+                yield RerankedMatch(match_index=candidates[best], acceptance_distance=-float(result.ranking_scores.max()))
 
         return rerank
 
