@@ -8,6 +8,7 @@ import torch
 from test_verification_scenes import box_scene, keypoint_pairs, planar_pose
 
 from salsa_core.config.train import TrainPreprocessConfig
+from salsa_core.geometry import transform_points
 from salsa_core.train.evaluate import SpectralGVReranking, evaluate_descriptors, format_table, sequence_descriptors
 from salsa_core.train.toy import PointMlpModel, toy_sequence
 
@@ -64,7 +65,7 @@ def test_sequential_acceptance_is_the_best_ranking_score_when_a_nearer_scan_rank
     near_features = far.match.local_features.copy()
     near_features[rng.random(len(near_features)) < 0.05] = rng.normal(size=16)
     T_near_far = planar_pose(1.0, 0.0, 0.1) @ np.linalg.inv(T_far_query)
-    near_keypoints = (far.match.keypoints @ T_near_far[:3, :3].T + T_near_far[:3, 3]).astype(np.float32)
+    near_keypoints = transform_points(T_near_far, far.match.keypoints).astype(np.float32)
     unit = np.eye(256, dtype=np.float32)
     scans = [replace(far.match, global_descriptor=unit[0]), replace(far.match, keypoints=near_keypoints, local_features=near_features, global_descriptor=unit[1]),
              replace(far.query, global_descriptor=unit[2])]
