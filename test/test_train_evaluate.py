@@ -76,3 +76,25 @@ def test_sequential_acceptance_is_the_best_ranking_score_when_a_nearer_scan_rank
     (chosen,) = reranking.sequential()([(2, [0, 1])])
     assert chosen.match_index == 1
     assert chosen.acceptance_distance == pytest.approx(-result.ranking_scores[0])
+
+
+@pytest.mark.parametrize("top", [5, 8])
+def test_the_rerank_hooks_get_the_top_entries_asked_for(top):
+    drive = toy_sequence(0, scans=20)  # the map: the 10 scans of the first 100 s
+    positions = drive.poses[:, :3, 3].astype(np.float32)
+    seen: dict[str, list[int]] = {"map": [], "sequential": []}
+
+    def map_hook(jobs):
+        for _, candidates in jobs:
+            seen["map"].append(len(candidates))
+            yield list(reversed(candidates))
+
+    def sequential_hook(jobs):
+        for _, candidates in jobs:
+            seen["sequential"].append(len(candidates))
+            yield None
+
+    evaluation = evaluate_descriptors(positions, drive, "reversed", map_duration_s=100.0, top=top, rerank=map_hook, sequential_rerank=sequential_hook)
+    assert seen["map"] == [top] * 10
+    assert max(seen["sequential"]) == top and min(seen["sequential"]) >= 1
+    assert evaluation.row()["R@1_5m"] < 1.0  # the reversed order reached the figures

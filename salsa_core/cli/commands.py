@@ -22,6 +22,9 @@ logger = logging.getLogger(__name__)
 ROS_INSTALL_HINT = "install ros-jazzy-rclpy and ros-jazzy-sensor-msgs (apt) and source /opt/ros/jazzy/setup.bash"
 DESCRIPTOR_BATCH = 8
 """Scans per SALSA forward pass in ``salsa evaluate``."""
+RERANK_TOP = 20
+"""Entries per query that ``salsa evaluate --rerank`` re-orders by SpectralGV by default: the
+field's protocol (../shared/design/EVALUATION.md)."""
 STOPPED_EXIT_CODE = 75
 """Exit code of a ``salsa train`` that stopped early with a resumable checkpoint (EX_TEMPFAIL:
 run it again with --resume)."""
@@ -537,6 +540,7 @@ def run_evaluate(
     out: Path | None,
     verify: bool = False,
     workers: int = 1,
+    rerank_top: int = RERANK_TOP,
 ) -> dict:
     """Recall@1/5 at 5 and 20 m, MRR and F1max of each descriptor on ``sequence`` (SALSA's
     descriptors and SpectralGV's scores computed by up to ``workers`` processes, 0 = one per CPU
@@ -544,7 +548,9 @@ def run_evaluate(
     ``out/retrieval.csv``, ``out/queries.csv`` (one row per query and descriptor),
     ``out/recall_curve.png`` and ``out/precision_recall.png``. With ``verify`` also the loops the
     pipeline's verifier accepts per query scan (salsa_core.eval.verified_loops): a second table,
-    ``verified`` in retrieval.json and ``out/verified.csv``."""
+    ``verified`` in retrieval.json and ``out/verified.csv``. With ``rerank``, SpectralGV re-orders
+    each query's ``rerank_top`` nearest entries (the row ``salsa+sgv``, or ``salsa+sgv@K`` when
+    ``rerank_top`` is not the protocol's 20)."""
     from salsa_core.eval.retrieval import split_by_time
     from salsa_core.eval.verified_loops import VERIFIED_QUERY_FIELDS, format_verified_table, verify_map_queries
     from salsa_core.factories import make_extractor, make_verifier
@@ -570,7 +576,7 @@ def run_evaluate(
             if rerank:
                 with SpectralGVReranking(per_scan, sequence.poses[:, :3, 3], base.spectral_gv, workers=workers) as reranking:
                     evaluations.append(evaluate_descriptors(
-                        per_scan, sequence, "salsa+sgv",
+                        per_scan, sequence, "salsa+sgv" if rerank_top == RERANK_TOP else f"salsa+sgv@{rerank_top}", top=rerank_top,
                         rerank=reranking.map_query(sequence.stamps, map_duration_s), sequential_rerank=reranking.sequential(), **options,
                     ))
             del per_scan
@@ -585,10 +591,10 @@ def run_evaluate(
         )
     if rerank:
         notes.append(
-            "salsa+sgv: the top 20 of each query re-ordered by SpectralGV as the verifier ranks them (scores within "
-            f"{base.spectral_gv.nearest_score_ratio:g} of the best nearest first; Recall and MRR); "
-            "F1max of the sequential top 20's first-ranked candidate, thresholded on the best SpectralGV ranking score "
-            "(score times overlap) of that top 20"
+            f"salsa+sgv: the top {rerank_top} of each query re-ordered by SpectralGV as the verifier ranks them (scores within "
+            f"{base.spectral_gv.nearest_score_ratio:g} of the best nearest first; Recall and MRR over those {rerank_top}); "
+            f"F1max of the sequential top {rerank_top}'s first-ranked candidate, thresholded on the best SpectralGV ranking score "
+            f"(score times overlap) of that top {rerank_top}"
         )
     table = format_table(evaluations)
     typer.echo(f"{sequence.name}: {len(sequence)} scans, map = first {map_duration_s:g} s, F1max exclusion window {exclusion_s:g} s")

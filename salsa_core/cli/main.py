@@ -124,7 +124,11 @@ def evaluate(
     descriptors: Optional[List[Descriptor]] = typer.Option(None, "--descriptor", help="descriptor to evaluate (repeatable; default both)"),
     config: Optional[Path] = typer.Option(None, help="pipeline YAML: descriptor settings (salsa.checkpoint, scan_context.*, spectral_gv.*)"),
     checkpoint: Optional[Path] = typer.Option(None, help="SALSA checkpoint (overrides salsa.checkpoint); without one SALSA has random weights unless trained ones ship"),
-    rerank: bool = typer.Option(False, "--rerank", help="also report SALSA with each query's top 20 re-ordered by SpectralGV, for Recall/MRR and for F1max (holds every scan's SALSA keypoints and local features in memory)"),
+    rerank: bool = typer.Option(False, "--rerank", help="also report SALSA with each query's top 20 (--rerank-top) re-ordered by SpectralGV, for Recall/MRR and for F1max (holds every scan's SALSA keypoints and local features in memory)"),
+    rerank_top: int = typer.Option(
+        20, "--rerank-top", min=5, max=100,
+        help="--rerank: the nearest entries of each query that SpectralGV re-orders (20, the field's protocol; at least 5 for Recall@5; another number names the row salsa+sgv@K)",
+    ),
     verify: bool = typer.Option(False, "--verify", help="also run the pipeline's verifier (config: database.top_k candidates, the gates) on every query scan and count the revisits its accepted loops close and the loops with a wrong pose (verified.csv)"),
     map_duration: float = typer.Option(170.0, min=0.0, help="the first seconds form the map, later scans are queries (s)"),
     exclusion: float = typer.Option(30.0, min=0.0, help="F1max: scans newer than this before the query are not searched (s)"),
@@ -135,7 +139,7 @@ def evaluate(
 
     names = [d.value for d in descriptors] if descriptors else [d.value for d in Descriptor]
     sequence = _guard(lambda: evaluation_sequence(source, reference, topic, sim_preset, seed, parse_overrides(overrides), sensor, step, accumulate, workers))
-    _guard(lambda: run_evaluate(sequence, list(dict.fromkeys(names)), config, checkpoint, rerank, map_duration, exclusion, out, verify=verify, workers=workers))
+    _guard(lambda: run_evaluate(sequence, list(dict.fromkeys(names)), config, checkpoint, rerank, map_duration, exclusion, out, verify=verify, workers=workers, rerank_top=rerank_top))
 
 
 _BAG_HELP = "bag added to the config's data recipe (repeatable): weak labels from its own odometry, or with --reference a reference trajectory"

@@ -85,6 +85,7 @@ def evaluate_descriptors(
     tp_radius_m: float = 3.0,
     fp_radius_m: float = 20.0,
     sequential_rerank: SequentialReranker | None = None,
+    top: int = 20,
     **retrieval_options,
 ) -> DescriptorEvaluation:
     """Retrieval and sequential loop-closure figures of per-scan descriptors of ``sequence``.
@@ -97,13 +98,15 @@ def evaluate_descriptors(
         exclusion_s: sequential retrieval ignores scans newer than this before the query (s).
         tp_radius_m: accepted matches within this are true (m).
         fp_radius_m: accepted matches beyond this are false (m).
-        sequential_rerank: optional hook choosing each sequential query's top-1 among its top 20
+        sequential_rerank: optional hook choosing each sequential query's top-1 among its ``top``
             (``SpectralGVReranking.sequential``), so that F1max is that of the re-ranked top-1.
+        top: entries retrieved per query, for MRR and for the ``rerank`` and ``sequential_rerank``
+            hooks (20 in the field's protocol, ../shared/design/EVALUATION.md).
         retrieval_options: passed to ``evaluate_map_query`` (e.g. ``rerank`` for SpectralGV).
     """
     positions = sequence.poses[:, :3, 3]
-    retrieval = evaluate_retrieval(descriptors, positions, sequence.stamps, map_duration_s=map_duration_s, **retrieval_options)
-    sequential = sequential_retrieval(descriptors, positions, sequence.stamps, exclusion_s=exclusion_s, rerank=sequential_rerank)
+    retrieval = evaluate_retrieval(descriptors, positions, sequence.stamps, map_duration_s=map_duration_s, top=top, **retrieval_options)
+    sequential = sequential_retrieval(descriptors, positions, sequence.stamps, exclusion_s=exclusion_s, rerank=sequential_rerank, top=top)
     return DescriptorEvaluation(descriptor, sequence.name, retrieval, f1_max(sequential, tp_radius_m=tp_radius_m, fp_radius_m=fp_radius_m))
 
 
