@@ -22,9 +22,6 @@ logger = logging.getLogger(__name__)
 ROS_INSTALL_HINT = "install ros-jazzy-rclpy and ros-jazzy-sensor-msgs (apt) and source /opt/ros/jazzy/setup.bash"
 DESCRIPTOR_BATCH = 8
 """Scans per SALSA forward pass in ``salsa evaluate``."""
-RERANK_TOP = 20
-"""Entries per query that ``salsa evaluate --rerank`` re-orders by SpectralGV by default: the
-field's protocol (../shared/design/EVALUATION.md)."""
 STOPPED_EXIT_CODE = 75
 """Exit code of a ``salsa train`` that stopped early with a resumable checkpoint (EX_TEMPFAIL:
 run it again with --resume)."""
@@ -540,7 +537,8 @@ def run_evaluate(
     out: Path | None,
     verify: bool = False,
     workers: int = 1,
-    rerank_top: int = RERANK_TOP,
+    *,
+    rerank_top: int,
 ) -> dict:
     """Recall@1/5 at 5 and 20 m, MRR and F1max of each descriptor on ``sequence`` (SALSA's
     descriptors and SpectralGV's scores computed by up to ``workers`` processes, 0 = one per CPU
@@ -550,8 +548,8 @@ def run_evaluate(
     pipeline's verifier accepts per query scan (salsa_core.eval.verified_loops): a second table,
     ``verified`` in retrieval.json and ``out/verified.csv``. With ``rerank``, SpectralGV re-orders
     each query's ``rerank_top`` nearest entries (the row ``salsa+sgv``, or ``salsa+sgv@K`` when
-    ``rerank_top`` is not the protocol's 20)."""
-    from salsa_core.eval.retrieval import split_by_time
+    ``rerank_top`` is not the protocol's ``PROTOCOL_TOP``)."""
+    from salsa_core.eval.retrieval import PROTOCOL_TOP, split_by_time
     from salsa_core.eval.verified_loops import VERIFIED_QUERY_FIELDS, format_verified_table, verify_map_queries
     from salsa_core.factories import make_extractor, make_verifier
     from salsa_core.train.evaluate import SpectralGVReranking, evaluate_descriptors, format_table
@@ -576,7 +574,7 @@ def run_evaluate(
             if rerank:
                 with SpectralGVReranking(per_scan, sequence.poses[:, :3, 3], base.spectral_gv, workers=workers) as reranking:
                     evaluations.append(evaluate_descriptors(
-                        per_scan, sequence, "salsa+sgv" if rerank_top == RERANK_TOP else f"salsa+sgv@{rerank_top}", top=rerank_top,
+                        per_scan, sequence, "salsa+sgv" if rerank_top == PROTOCOL_TOP else f"salsa+sgv@{rerank_top}", top=rerank_top,
                         rerank=reranking.map_query(sequence.stamps, map_duration_s), sequential_rerank=reranking.sequential(), **options,
                     ))
             del per_scan

@@ -135,9 +135,10 @@ def evaluate(
     out: Optional[Path] = typer.Option(None, "--out", help="write retrieval.json and retrieval.csv here"),
 ) -> None:
     """Place-recognition figures on a sequence with poses: Recall@1/5 at 5 and 20 m, MRR, F1max."""
-    from salsa_core.cli.commands import RERANK_TOP, evaluation_sequence, parse_overrides, run_evaluate
+    from salsa_core.cli.commands import evaluation_sequence, parse_overrides, run_evaluate
+    from salsa_core.eval.retrieval import PROTOCOL_TOP
 
-    if rerank_top != RERANK_TOP and not rerank:
+    if rerank_top != PROTOCOL_TOP and not rerank:
         _fail(f"--rerank-top {rerank_top} applies to --rerank only: add --rerank (and a SALSA --descriptor) or drop --rerank-top")
     names = [d.value for d in descriptors] if descriptors else [d.value for d in Descriptor]
     sequence = _guard(lambda: evaluation_sequence(source, reference, topic, sim_preset, seed, parse_overrides(overrides), sensor, step, accumulate, workers))

@@ -23,6 +23,10 @@ from salsa_core.types import DescriptorMatch, PlaceDescriptor
 
 logger = logging.getLogger(__name__)
 
+PROTOCOL_TOP = 20
+"""Entries retrieved per query in the field's protocol (../shared/design/EVALUATION.md): MRR is
+over these, and re-ranking re-orders these."""
+
 RerankJob = tuple[int, list[int]]
 """One query's candidates for a re-ranking hook: (query index, candidate indices, best first)."""
 
@@ -181,7 +185,7 @@ class RetrievalResult:
 def retrieve(
     map_descriptors: np.ndarray | Sequence[PlaceDescriptor],
     query_descriptors: np.ndarray | Sequence[PlaceDescriptor],
-    top: int = 20,
+    top: int = PROTOCOL_TOP,
     preselect: int = 50,
 ) -> list[list[int]]:
     """Per query, the map indices of its ``top`` nearest entries, best first.
@@ -206,7 +210,7 @@ def evaluate_map_query(
     *,
     true_radius_m: float = 5.0,
     recall_radii_m: Sequence[float] = (5.0, 20.0),
-    top: int = 20,
+    top: int = PROTOCOL_TOP,
     preselect: int = 50,
     rerank: Reranker | None = None,
 ) -> RetrievalResult:
@@ -339,7 +343,7 @@ def sequential_retrieval(
     exclusion_s: float = 30.0,
     preselect: int = 50,
     rerank: SequentialReranker | None = None,
-    top: int = 20,
+    top: int = PROTOCOL_TOP,
 ) -> SequentialRetrieval:
     """Process scans in time order; each queries the scans more than ``exclusion_s`` older.
 

@@ -18,6 +18,7 @@ from torch import nn
 from salsa_core.config.train import TrainPreprocessConfig
 from salsa_core.config.verification import SpectralGVConfig
 from salsa_core.eval.retrieval import (
+    PROTOCOL_TOP,
     F1Result,
     RerankedMatch,
     Reranker,
@@ -85,7 +86,7 @@ def evaluate_descriptors(
     tp_radius_m: float = 3.0,
     fp_radius_m: float = 20.0,
     sequential_rerank: SequentialReranker | None = None,
-    top: int = 20,
+    top: int = PROTOCOL_TOP,
     **retrieval_options,
 ) -> DescriptorEvaluation:
     """Retrieval and sequential loop-closure figures of per-scan descriptors of ``sequence``.
@@ -101,7 +102,7 @@ def evaluate_descriptors(
         sequential_rerank: optional hook choosing each sequential query's top-1 among its ``top``
             (``SpectralGVReranking.sequential``), so that F1max is that of the re-ranked top-1.
         top: entries retrieved per query, for MRR and for the ``rerank`` and ``sequential_rerank``
-            hooks (20 in the field's protocol, ../shared/design/EVALUATION.md).
+            hooks (``PROTOCOL_TOP``, the field's protocol, by default).
         retrieval_options: passed to ``evaluate_map_query`` (e.g. ``rerank`` for SpectralGV).
     """
     positions = sequence.poses[:, :3, 3]
