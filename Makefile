@@ -36,6 +36,7 @@ CHECKPOINT ?= $(TRAIN_RUN)/salsa_pca.pt
 EVAL_OUT ?= runs/eval
 # Entries per query that SpectralGV re-ranks in the evaluations (20: the field's protocol; the README's top-50 rows: RERANK_TOP=50)
 RERANK_TOP ?= 20
+EVAL_FLAGS = --rerank --rerank-top $(RERANK_TOP) --verify
 HELD_OUT_SIM := --sim-preset demo --step 4 --set route.duration_s=360 --map-duration 180
 EVAL_SETS := world101_vlp16 world102_hdl64 world0_demo hku2_livox hku2_livox_merged4 hku2_livox_merged4_livox_config validation_world103_os1_128 validation_world105_vlp16 validation_world104_livox validation_world104_livox_merged4 validation_world104_livox_merged4_livox_config
 
@@ -62,23 +63,23 @@ reevaluate-weights: setup
 	$(VENV)/bin/salsa export-weights salsa_core/weights/salsa.pt --out salsa_core/weights/salsa.pt $(foreach set,$(EVAL_SETS),--evaluation $(EVAL_OUT)/$(set)/retrieval.json)
 
 evaluate-weights: setup
-	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 101 --sensor vlp16 --rerank --rerank-top $(RERANK_TOP) --verify --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/world101_vlp16
-	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 102 --sensor hdl64 --rerank --rerank-top $(RERANK_TOP) --verify --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/world102_hdl64
-	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --rerank --rerank-top $(RERANK_TOP) --verify --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/world0_demo
-	$(VENV)/bin/salsa evaluate ../shared/data/hku2 --map-duration 86.9 --rerank --rerank-top $(RERANK_TOP) --verify --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/hku2_livox
-	$(VENV)/bin/salsa evaluate ../shared/data/hku2 --map-duration 86.9 --accumulate 4 --rerank --rerank-top $(RERANK_TOP) --verify --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/hku2_livox_merged4
-	$(VENV)/bin/salsa evaluate ../shared/data/hku2 --map-duration 86.9 --accumulate 4 --rerank --rerank-top $(RERANK_TOP) --verify --config config/pipeline_livox.yaml --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/hku2_livox_merged4_livox_config
+	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 101 --sensor vlp16 $(EVAL_FLAGS) --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/world101_vlp16
+	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 102 --sensor hdl64 $(EVAL_FLAGS) --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/world102_hdl64
+	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) $(EVAL_FLAGS) --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/world0_demo
+	$(VENV)/bin/salsa evaluate ../shared/data/hku2 --map-duration 86.9 $(EVAL_FLAGS) --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/hku2_livox
+	$(VENV)/bin/salsa evaluate ../shared/data/hku2 --map-duration 86.9 --accumulate 4 $(EVAL_FLAGS) --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/hku2_livox_merged4
+	$(VENV)/bin/salsa evaluate ../shared/data/hku2 --map-duration 86.9 --accumulate 4 $(EVAL_FLAGS) --config config/pipeline_livox.yaml --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/hku2_livox_merged4_livox_config
 
 # Validation sets for choosing between training runs and re-ranking settings: world seeds 103, 105
 # and 104 (never trained on, and not among the evaluation sets above), with the held-out os1_128
 # sensor, the 16-beam one and the Livox-like one (also as the pipeline describes it with config/pipeline_livox.yaml:
 # each cloud merged from its last 4 sweeps). The evaluation sets are only reported, never chosen on.
 evaluate-validation: setup
-	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 103 --sensor os1_128 --rerank --rerank-top $(RERANK_TOP) --verify --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world103_os1_128
-	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 105 --sensor vlp16 --rerank --rerank-top $(RERANK_TOP) --verify --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world105_vlp16
-	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 104 --sensor livox_avia --rerank --rerank-top $(RERANK_TOP) --verify --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world104_livox
-	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 104 --sensor livox_avia --accumulate 4 --rerank --rerank-top $(RERANK_TOP) --verify --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world104_livox_merged4
-	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 104 --sensor livox_avia --accumulate 4 --rerank --rerank-top $(RERANK_TOP) --verify --config config/pipeline_livox.yaml --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world104_livox_merged4_livox_config
+	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 103 --sensor os1_128 $(EVAL_FLAGS) --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world103_os1_128
+	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 105 --sensor vlp16 $(EVAL_FLAGS) --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world105_vlp16
+	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 104 --sensor livox_avia $(EVAL_FLAGS) --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world104_livox
+	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 104 --sensor livox_avia --accumulate 4 $(EVAL_FLAGS) --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world104_livox_merged4
+	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 104 --sensor livox_avia --accumulate 4 $(EVAL_FLAGS) --config config/pipeline_livox.yaml --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world104_livox_merged4_livox_config
 
 bench: setup
 	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
