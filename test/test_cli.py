@@ -236,8 +236,9 @@ def test_evaluate_merged_sweeps_keeps_the_scans_and_refuses_nonsense(toy_kitti, 
     assert refused.exit_code != 0 and "accumulate" in refused.output
     stepped = salsa("evaluate", toy_kitti, "--step", 2, "--accumulate", 2, "--descriptor", "scan_context")
     assert stepped.exit_code == 2 and "--sim-preset only" in stepped.output
-    unranked = salsa("evaluate", toy_kitti, "--rerank-top", 50, "--descriptor", "scan_context")
-    assert unranked.exit_code == 2 and "applies to --rerank only" in unranked.output
+    for top in (50, 20):  # 20 too: the protocol's depth, given explicitly, is as meaningless without --rerank
+        unranked = salsa("evaluate", toy_kitti, "--rerank-top", top, "--descriptor", "scan_context")
+        assert unranked.exit_code == 2 and "applies to --rerank only" in unranked.output
 
 
 def test_export_weights_of_the_fitted_checkpoint(trained, toy_kitti, tmp_path):

@@ -125,9 +125,9 @@ def evaluate(
     config: Optional[Path] = typer.Option(None, help="pipeline YAML: descriptor settings (salsa.checkpoint, scan_context.*, spectral_gv.*)"),
     checkpoint: Optional[Path] = typer.Option(None, help="SALSA checkpoint (overrides salsa.checkpoint); without one SALSA has random weights unless trained ones ship"),
     rerank: bool = typer.Option(False, "--rerank", help="also report SALSA with each query's top 20 (--rerank-top) re-ordered by SpectralGV, for Recall/MRR and for F1max (holds every scan's SALSA keypoints and local features in memory)"),
-    rerank_top: int = typer.Option(
-        20, "--rerank-top", min=5, max=100,
-        help="--rerank: the nearest entries of each query that SpectralGV re-orders (20, the field's protocol; at least 5 for Recall@5; another number names the row salsa+sgv@K)",
+    rerank_top: Optional[int] = typer.Option(
+        None, "--rerank-top", min=5, max=100,
+        help="--rerank: the nearest entries of each query that SpectralGV re-orders (default 20, the field's protocol; at least 5 for Recall@5; another number names the row salsa+sgv@K)",
     ),
     verify: bool = typer.Option(False, "--verify", help="also run the pipeline's verifier (config: database.top_k candidates, the gates) on every query scan and count the revisits its accepted loops close and the loops with a wrong pose (verified.csv)"),
     map_duration: float = typer.Option(170.0, min=0.0, help="the first seconds form the map, later scans are queries (s)"),
@@ -138,11 +138,11 @@ def evaluate(
     from salsa_core.cli.commands import evaluation_sequence, parse_overrides, run_evaluate
     from salsa_core.eval.retrieval import PROTOCOL_TOP
 
-    if rerank_top != PROTOCOL_TOP and not rerank:
+    if rerank_top is not None and not rerank:
         _fail(f"--rerank-top {rerank_top} applies to --rerank only: add --rerank (and a SALSA --descriptor) or drop --rerank-top")
     names = [d.value for d in descriptors] if descriptors else [d.value for d in Descriptor]
     sequence = _guard(lambda: evaluation_sequence(source, reference, topic, sim_preset, seed, parse_overrides(overrides), sensor, step, accumulate, workers))
-    _guard(lambda: run_evaluate(sequence, list(dict.fromkeys(names)), config, checkpoint, rerank, map_duration, exclusion, out, verify=verify, workers=workers, rerank_top=rerank_top))
+    _guard(lambda: run_evaluate(sequence, list(dict.fromkeys(names)), config, checkpoint, rerank, map_duration, exclusion, out, verify=verify, workers=workers, rerank_top=PROTOCOL_TOP if rerank_top is None else rerank_top))
 
 
 _BAG_HELP = "bag added to the config's data recipe (repeatable): weak labels from its own odometry, or with --reference a reference trajectory"
