@@ -515,15 +515,12 @@ def _descriptors(sequence, extractor, salsa: bool, keep_local: bool, workers: in
 
 def salsa_weights_note(extractor) -> str:
     """Where the evaluated SALSA weights come from (random weights said loudly)."""
-    from salsa_core.descriptor.extractor import SHIPPED_WEIGHTS
-
-    if extractor.config.checkpoint is None and not SHIPPED_WEIGHTS.is_file():
+    if extractor.weights_path is None:
         return (
             "salsa: RANDOM weights (salsa.checkpoint is unset and no trained weights ship with the package); "
             "its figures only show the untrained baseline. Pass --checkpoint or salsa.checkpoint in --config."
         )
-    path = extractor.config.checkpoint or SHIPPED_WEIGHTS
-    return f"salsa: weights {path} (trained on {extractor.metadata.trained_on}; PCA fitted: {extractor.metadata.pca_fitted})"
+    return f"salsa: weights {extractor.weights_path} (trained on {extractor.metadata.trained_on}; PCA fitted: {extractor.metadata.pca_fitted})"
 
 
 def run_evaluate(

@@ -19,8 +19,31 @@ from salsa_core.geometry import yaw_matrix
 
 logger = logging.getLogger(__name__)
 
-SHIPPED_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "salsa.pt"
-"""Trained weights shipped with the package (absent until a trained model is released)."""
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
+"""The folder of the weights shipped with the package (``salsa_core/weights``)."""
+
+SHIPPED_WEIGHTS = WEIGHTS_DIR / "salsa.pt"
+"""The default trained weights shipped with the package (absent until a trained model is released)."""
+
+
+def checkpoint_file(checkpoint: str | Path) -> Path:
+    """The file a ``salsa.checkpoint`` value names: a path to a file, or the bare name of weights
+    shipped in ``salsa_core/weights/`` (e.g. ``salsa_livox.pt``), which an installed package
+    holds wherever it was installed. A file of that name in the working directory comes first.
+
+    Raises:
+        FileNotFoundError: neither exists; the message lists the shipped weights.
+    """
+    path = Path(checkpoint)
+    if path.is_file():
+        return path
+    if path.name == str(checkpoint) and (WEIGHTS_DIR / path.name).is_file():
+        return WEIGHTS_DIR / path.name
+    shipped = ", ".join(sorted(p.name for p in WEIGHTS_DIR.glob("*.pt"))) or "none"
+    raise FileNotFoundError(
+        f"SALSA checkpoint {checkpoint} not found; set salsa.checkpoint to an existing file or to the name of "
+        f"weights shipped in {WEIGHTS_DIR} ({shipped})"
+    )
 
 
 @dataclass(frozen=True)
@@ -48,6 +71,9 @@ class DescriptorExtractor:
             weights drawn from ``config.seed`` and a warning is logged.
         device: torch device; None uses ``config.device``.
 
+    Attributes:
+        weights_path: the weights file loaded (see :func:`checkpoint_file`); None for random weights.
+
     Raises:
         FileNotFoundError / CheckpointError: the configured checkpoint is absent or unusable.
         ValueError: the checkpoint's voxel size differs from ``config.voxel_size_m``, or CUDA
@@ -71,6 +97,7 @@ class DescriptorExtractor:
             raise ValueError(f"SALSA device {self.device} requested but torch sees no CUDA device; set salsa.device: cpu")
         if config.num_threads is not None:
             torch.set_num_threads(config.num_threads)
+        self.weights_path = self._weights_file(config)
         self.model, self.metadata = self._load(config)
         recorded = self.metadata.preprocess if config.preprocess_from_checkpoint else {}
         source = recorded or config.model_dump()
@@ -85,10 +112,16 @@ class DescriptorExtractor:
                 f"set salsa.voxel_size_m: {model_voxel}"
             )
 
+    @staticmethod
+    def _weights_file(config: SalsaConfig) -> Path | None:
+        """``salsa.checkpoint``'s file, else the shipped weights; None when neither is set nor shipped."""
+        if config.checkpoint is not None:
+            return checkpoint_file(config.checkpoint)
+        return SHIPPED_WEIGHTS if SHIPPED_WEIGHTS.is_file() else None
+
     def _load(self, config: SalsaConfig) -> tuple[SalsaModel, CheckpointMetadata]:
-        path = Path(config.checkpoint) if config.checkpoint is not None else SHIPPED_WEIGHTS
-        if config.checkpoint is not None or SHIPPED_WEIGHTS.is_file():
-            loaded = load_checkpoint(path, map_location=self.device)
+        if self.weights_path is not None:
+            loaded = load_checkpoint(self.weights_path, map_location=self.device)
             logger.info("SALSA weights from %s (trained on %s)", loaded.path, loaded.metadata.trained_on)
             return loaded.model, loaded.metadata
         logger.warning(
