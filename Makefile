@@ -5,7 +5,7 @@ PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 PYTEST_ENV := ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-77}
 
-.PHONY: setup demo test test-all bench weights refit-whitening reevaluate-weights evaluate-weights evaluate-validation offline-wheels clean
+.PHONY: setup demo test test-all bench weights livox-weights refit-whitening reevaluate-weights evaluate-weights evaluate-held-out-sim evaluate-hku2 evaluate-validation evaluate-validation-spinning evaluate-world104 evaluate-world106 evaluate-livox offline-wheels clean
 
 $(STAMP): requirements.txt constraints.txt setup.py
 	python3 -m venv $(VENV)
@@ -48,6 +48,20 @@ weights: setup
 	$(MAKE) evaluate-weights evaluate-validation CHECKPOINT=$(CHECKPOINT)
 	$(VENV)/bin/salsa export-weights $(CHECKPOINT) --out salsa_core/weights/salsa.pt $(foreach set,$(EVAL_SETS),--evaluation $(EVAL_OUT)/$(set)/retrieval.json)
 
+# The Livox weights (salsa_core/weights/salsa_livox.pt, which config/pipeline_livox.yaml loads): one epoch from
+# the shipped weights on eight Livox-like worlds (config/train_salsa_livox.yaml, about 13 min on the 2 cores),
+# their own learned whitening, evaluated on the Livox-like sets (evaluate-livox), exported with those figures.
+LIVOX_RUN ?= runs/train_salsa_livox
+LIVOX_CHECKPOINT ?= $(LIVOX_RUN)/salsa_pca.pt
+LIVOX_EVAL_OUT ?= runs/eval_livox
+LIVOX_EVAL_SETS := hku2_livox hku2_livox_merged4 hku2_livox_merged4_livox_config validation_world104_livox validation_world104_livox_merged4 validation_world104_livox_merged4_livox_config validation_world106_livox validation_world106_livox_merged4_livox_config
+
+livox-weights: setup
+	$(VENV)/bin/salsa train --config config/train_salsa_livox.yaml --out $(LIVOX_RUN) --resume $(TRAIN_FLAGS)
+	$(VENV)/bin/salsa fit-pca $(LIVOX_RUN)/checkpoints/final.pt --config config/train_salsa_livox.yaml --out $(LIVOX_CHECKPOINT)
+	$(MAKE) evaluate-livox CHECKPOINT=$(LIVOX_CHECKPOINT) EVAL_OUT=$(LIVOX_EVAL_OUT)
+	$(VENV)/bin/salsa export-weights $(LIVOX_CHECKPOINT) --out salsa_core/weights/salsa_livox.pt $(foreach set,$(LIVOX_EVAL_SETS),--evaluation $(LIVOX_EVAL_OUT)/$(set)/retrieval.json)
+
 # The shipped weights' whitening fitted again (config/whitening.yaml) on the training stages' frames,
 # without training; then evaluated and exported as the shipped file (the network's tensors unchanged).
 WHITENED ?= runs/whitening/salsa_learned.pt
@@ -62,10 +76,15 @@ reevaluate-weights: setup
 	$(MAKE) evaluate-weights evaluate-validation CHECKPOINT=salsa_core/weights/salsa.pt
 	$(VENV)/bin/salsa export-weights salsa_core/weights/salsa.pt --out salsa_core/weights/salsa.pt $(foreach set,$(EVAL_SETS),--evaluation $(EVAL_OUT)/$(set)/retrieval.json)
 
-evaluate-weights: setup
+# The held-out evaluation sets: simulated worlds 101, 102 and the demo world 0, and the real Livox sequence hku2.
+evaluate-weights: evaluate-held-out-sim evaluate-hku2
+
+evaluate-held-out-sim: setup
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 101 --sensor vlp16 $(EVAL_FLAGS) --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/world101_vlp16
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 102 --sensor hdl64 $(EVAL_FLAGS) --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/world102_hdl64
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) $(EVAL_FLAGS) --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/world0_demo
+
+evaluate-hku2: setup
 	$(VENV)/bin/salsa evaluate ../shared/data/hku2 --map-duration 86.9 $(EVAL_FLAGS) --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/hku2_livox
 	$(VENV)/bin/salsa evaluate ../shared/data/hku2 --map-duration 86.9 --accumulate 4 $(EVAL_FLAGS) --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/hku2_livox_merged4
 	$(VENV)/bin/salsa evaluate ../shared/data/hku2 --map-duration 86.9 --accumulate 4 $(EVAL_FLAGS) --config config/pipeline_livox.yaml --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/hku2_livox_merged4_livox_config
@@ -74,12 +93,24 @@ evaluate-weights: setup
 # and 104 (never trained on, and not among the evaluation sets above), with the held-out os1_128
 # sensor, the 16-beam one and the Livox-like one (also as the pipeline describes it with config/pipeline_livox.yaml:
 # each cloud merged from its last 4 sweeps). The evaluation sets are only reported, never chosen on.
-evaluate-validation: setup
+evaluate-validation: evaluate-validation-spinning evaluate-world104
+
+evaluate-validation-spinning: setup
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 103 --sensor os1_128 $(EVAL_FLAGS) --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world103_os1_128
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 105 --sensor vlp16 $(EVAL_FLAGS) --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world105_vlp16
+
+evaluate-world104: setup
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 104 --sensor livox_avia $(EVAL_FLAGS) --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world104_livox
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 104 --sensor livox_avia --accumulate 4 $(EVAL_FLAGS) --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world104_livox_merged4
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 104 --sensor livox_avia --accumulate 4 $(EVAL_FLAGS) --config config/pipeline_livox.yaml --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world104_livox_merged4_livox_config
+
+# A second Livox-like validation world (seed 106, never trained on), for the Livox weights.
+evaluate-world106: setup
+	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 106 --sensor livox_avia $(EVAL_FLAGS) --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world106_livox
+	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 106 --sensor livox_avia --accumulate 4 $(EVAL_FLAGS) --config config/pipeline_livox.yaml --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world106_livox_merged4_livox_config
+
+# The Livox-like sets, on which the Livox weights are chosen (worlds 104 and 106) and reported (hku2).
+evaluate-livox: evaluate-hku2 evaluate-world104 evaluate-world106
 
 bench: setup
 	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
