@@ -5,7 +5,7 @@ PIP := $(PY) -m pip
 STAMP := $(VENV)/.installed
 PYTEST_ENV := ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=$${ROS_DOMAIN_ID:-77}
 
-.PHONY: setup demo test test-all bench weights livox-weights refit-whitening reevaluate-weights evaluate-weights evaluate-held-out-sim evaluate-hku2 evaluate-validation evaluate-validation-spinning evaluate-world104 evaluate-world106 evaluate-livox offline-wheels clean
+.PHONY: setup demo test test-all bench weights refit-whitening reevaluate-weights evaluate-weights evaluate-held-out-sim evaluate-hku2 evaluate-validation evaluate-validation-spinning evaluate-world104 evaluate-world106 evaluate-livox offline-wheels clean
 
 $(STAMP): requirements.txt constraints.txt setup.py
 	python3 -m venv $(VENV)
@@ -47,20 +47,6 @@ weights: setup
 	$(VENV)/bin/salsa fit-pca $(TRAIN_RUN)/checkpoints/final.pt --config config/whitening.yaml --out $(CHECKPOINT)
 	$(MAKE) evaluate-weights evaluate-validation CHECKPOINT=$(CHECKPOINT)
 	$(VENV)/bin/salsa export-weights $(CHECKPOINT) --out salsa_core/weights/salsa.pt $(foreach set,$(EVAL_SETS),--evaluation $(EVAL_OUT)/$(set)/retrieval.json)
-
-# The Livox weights (salsa_core/weights/salsa_livox.pt, which config/pipeline_livox.yaml loads): one epoch from
-# the shipped weights on eight Livox-like worlds (config/train_salsa_livox.yaml, about 13 min on the 2 cores),
-# their own learned whitening, evaluated on the Livox-like sets (evaluate-livox), exported with those figures.
-LIVOX_RUN ?= runs/train_salsa_livox
-LIVOX_CHECKPOINT ?= $(LIVOX_RUN)/salsa_pca.pt
-LIVOX_EVAL_OUT ?= runs/eval_livox
-LIVOX_EVAL_SETS := hku2_livox hku2_livox_merged4 hku2_livox_merged4_livox_config validation_world104_livox validation_world104_livox_merged4 validation_world104_livox_merged4_livox_config validation_world106_livox validation_world106_livox_merged4_livox_config
-
-livox-weights: setup
-	$(VENV)/bin/salsa train --config config/train_salsa_livox.yaml --out $(LIVOX_RUN) --resume $(TRAIN_FLAGS)
-	$(VENV)/bin/salsa fit-pca $(LIVOX_RUN)/checkpoints/final.pt --config config/train_salsa_livox.yaml --out $(LIVOX_CHECKPOINT)
-	$(MAKE) evaluate-livox CHECKPOINT=$(LIVOX_CHECKPOINT) EVAL_OUT=$(LIVOX_EVAL_OUT)
-	$(VENV)/bin/salsa export-weights $(LIVOX_CHECKPOINT) --out salsa_core/weights/salsa_livox.pt $(foreach set,$(LIVOX_EVAL_SETS),--evaluation $(LIVOX_EVAL_OUT)/$(set)/retrieval.json)
 
 # The shipped weights' whitening fitted again (config/whitening.yaml) on the training stages' frames,
 # without training; then evaluated and exported as the shipped file (the network's tensors unchanged).
@@ -104,12 +90,12 @@ evaluate-world104: setup
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 104 --sensor livox_avia --accumulate 4 $(EVAL_FLAGS) --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world104_livox_merged4
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 104 --sensor livox_avia --accumulate 4 $(EVAL_FLAGS) --config config/pipeline_livox.yaml --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world104_livox_merged4_livox_config
 
-# A second Livox-like validation world (seed 106, never trained on), for the Livox weights.
+# A second Livox-like validation world (seed 106, never trained on), for choices that concern Livox-style scanners.
 evaluate-world106: setup
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 106 --sensor livox_avia $(EVAL_FLAGS) --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world106_livox
 	$(VENV)/bin/salsa evaluate $(HELD_OUT_SIM) --seed 106 --sensor livox_avia --accumulate 4 $(EVAL_FLAGS) --config config/pipeline_livox.yaml --checkpoint $(CHECKPOINT) --out $(EVAL_OUT)/validation_world106_livox_merged4_livox_config
 
-# The Livox-like sets, on which the Livox weights are chosen (worlds 104 and 106) and reported (hku2).
+# The Livox-like sets: the validation worlds 104 and 106 to choose on, and hku2 to report (config/train_salsa_livox*.yaml).
 evaluate-livox: evaluate-hku2 evaluate-world104 evaluate-world106
 
 bench: setup

@@ -145,21 +145,13 @@ def test_random_weights_are_deterministic_and_announced(caplog, monkeypatch, tmp
     assert not np.allclose(first.global_descriptor, DescriptorExtractor(SalsaConfig(seed=4)).compute(scan).global_descriptor)
 
 
-def test_salsa_checkpoint_names_a_file_or_shipped_weights(monkeypatch, tmp_path):
-    """salsa.checkpoint is a path, or the bare name of weights in salsa_core/weights/ (the Livox
-    config's ``salsa_livox.pt``), found wherever the package is installed."""
-    shipped = tmp_path / "weights"
-    shipped.mkdir()
-    save_checkpoint(shipped / "other.pt", build_model(SalsaModelConfig()), CheckpointMetadata(trained_on="shipped other"))
-    monkeypatch.setattr(extractor_module, "WEIGHTS_DIR", shipped)
-    monkeypatch.chdir(tmp_path)
-    assert DescriptorExtractor(SalsaConfig(checkpoint="other.pt")).weights_path == shipped / "other.pt"
-    save_checkpoint(tmp_path / "other.pt", build_model(SalsaModelConfig()), CheckpointMetadata(trained_on="local other"))
-    assert DescriptorExtractor(SalsaConfig(checkpoint="other.pt")).metadata.trained_on == "local other"  # a file of that name comes first
-    with pytest.raises(FileNotFoundError, match=r"other\.pt\)"):  # the message lists what ships
-        DescriptorExtractor(SalsaConfig(checkpoint="missing.pt"))
-    with pytest.raises(FileNotFoundError):  # a path is never looked up among the shipped names
-        DescriptorExtractor(SalsaConfig(checkpoint="elsewhere/other.pt"))
+def test_the_extractor_records_the_weights_file_it_loaded(monkeypatch, tmp_path):
+    monkeypatch.setattr(extractor_module, "SHIPPED_WEIGHTS", tmp_path / "none.pt")  # as before trained weights shipped
+    assert DescriptorExtractor(SalsaConfig()).weights_path is None  # random weights
+    path = save_checkpoint(tmp_path / "m.pt", build_model(SalsaModelConfig()), CheckpointMetadata())
+    assert DescriptorExtractor(SalsaConfig(checkpoint=str(path))).weights_path == path
+    with pytest.raises(FileNotFoundError, match="salsa.checkpoint"):
+        DescriptorExtractor(SalsaConfig(checkpoint=str(tmp_path / "missing.pt")))
 
 
 def test_training_forward_backward_reaches_every_parameter():

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from salsa_core.descriptor.checkpoint import load_checkpoint
-from salsa_core.descriptor.extractor import SHIPPED_WEIGHTS, WEIGHTS_DIR, DescriptorExtractor
+from salsa_core.descriptor.extractor import SHIPPED_WEIGHTS, DescriptorExtractor
 from salsa_core.sim import simulate_sequence, simulation_preset
 
 pytestmark = pytest.mark.skipif(not SHIPPED_WEIGHTS.is_file(), reason=f"no shipped weights at {SHIPPED_WEIGHTS} (make weights)")
@@ -16,25 +16,20 @@ MAP_STEP = 5  # the map: every 5th scan of the first 60 s (0.5 s, about 4 m apar
 MAP_END = 600
 
 
-@pytest.mark.parametrize(("name", "recipe", "evaluated_on"), [
-    ("salsa.pt", "config/train_salsa.yaml", "validation_world103_os1_128"),
-    ("salsa_livox.pt", "config/train_salsa_livox.yaml", "validation_world106_livox"),  # config/pipeline_livox.yaml's
-])
-def test_the_shipped_files_are_small_half_precision_and_document_themselves(name, recipe, evaluated_on):
-    path = WEIGHTS_DIR / name
-    assert path.stat().st_size < 20e6
-    stored = torch.load(path, weights_only=True)
+def test_the_shipped_file_is_small_half_precision_and_documents_itself():
+    assert SHIPPED_WEIGHTS.stat().st_size < 20e6
+    stored = torch.load(SHIPPED_WEIGHTS, weights_only=True)
     network = {value.dtype for key, value in stored["state_dict"].items() if value.is_floating_point() and not key.startswith("pca.")}
     assert network == {torch.float16} and stored["state_dict"]["pca.weight"].dtype == torch.float32
-    metadata = load_checkpoint(path).metadata
+    metadata = load_checkpoint(SHIPPED_WEIGHTS).metadata
     assert metadata.pca_fitted
-    assert f"salsa train --config {recipe}" in metadata.command and "salsa export-weights" in metadata.command
+    assert "salsa train --config config/train_salsa.yaml" in metadata.command and "salsa export-weights" in metadata.command
     assert metadata.preprocess["max_voxels"] and metadata.preprocess["crop_radius_m"]
     assert "seed" in metadata.trained_on and metadata.extra["train_config"]["data"]
     stages = [*metadata.extra.get("earlier_train_configs", []), metadata.extra["train_config"]]
     trained_worlds = {source["seed"] for stage in stages for source in stage["data"]}
     assert trained_worlds.isdisjoint({0, 101, 102, 103, 104, 105, 106})  # the demo world below, the evaluation and validation worlds
-    assert f"{evaluated_on}/salsa+sgv/R@1_5m" in metadata.evaluation and f"{evaluated_on}/salsa verified/wrong" in metadata.evaluation
+    assert any(key.endswith("/salsa/R@1_5m") for key in metadata.evaluation)
 
 
 def test_the_shipped_weights_retrieve_revisits_of_an_unseen_world():

@@ -9,7 +9,7 @@ from salsa_core.config.base import Section
 
 
 class SalsaConfig(Section):
-    checkpoint: str | None = Field(None, description="checkpoint file, or the name of weights shipped in salsa_core/weights/ (salsa.pt, salsa_livox.pt); None loads the default shipped ones, salsa.pt (random weights, with a warning, when none ship)")
+    checkpoint: str | None = Field(None, description="checkpoint file; None loads the weights shipped in the package (random weights, with a warning, until trained ones ship)")
     device: str = Field("cpu", pattern=r"^(cpu|cuda(:\d+)?)$", description="torch device")
     preprocess_from_checkpoint: bool = Field(
         True, description="use the ground height, crop radius and voxel cap the weights were trained with, when the checkpoint records them, instead of the three fields below"

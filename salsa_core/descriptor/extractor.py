@@ -19,31 +19,8 @@ from salsa_core.geometry import yaw_matrix
 
 logger = logging.getLogger(__name__)
 
-WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
-"""The folder of the weights shipped with the package (``salsa_core/weights``)."""
-
-SHIPPED_WEIGHTS = WEIGHTS_DIR / "salsa.pt"
-"""The default trained weights shipped with the package (absent until a trained model is released)."""
-
-
-def checkpoint_file(checkpoint: str | Path) -> Path:
-    """The file a ``salsa.checkpoint`` value names: a path to a file, or the bare name of weights
-    shipped in ``salsa_core/weights/`` (e.g. ``salsa_livox.pt``), which an installed package
-    holds wherever it was installed. A file of that name in the working directory comes first.
-
-    Raises:
-        FileNotFoundError: neither exists; the message lists the shipped weights.
-    """
-    path = Path(checkpoint)
-    if path.is_file():
-        return path
-    if path.name == str(checkpoint) and (WEIGHTS_DIR / path.name).is_file():
-        return WEIGHTS_DIR / path.name
-    shipped = ", ".join(sorted(p.name for p in WEIGHTS_DIR.glob("*.pt"))) or "none"
-    raise FileNotFoundError(
-        f"SALSA checkpoint {checkpoint} not found; set salsa.checkpoint to an existing file or to the name of "
-        f"weights shipped in {WEIGHTS_DIR} ({shipped})"
-    )
+SHIPPED_WEIGHTS = Path(__file__).resolve().parents[1] / "weights" / "salsa.pt"
+"""Trained weights shipped with the package (absent until a trained model is released)."""
 
 
 @dataclass(frozen=True)
@@ -72,7 +49,7 @@ class DescriptorExtractor:
         device: torch device; None uses ``config.device``.
 
     Attributes:
-        weights_path: the weights file loaded (see :func:`checkpoint_file`); None for random weights.
+        weights_path: the weights file loaded (``config.checkpoint``, else the shipped weights); None for random weights.
 
     Raises:
         FileNotFoundError / CheckpointError: the configured checkpoint is absent or unusable.
@@ -116,7 +93,7 @@ class DescriptorExtractor:
     def _weights_file(config: SalsaConfig) -> Path | None:
         """``salsa.checkpoint``'s file, else the shipped weights; None when neither is set nor shipped."""
         if config.checkpoint is not None:
-            return checkpoint_file(config.checkpoint)
+            return Path(config.checkpoint)
         return SHIPPED_WEIGHTS if SHIPPED_WEIGHTS.is_file() else None
 
     def _load(self, config: SalsaConfig) -> tuple[SalsaModel, CheckpointMetadata]:
