@@ -14,6 +14,14 @@
 # A few queries at most on validation, still below Scan Context with single sweeps: not shipped.
 # For the record (not a ground for the choice), hku2: single 48.4 / 61.3 -> 45.2 / 58.1%,
 # 4 merged keyframes with the Livox config 35.5 / 71.0 -> 41.9 / 71.0% (Scan Context 71.0 on both).
+# Trained again on 2026-12-24 (12 min) and measured with that day's SpectralGV ranking, the protocol's top 20 and --verify
+# (make evaluate-livox CHECKPOINT=runs/train_salsa_livox/salsa_pca.pt EVAL_OUT=runs/eval_livox), SALSA + SGV Recall@1 at 5 m,
+# shipped -> this: world 104 single sweeps 71.9 -> 75.1% (Scan Context 75.6), world 106 single 79.6 -> 81.4% (77.0),
+# world 104 / 106 with 4 merged sweeps and the Livox config 81.0 / 83.2 -> 81.0 / 83.2%; revisits closed by the verifier
+# with the Livox config 180 -> 180 and 191 -> 190, with single sweeps on world 104 66 -> 60. It met the rule set after this
+# validation run (at least the shipped weights on both merged Livox-config sets, the most single-sweep queries), but on the
+# real hku2 it lost: single keyframes 77.4 -> 64.5%, Livox config 71.0 -> 71.0% with 25 revisits closed instead of 27.
+# NOT SHIPPED (docs/EXPERIMENTS.md).
 # Reproduce:  .venv/bin/salsa train --config config/train_salsa_livox.yaml --out runs/train_salsa_livox
 #             .venv/bin/salsa fit-pca runs/train_salsa_livox/checkpoints/final.pt --config config/train_salsa_livox.yaml --out runs/train_salsa_livox/salsa_pca.pt
 #             .venv/bin/salsa evaluate --sim-preset demo --step 4 --set route.duration_s=360 --map-duration 180 --seed 104 --sensor livox_avia --descriptor salsa --rerank --checkpoint runs/train_salsa_livox/salsa_pca.pt

@@ -7,14 +7,15 @@
 # NOT SHIPPED. 300 steps, 12 min on the 2 cores (2026-12-24); centred triplet loss 0.65 -> 0.57 (means of the first and
 # last 50 steps), local loss 2.10 -> 1.92. Whitening: learned, on the run's 2400 frames and 2081 pairs.
 # Validation, SALSA / SALSA + SGV Recall@1 at 5 m (salsa evaluate ... --descriptor salsa --rerank, the protocol's top 20),
-# shipped salsa.pt -> config/train_salsa_livox.yaml (shipped as salsa_livox.pt) -> this:
+# shipped salsa.pt -> config/train_salsa_livox.yaml (its first stage) -> this:
 #   world 104, single sweeps:                 38.5 / 71.9 -> 39.4 / 75.1 -> 39.4 / 76.5% (Scan Context 75.6);
 #   world 106, single sweeps:                 63.7 / 79.6 -> 65.9 / 81.4 -> 66.8 / 81.0% (Scan Context 77.0);
 #   world 104, 4 merged sweeps, Livox config: 78.7 / 81.0 -> 79.2 / 81.0 -> 79.2 / 80.5% (Scan Context 77.8);
 #   world 106, 4 merged sweeps, Livox config: 79.6 / 83.2 -> 78.3 / 83.2 -> 78.8 / 83.2% (Scan Context 80.1).
-# The rule for the Livox weights (README, "Livox weights"): at least salsa.pt's SALSA + SGV on both merged
-# validation sets, which config/pipeline_livox.yaml describes keyframes as, and the most single-sweep queries.
-# This stage loses one query of world 104's merged set, so the first stage ships; hku2 was not run with it.
+# The rule for a Livox checkpoint, set after the first stage's validation run: at least salsa.pt's SALSA + SGV on both
+# merged validation sets with the Livox config, which describes keyframes that way, and the most single-sweep queries.
+# This stage loses one query of world 104's merged set, so the first stage was the candidate; hku2 was not run with
+# this one. The first stage then lost on hku2 and does not ship either (docs/EXPERIMENTS.md).
 # Reproduce:  .venv/bin/salsa train --config config/train_salsa_livox.yaml --out runs/train_salsa_livox
 #             .venv/bin/salsa train --config config/train_salsa_livox_stage2.yaml --out runs/train_salsa_livox_stage2
 #             .venv/bin/salsa fit-pca runs/train_salsa_livox_stage2/checkpoints/final.pt --config config/train_salsa_livox_stage2.yaml --out runs/train_salsa_livox_stage2/salsa_pca.pt
