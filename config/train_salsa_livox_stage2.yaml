@@ -14,8 +14,11 @@
 #   world 106, 4 merged sweeps, Livox config: 79.6 / 83.2 -> 78.3 / 83.2 -> 78.8 / 83.2% (Scan Context 80.1).
 # The rule for a Livox checkpoint, set after the first stage's validation run: at least salsa.pt's SALSA + SGV on both
 # merged validation sets with the Livox config, which describes keyframes that way, and the most single-sweep queries.
-# This stage loses one query of world 104's merged set, so the first stage was the candidate; hku2 was not run with
-# this one. The first stage then lost on hku2 and does not ship either (docs/EXPERIMENTS.md).
+# This stage loses one query of world 104's merged set, so the first stage was the candidate. The first stage then lost
+# on hku2 and does not ship either (docs/EXPERIMENTS.md). For the record, run after both decisions and a ground for
+# neither (make evaluate-hku2 CHECKPOINT=runs/train_salsa_livox_stage2/salsa_pca.pt EVAL_OUT=runs/eval_livox2), hku2,
+# SALSA + SGV Recall@1 at 5 m, shipped -> this: single keyframes 77.4 -> 71.0%, 4 merged 61.3 -> 61.3%, Livox config
+# 71.0 -> 77.4% (Scan Context 71.0); revisits the verifier closed with the Livox config 27 -> 24 of 31, none wrong.
 # Reproduce:  .venv/bin/salsa train --config config/train_salsa_livox.yaml --out runs/train_salsa_livox
 #             .venv/bin/salsa train --config config/train_salsa_livox_stage2.yaml --out runs/train_salsa_livox_stage2
 #             .venv/bin/salsa fit-pca runs/train_salsa_livox_stage2/checkpoints/final.pt --config config/train_salsa_livox_stage2.yaml --out runs/train_salsa_livox_stage2/salsa_pca.pt
