@@ -125,7 +125,8 @@
       max_pose_candidates: 3
       min_inliers: 30
       min_inlier_ratio: 0.1
-      icp_when_ransac_fails: false
+      icp_when_ransac_fails: true
+      icp_seed_when_ransac_fails: spectral_gv
     pose_graph:
       odom_sigma_rot_x_rad: 0.0053
       odom_sigma_rot_y_rad: 0.005

@@ -19,12 +19,6 @@ salsa:
   # On the validation world 104 (4 merged sweeps, this config) every retrieval and verified-loop figure
   # was the same without it (README, Livox section), for half the descriptor passes.
   num_turned_views: 0
-# A 70 deg sweep gives RANSAC on SALSA's local features too few inliers in many true revisits; those
-# candidates are aligned by ICP from the retrieval view's yaw instead (chosen on world 104:
-# `salsa evaluate --verify` closed 80.1% of its revisits with it and no wrong loop; 73.8% without it
-# in a run before loops to a joined map got the graph's prediction; figures in the README).
-salsa_gates:
-  icp_when_ransac_fails: true
 # SpectralGV ranks by its score alone here (upstream), not weighted by the overlap under its pose: on the
 # validation worlds 104 and 106 with these merged keyframes the weighting lost one query each (Recall@1
 # at 5 m 81.0 -> 80.5 and 83.2 -> 82.7), where it gained with single sweeps (docs/EXPERIMENTS.md,

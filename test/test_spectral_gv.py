@@ -77,11 +77,19 @@ def test_distance_is_that_between_the_two_sensors(scene_points, x_m, y_m, yaw_de
     assert np.isfinite(result.distances_m[1])
 
 
+def motions_at(distances_m):
+    """(B, 4, 4) motions translated by each distance along x (m); all NaN where it is inf."""
+    motions = np.tile(np.eye(4), (len(distances_m), 1, 1))
+    motions[:, 0, 3] = distances_m
+    motions[~np.isfinite(distances_m)] = np.nan
+    return motions
+
+
 def test_ranking_puts_the_nearest_of_the_alike_scores_first():
     scores = np.array([0.30, 0.50, 0.47, 0.20, 0.46])
     distances = np.array([1.0, 6.0, 2.0, 0.5, np.inf])
     def ranking(ratio, positions=None, offset_m=10.0):
-        return SpectralGVResult(scores, distances, np.ones(5), 100, ratio, offset_m).ranking(positions).tolist()
+        return SpectralGVResult(scores, motions_at(distances), np.ones(5), 100, ratio, offset_m).ranking(positions).tolist()
     assert ranking(0.9) == [2, 1, 4, 0, 3]  # 0.47 and 0.46 are within 90% of 0.50; 4 has no distance
     assert ranking(1.0) == [1, 2, 4, 0, 3]  # by score alone
     assert ranking(0.3) == [3, 0, 2, 1, 4]
@@ -90,14 +98,14 @@ def test_ranking_puts_the_nearest_of_the_alike_scores_first():
     assert ranking(0.9, positions) == [1, 4, 2, 0, 3]
     assert ranking(0.3, positions) == [3, 0, 1, 4, 2]
     assert ranking(0.3, positions, offset_m=None) == ranking(0.3)
-    assert SpectralGVResult(np.zeros(3), distances[:3], np.ones(3), 0, 0.9, 10.0).ranking().tolist() == [0, 1, 2]
-    assert SpectralGVResult(np.zeros(0), np.zeros(0), np.zeros(0), 0, 0.9, 10.0).ranking().tolist() == []
+    assert SpectralGVResult(np.zeros(3), motions_at(distances[:3]), np.ones(3), 0, 0.9, 10.0).ranking().tolist() == [0, 1, 2]
+    assert SpectralGVResult(np.zeros(0), np.zeros((0, 4, 4)), np.zeros(0), 0, 0.9, 10.0).ranking().tolist() == []
 
 
 def test_ranking_weighs_each_score_by_its_overlap():
     scores = np.array([0.50, 0.30, 0.40])
     overlaps = np.array([0.3, 0.9, 0.2])
-    result = SpectralGVResult(scores, np.array([1.0, 2.0, 3.0]), overlaps, 100, 1.0, None)
+    result = SpectralGVResult(scores, motions_at(np.array([1.0, 2.0, 3.0])), overlaps, 100, 1.0, None)
     np.testing.assert_allclose(result.ranking_scores, [0.15, 0.27, 0.08])
     assert result.ranking().tolist() == [1, 0, 2]
 

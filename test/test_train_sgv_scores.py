@@ -49,7 +49,7 @@ def test_workers_give_this_processes_scores_in_job_order_with_one_start(workers_
     assert len(here) == len(pooled) == len(jobs)
     for a, b in zip(here, pooled):
         np.testing.assert_array_equal(a.scores, b.scores)
-        np.testing.assert_array_equal(a.distances_m, b.distances_m)
+        np.testing.assert_array_equal(a.motions, b.motions)
         assert a.num_correspondences == b.num_correspondences
     assert here[0].scores[0] > 2 * max(here[0].scores[1:])  # scan 1's own place scores highest
     assert here[2].scores[0] > 2 * max(here[2].scores[1:])

@@ -92,7 +92,8 @@ def test_true_match_is_re_ranked_first_and_distractors_are_rejected(world):
     assert [d.scores["sgv_rank"] for d in decisions] == [0.0, 1.0, 2.0, 3.0, 4.0]
     for rejected in decisions[1:]:
         assert not rejected.accepted
-        assert rejected.failure.gate in {"max_pose_candidates", "min_inliers", "min_inlier_ratio"}
+        # RANSAC's gates refuse a distractor, or ICP from SpectralGV's motion (icp_when_ransac_fails) finds no overlap
+        assert rejected.failure.gate in {"max_pose_candidates", "min_overlap", "max_rmse_m", "min_correspondences"}
         assert rejected.failure.value is not None and rejected.failure.threshold is not None
 
 
@@ -121,10 +122,10 @@ def test_every_gate_records_value_and_threshold(world):
     pair = [(match, candidate(50, 3))]
     strict_sgv = SalsaVerifier(gates=SalsaGatesConfig(min_sgv_score=1e6)).verify(query, pair)[0]
     assert strict_sgv.failure.gate == "min_sgv_score" and strict_sgv.failure.value == strict_sgv.scores["sgv_score"]
-    strict_inliers = SalsaVerifier(gates=SalsaGatesConfig(min_inliers=100000)).verify(query, pair)[0]
+    strict_inliers = SalsaVerifier(gates=SalsaGatesConfig(min_inliers=100000, icp_when_ransac_fails=False)).verify(query, pair)[0]
     assert strict_inliers.failure.gate == "min_inliers" and strict_inliers.failure.threshold == 100000
     assert strict_inliers.failure.value == strict_inliers.scores["inliers"]
-    strict_ratio = SalsaVerifier(gates=SalsaGatesConfig(min_inlier_ratio=0.99)).verify(query, pair)[0]
+    strict_ratio = SalsaVerifier(gates=SalsaGatesConfig(min_inlier_ratio=0.99, icp_when_ransac_fails=False)).verify(query, pair)[0]
     assert strict_ratio.failure.gate == "min_inlier_ratio"
     strict_rmse = SalsaVerifier(icp_gates=IcpGatesConfig(max_rmse_m=0.001)).verify(query, pair)[0]
     assert strict_rmse.failure.gate == "max_rmse_m" and strict_rmse.failure.value == strict_rmse.scores["rmse_m"]
@@ -212,9 +213,9 @@ def test_icp_from_the_view_yaw_takes_over_where_ransac_fails_and_the_icp_gates_s
     rng = np.random.default_rng(21)
     query, match, T_match_query = _revisit(world, rng, 15.0, 2.0, 1.0)
     pair = [(match, candidate(50, 3, yaw_rad=0.0))]
-    (refused,) = SalsaVerifier().verify(query, pair)
+    (refused,) = SalsaVerifier(gates=SalsaGatesConfig(icp_when_ransac_fails=False)).verify(query, pair)
     assert refused.failure.gate in ("min_inliers", "min_inlier_ratio")
-    fallback = SalsaVerifier(gates=SalsaGatesConfig(icp_when_ransac_fails=True))
+    fallback = SalsaVerifier(gates=SalsaGatesConfig(icp_when_ransac_fails=True, icp_seed_when_ransac_fails="view_yaw"))
     (decision,) = fallback.verify(query, pair)
     assert decision.accepted, decision.reason
     translation_m, rotation_deg = _pose_error(decision.T_match_query, T_match_query)
@@ -225,6 +226,26 @@ def test_icp_from_the_view_yaw_takes_over_where_ransac_fails_and_the_icp_gates_s
     other = keyframe(7, observe(elsewhere, np.eye(4), rng), match.descriptor)
     (wrong_place,) = fallback.verify(query, [(other, candidate(50, 7, yaw_rad=0.0))])
     assert not wrong_place.accepted and wrong_place.failure.gate in ("min_overlap", "max_rmse_m", "min_correspondences")
+
+
+def test_icp_from_spectral_gvs_motion_aligns_a_turned_revisit_that_icp_from_the_view_yaw_cannot(world):
+    """RANSAC refused by its gate (``min_inliers`` above any keypoint count): ICP from the view's
+    yaw starts 120 deg and 8 m off and does not find the place; ICP from the rigid motion of
+    SpectralGV's consistent correspondences does, to the RANSAC path's accuracy."""
+    rng = np.random.default_rng(31)
+    query, match, T_match_query = _revisit(world, rng, 120.0, 8.0, 0.5, outliers="swapped")
+    pair = [(match, candidate(50, 3, yaw_rad=0.0))]
+    def verify(seed):
+        gates = SalsaGatesConfig(min_inliers=1_000_000, icp_when_ransac_fails=True, icp_seed_when_ransac_fails=seed)
+        (decision,) = SalsaVerifier(gates=gates).verify(query, pair)
+        return decision
+    from_yaw, from_sgv = verify("view_yaw"), verify("spectral_gv")
+    assert from_sgv.accepted, from_sgv.reason
+    translation_m, rotation_deg = _pose_error(from_sgv.T_match_query, T_match_query)
+    assert translation_m < 0.1 and rotation_deg < 0.5
+    assert from_sgv.scores["icp_from_sgv"] == 1.0 and "icp_from_yaw" not in from_sgv.scores
+    assert from_yaw.scores["icp_from_yaw"] == 1.0
+    assert not from_yaw.accepted or _pose_error(from_yaw.T_match_query, T_match_query)[0] > 1.0
 
 
 def test_a_candidate_the_odometry_places_too_far_takes_no_place_in_the_ranking(world):

@@ -126,8 +126,14 @@ class SalsaGatesConfig(Section):
     min_inliers: int = Field(30, ge=3, description="minimum RANSAC inliers")
     min_inlier_ratio: float = Field(0.1, ge=0.0, le=1.0, description="minimum RANSAC inlier ratio (inliers / mutual nearest-neighbour correspondences)")
     icp_when_ransac_fails: bool = Field(
-        False,
-        description="a candidate that fails min_inliers or min_inlier_ratio is aligned by ICP from the yaw of the query view it was "
-        "retrieved through instead (as the Scan Context baseline aligns its candidates, from icp.initial_correspondence_m), and "
-        "the icp_gates decide; False = such a candidate is rejected",
+        True,
+        description="a candidate that fails min_inliers or min_inlier_ratio is aligned by ICP instead (from "
+        "icp.initial_correspondence_m, where icp_seed_when_ransac_fails says), and the icp_gates decide; False = such a "
+        "candidate is rejected",
+    )
+    icp_seed_when_ransac_fails: Literal["view_yaw", "spectral_gv"] = Field(
+        "spectral_gv",
+        description="with icp_when_ransac_fails, where that ICP starts: view_yaw = the yaw of the query view the candidate was "
+        "retrieved through, translation 0 (as the Scan Context baseline aligns its candidates); spectral_gv = the rigid motion "
+        "(Kabsch) of SpectralGV's consistent correspondences (the view's yaw where fewer than 3 carry it)",
     )

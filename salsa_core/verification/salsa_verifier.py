@@ -6,7 +6,9 @@ candidate is neither scored nor ranked, so a far look-alike neither anchors the 
 ranking nor takes one of the ``max_pose_candidates`` places; it follows the ranked candidates),
 ``min_sgv_score``, ``max_pose_candidates`` (re-ranked position), ``min_inliers`` and
 ``min_inlier_ratio`` (RANSAC; with ``icp_when_ransac_fails`` a candidate failing them is aligned by
-ICP from its view's yaw instead, as the baseline verifier does, and goes on to the next gates), then the post-ICP ``icp_gates`` (``min_correspondences``,
+ICP instead and goes on to the next gates: from its view's yaw, as the baseline verifier does, or with
+``icp_seed_when_ransac_fails: spectral_gv`` from SpectralGV's rigid motion of its consistent
+correspondences), then the post-ICP ``icp_gates`` (``min_correspondences``,
 ``min_overlap``, ``max_rmse_m``) and the odometry agreement (``max_correction_m``,
 ``max_correction_deg``) where an odometry-implied pose is given. Then across the query's
 candidates: ``max_ambiguity_m`` (accepted candidates must agree on where the query is). How many
@@ -30,6 +32,7 @@ import numpy as np
 
 from salsa_core.config.verification import IcpConfig, IcpGatesConfig, RansacConfig, SalsaGatesConfig, SpectralGVConfig
 from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
+from salsa_core.geometry import invert_transform
 from salsa_core.types import GateFailure, Keyframe, LoopCandidate, LoopDecision
 from salsa_core.verification.gates import alignment_failure, ambiguity_check, odometry_failure, per_candidate_odometry, prediction_failure
 from salsa_core.verification.icp import LazyTarget, prepare_source, refine_match_pose
@@ -94,19 +97,19 @@ def score_through_views(scorer: SpectralGV, query: SalsaDescriptor, yaws: Sequen
         groups.setdefault(yaw, []).append(index)
     views: list[SalsaDescriptor] = [query] * len(matches)
     scores = np.zeros(len(matches))
-    distances = np.full(len(matches), np.inf)
+    motions = np.full((len(matches), 4, 4), np.nan)
     overlaps = np.ones(len(matches))
     correspondences = []
     for yaw, indices in groups.items():
         view = query.view(yaw)
         result = scorer.score(view.keypoints, view.local_features, [matches[i].keypoints for i in indices], [matches[i].local_features for i in indices])
         scores[indices] = result.scores
-        distances[indices] = result.distances_m
+        motions[indices] = result.motions
         overlaps[indices] = result.overlaps
         correspondences.append(result.num_correspondences)
         for i in indices:
             views[i] = view
-    return ViewScores(views, scorer.result(scores, distances, overlaps, min(correspondences, default=0)))
+    return ViewScores(views, scorer.result(scores, motions, overlaps, min(correspondences, default=0)))
 
 
 class SalsaVerifier:
@@ -164,7 +167,9 @@ class SalsaVerifier:
             if failure is not None:
                 decisions.append(LoopDecision(candidate, False, None, scores, failure))
             else:
-                decisions.append(self._verify_pose(candidate, scored.views[slot], match_descriptors[index], fixed, match, priors[index], scores))
+                decisions.append(
+                    self._verify_pose(candidate, scored.views[slot], match_descriptors[index], fixed, match, priors[index], scores, sgv.motions[slot])
+                )
             order.append(index)
         for index, failure in enumerate(too_far):
             if failure is not None:
@@ -192,8 +197,10 @@ class SalsaVerifier:
         match_keyframe: Keyframe,
         prior: np.ndarray | None,
         scores: dict[str, float],
+        T_query_match_sgv: np.ndarray,
     ) -> LoopDecision:
-        """RANSAC, its gates, ICP refinement and the post-ICP gates; fills ``scores``."""
+        """RANSAC, its gates, ICP refinement and the post-ICP gates; fills ``scores``.
+        ``T_query_match_sgv``: (4, 4) SpectralGV's motion of this candidate (NaN without one)."""
         ransac = match_keypoints(query, match, self.ransac)
         scores.update(
             correspondences=float(ransac.num_correspondences),
@@ -207,16 +214,32 @@ class SalsaVerifier:
             ransac_failure = GateFailure("min_inliers", float(ransac.num_inliers), float(self.gates.min_inliers))
         elif ransac.inlier_ratio < self.gates.min_inlier_ratio:
             ransac_failure = GateFailure("min_inlier_ratio", ransac.inlier_ratio, self.gates.min_inlier_ratio)
-        if ransac_failure is not None:
-            if not self.gates.icp_when_ransac_fails:
-                return LoopDecision(candidate, False, T_ransac, scores, ransac_failure)
-            return self._yaw_icp.align_candidate(query_target, match_keyframe, candidate, prior, {**scores, "icp_from_yaw": 1.0})
+        if ransac_failure is None:
+            return self._refine(candidate, T_ransac, match_keyframe, query_target, prior, scores, self.icp.refine_correspondence_m)
+        if not self.gates.icp_when_ransac_fails:
+            return LoopDecision(candidate, False, T_ransac, scores, ransac_failure)
+        if self.gates.icp_seed_when_ransac_fails == "spectral_gv" and np.all(np.isfinite(T_query_match_sgv)):
+            return self._refine(candidate, invert_transform(T_query_match_sgv), match_keyframe, query_target, prior, {**scores, "icp_from_sgv": 1.0}, None)
+        return self._yaw_icp.align_candidate(query_target, match_keyframe, candidate, prior, {**scores, "icp_from_yaw": 1.0})
+
+    def _refine(
+        self,
+        candidate: LoopCandidate,
+        T_match_query_init: np.ndarray,
+        match_keyframe: Keyframe,
+        query_target: LazyTarget,
+        prior: np.ndarray | None,
+        scores: dict[str, float],
+        initial_correspondence_m: float | None,
+    ) -> LoopDecision:
+        """ICP from ``T_match_query_init`` (4, 4), then the post-ICP and odometry-agreement gates;
+        ``initial_correspondence_m`` None = ``icp.initial_correspondence_m``. Fills ``scores``."""
         moving = prepare_source(match_keyframe.points, self.icp)
         fixed = query_target.get()
         if fixed is None or len(moving) == 0:
             failure = GateFailure("min_correspondences", 0.0, float(self.icp_gates.min_correspondences))
-            return LoopDecision(candidate, False, T_ransac, scores, failure)
-        refined = refine_match_pose(fixed, moving, T_ransac, self.icp, self.icp_gates.inlier_distance_m, self.icp.refine_correspondence_m)
+            return LoopDecision(candidate, False, T_match_query_init, scores, failure)
+        refined = refine_match_pose(fixed, moving, T_match_query_init, self.icp, self.icp_gates.inlier_distance_m, initial_correspondence_m)
         scores.update(icp_iterations=float(refined.icp.iterations), icp_converged=float(refined.icp.converged))
         failure = alignment_failure(refined.quality, self.icp_gates, scores) or odometry_failure(
             refined.T_match_query, prior, self.icp_gates, scores

@@ -55,8 +55,9 @@ class SpectralGVResult:
 
     Attributes:
         scores: (B,) float64 v^T M v / N per candidate (0 for a candidate without keypoints).
-        distances_m: (B,) float64 distance between the query and candidate sensors implied by
-            the candidate's consistent correspondences (m); inf when fewer than 3 carry it.
+        motions: (B, 4, 4) float64 ``T_query_candidate`` per candidate: the rigid motion (Kabsch)
+            of the correspondences that carry its consistent cluster, mapping candidate-sensor
+            points into the query's sensor frame; all NaN when fewer than 3 carry it.
         overlaps: (B,) float64 share in [0, 1] of the candidate's keypoints (``overlap_points`` of them) within
             ``SpectralGVConfig.overlap_radius_m`` of a query keypoint once moved by that motion
             (0 without one); all 1 when the overlap is not computed.
@@ -68,11 +69,18 @@ class SpectralGVResult:
     """
 
     scores: np.ndarray
-    distances_m: np.ndarray
+    motions: np.ndarray
     overlaps: np.ndarray
     num_correspondences: int
     nearest_score_ratio: float
     nearest_max_offset_m: float | None
+
+    @property
+    def distances_m(self) -> np.ndarray:
+        """(B,) float64 distance between the query and candidate sensors that each motion implies
+        (m); inf where there is no motion."""
+        distances = np.linalg.norm(self.motions[:, :3, 3], axis=1)
+        return np.where(np.isfinite(distances), distances, np.inf)
 
     @property
     def ranking_scores(self) -> np.ndarray:
@@ -188,9 +196,9 @@ class SpectralGV:
     def __init__(self, config: SpectralGVConfig | None = None):
         self.config = config or SpectralGVConfig()
 
-    def result(self, scores: np.ndarray, distances_m: np.ndarray, overlaps: np.ndarray, num_correspondences: int) -> SpectralGVResult:
-        """A result of this scorer: the given (B,) scores, (B,) distances (m), (B,) overlaps and N, with its ranking settings."""
-        return SpectralGVResult(scores, distances_m, overlaps, num_correspondences, self.config.nearest_score_ratio, self.config.nearest_max_offset_m)
+    def result(self, scores: np.ndarray, motions: np.ndarray, overlaps: np.ndarray, num_correspondences: int) -> SpectralGVResult:
+        """A result of this scorer: the given (B,) scores, (B, 4, 4) motions, (B,) overlaps and N, with its ranking settings."""
+        return SpectralGVResult(scores, motions, overlaps, num_correspondences, self.config.nearest_score_ratio, self.config.nearest_max_offset_m)
 
     def score(
         self,
@@ -217,12 +225,12 @@ class SpectralGV:
         overlap_rng = np.random.default_rng([config.seed, 1])  # its own stream: the scores' subsamples stay as without the overlap
         count = len(candidate_keypoints)
         scores = np.zeros(count)
-        distances = np.full(count, np.inf)
+        motions = np.full((count, 4, 4), np.nan)
         overlaps = np.ones(count) if config.overlap_radius_m is None else np.zeros(count)
         keep = uniform_subsample(len(query_keypoints), config.num_points, rng)
         n = int(keep.shape[0])
         if n == 0:
-            return self.result(scores, distances, overlaps, 0)
+            return self.result(scores, motions, overlaps, 0)
         query_tree = None if config.overlap_radius_m is None else cKDTree(np.asarray(query_keypoints, dtype=np.float64))
         query_points = torch.from_numpy(np.asarray(query_keypoints, dtype=np.float32)[keep])
         features = normalize_features(query_features[keep])
@@ -249,9 +257,9 @@ class SpectralGV:
                 T_query_candidate = _consistent_motion(query_points.numpy(), matched_points, weights, config.pose_weight_ratio)
                 if T_query_candidate is None:
                     continue
-                distances[index] = float(np.linalg.norm(T_query_candidate[:3, 3]))
+                motions[index] = T_query_candidate
                 if query_tree is not None:
                     sample = points[uniform_subsample(len(points), config.overlap_points, overlap_rng)]
                     overlaps[index] = _overlap(query_tree, sample, T_query_candidate, config.overlap_radius_m)
-        return self.result(scores, distances, overlaps, n)
+        return self.result(scores, motions, overlaps, n)
 
