@@ -248,6 +248,20 @@ def test_icp_from_spectral_gvs_motion_aligns_a_turned_revisit_that_icp_from_the_
     assert not from_yaw.accepted or _pose_error(from_yaw.T_match_query, T_match_query)[0] > 1.0
 
 
+def test_without_a_spectral_gv_motion_the_fallback_icp_starts_from_the_view_yaw(world):
+    """A candidate without keypoints: SpectralGV has no motion and RANSAC fails, so the default
+    fallback aligns it by ICP from the view's yaw on the keyframes' points."""
+    rng = np.random.default_rng(21)
+    query, match, T_match_query = _revisit(world, rng, 15.0, 2.0, 0.0)
+    bare = SalsaDescriptor(match.descriptor.global_descriptor, match.descriptor.keypoints[:0], match.descriptor.local_features[:0])
+    (decision,) = SalsaVerifier().verify(query, [(keyframe(3, match.points, bare), candidate(50, 3, yaw_rad=0.0))])
+    assert "sgv_distance_m" not in decision.scores  # no motion
+    assert decision.scores["icp_from_yaw"] == 1.0 and "icp_from_sgv" not in decision.scores
+    assert decision.accepted, decision.reason
+    translation_m, rotation_deg = _pose_error(decision.T_match_query, T_match_query)
+    assert translation_m < 0.1 and rotation_deg < 0.5
+
+
 def test_a_candidate_the_odometry_places_too_far_takes_no_place_in_the_ranking(world):
     """A look-alike as good as the true match (here its copy) but predicted 100 m away is refused
     before SpectralGV: with one pose candidate (``max_pose_candidates: 1``) the true match listed
