@@ -156,13 +156,14 @@ class SalsaVerifier:
         sgv = scored.sgv
         fixed = LazyTarget(query.points, self.icp)
         ranked = sgv.ranking(np.array([candidates[i][0].T_odom_sensor[:3, 3] for i in plausible]).reshape(-1, 3))
+        distances_m = sgv.distances_m  # derived from the motions: taken once per query
         decisions, order = [], []
         for position, slot in enumerate(ranked):
             index = plausible[slot]
             match, candidate = candidates[index]
             scores = {**prior_scores[index], "sgv_score": float(sgv.scores[slot]), "sgv_overlap": float(sgv.overlaps[slot]), "sgv_rank": float(position)}
-            if np.isfinite(sgv.distances_m[slot]):
-                scores["sgv_distance_m"] = float(sgv.distances_m[slot])
+            if np.isfinite(distances_m[slot]):
+                scores["sgv_distance_m"] = float(distances_m[slot])
             failure = self._ranking_failure(scores["sgv_score"], position)
             if failure is not None:
                 decisions.append(LoopDecision(candidate, False, None, scores, failure))
