@@ -10,8 +10,9 @@ from salsa_core.factories import make_verifier
 from salsa_core.geometry import invert_transform, make_transform, rotation_angle, yaw_matrix
 from salsa_core.verification.base import Verifier
 from salsa_core.verification.gates import odometry_correction
-from salsa_core.verification.icp import alignment_quality, icp_align, prepare_source, prepare_target
+from salsa_core.verification.icp import LazyTarget, alignment_quality, icp_align, prepare_source, prepare_target
 from salsa_core.verification.icp_verifier import IcpVerifier
+from salsa_core.verification.seeded_icp import IcpSeed, align_from_seeds
 
 
 def _pose_error(T_estimate, T_true):
@@ -121,6 +122,24 @@ def test_icp_verifier_handles_empty_clouds_and_checks_odometry_length(revisit):
     assert IcpVerifier().verify(query, []) == []
     with pytest.raises(ValueError, match="one \\(or None\\) per candidate"):
         IcpVerifier().verify(query, [(empty, candidate(9, 3))], [None, None])
+
+
+def test_seeded_icp_keeps_the_seed_with_the_largest_overlap_and_records_its_scores(revisit):
+    """Of a wrong seed (240 deg off) and the true yaw, whatever their order, the true one's
+    alignment is gated and its scores recorded; an empty cloud is refused with no pose."""
+    query, match = keyframe(9, revisit["query"]), keyframe(1, revisit["match"])
+    wrong = IcpSeed(make_transform(yaw_matrix(np.radians(-120.0))), {"seed": 0.0})
+    right = IcpSeed(make_transform(yaw_matrix(np.radians(120.0))), {"seed": 1.0})
+    config, gates = IcpConfig(), IcpGatesConfig()
+    for seeds in ([wrong, right], [right, wrong]):
+        decision = align_from_seeds(LazyTarget(query.points, config), match, candidate(9, 1), seeds, config, gates, None, {})
+        assert decision.accepted and decision.scores["seed"] == 1.0, decision.reason
+        assert _pose_error(decision.T_match_query, revisit["T_match_query"])[0] < 0.1
+    empty = keyframe(3, np.zeros((0, 3), np.float32))
+    refused = align_from_seeds(LazyTarget(query.points, config), empty, candidate(9, 3), [right], config, gates, None, {})
+    assert not refused.accepted and refused.T_match_query is None and refused.scores == {"icp_correspondences": 0.0}
+    with pytest.raises(ValueError, match="at least one initial pose"):
+        align_from_seeds(LazyTarget(query.points, config), match, candidate(9, 1), [], config, gates, None, {})
 
 
 def test_odometry_correction_is_expressed_in_the_query_frame():

@@ -208,6 +208,21 @@ def test_batching_does_not_change_scores(scene_points):
     assert one.scores[0] == one.scores.max()
 
 
+@pytest.mark.parametrize("distinct", [1, 2, 5])
+def test_a_candidate_whose_keypoints_lie_on_one_line_has_no_motion(scene_points, distinct):
+    """Few distinct candidate keypoints on one line (every query keypoint matched to one of them):
+    the rotation about the line is undetermined, so there is no motion, distance or overlap."""
+    rng = np.random.default_rng(8)
+    pair = keypoint_pairs(scene_points, planar_pose(3.0, 1.0, 0.5), rng, count=300)
+    line = np.zeros((distinct, 3), np.float32)
+    line[:, 0] = np.arange(distinct) * 2.0
+    features = pair.match.local_features[:distinct]
+    result = SpectralGV().score(pair.query.keypoints, pair.query.local_features, [line, pair.match.keypoints], [features, pair.match.local_features])
+    assert result.scores[0] > 0.0  # it is scored: its duplicated correspondences agree with one another
+    assert np.isnan(result.motions[0]).all() and result.distances_m[0] == np.inf and result.overlaps[0] == 0.0
+    assert np.isfinite(result.motions[1]).all() and result.overlaps[1] > 0.5
+
+
 def test_empty_inputs_score_zero(scene_points):
     rng = np.random.default_rng(6)
     pair = keypoint_pairs(scene_points, planar_pose(0.0, 0.0, 0.0), rng, count=200)

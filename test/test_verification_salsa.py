@@ -262,6 +262,20 @@ def test_without_a_spectral_gv_motion_the_fallback_icp_starts_from_the_view_yaw(
     assert translation_m < 0.1 and rotation_deg < 0.5
 
 
+def test_a_candidate_with_collinear_keypoints_falls_back_to_icp_from_the_view_yaw(world):
+    """Two candidate keypoints, each matched by many query keypoints: SpectralGV's Kabsch motion of
+    them would be arbitrary about their line, so it gives none and ICP starts from the view's yaw."""
+    rng = np.random.default_rng(22)
+    query, match, T_match_query = _revisit(world, rng, 15.0, 2.0, 0.0)
+    two = SalsaDescriptor(match.descriptor.global_descriptor, match.descriptor.keypoints[:2], match.descriptor.local_features[:2])
+    (decision,) = SalsaVerifier().verify(query, [(keyframe(3, match.points, two), candidate(50, 3, yaw_rad=0.0))])
+    assert "sgv_distance_m" not in decision.scores and decision.scores["sgv_score"] > 0.0
+    assert decision.scores["icp_from_yaw"] == 1.0 and "icp_from_sgv" not in decision.scores
+    assert decision.accepted, decision.reason
+    translation_m, rotation_deg = _pose_error(decision.T_match_query, T_match_query)
+    assert translation_m < 0.1 and rotation_deg < 0.5
+
+
 def test_a_candidate_the_odometry_places_too_far_takes_no_place_in_the_ranking(world):
     """A look-alike as good as the true match (here its copy) but predicted 100 m away is refused
     before SpectralGV: with one pose candidate (``max_pose_candidates: 1``) the true match listed

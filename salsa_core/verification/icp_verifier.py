@@ -5,7 +5,7 @@ the sensor z axis taking query-sensor points into the match sensor frame). ICP s
 ``T_match_query = [Rz(yaw_rad) | 0]``; without a hint it starts from ``icp.yaw_seeds`` yaws evenly
 spaced over 360 deg and keeps the one with the largest overlap. The query is ICP's fixed cloud
 (KD-tree and normals built once per query, when a candidate first needs them); each candidate's points move onto it
-(salsa_core.verification.icp.refine_match_pose).
+(salsa_core.verification.seeded_icp).
 """
 
 from __future__ import annotations
@@ -17,9 +17,10 @@ import numpy as np
 
 from salsa_core.config.verification import IcpConfig, IcpGatesConfig
 from salsa_core.geometry import make_transform, yaw_matrix
-from salsa_core.types import GateFailure, Keyframe, LoopCandidate, LoopDecision
-from salsa_core.verification.gates import alignment_failure, ambiguity_check, odometry_failure, per_candidate_odometry, prediction_failure
-from salsa_core.verification.icp import LazyTarget, prepare_source, refine_match_pose
+from salsa_core.types import Keyframe, LoopCandidate, LoopDecision
+from salsa_core.verification.gates import ambiguity_check, per_candidate_odometry, prediction_failure
+from salsa_core.verification.icp import LazyTarget
+from salsa_core.verification.seeded_icp import IcpSeed, align_from_seeds
 
 logger = logging.getLogger(__name__)
 
@@ -80,18 +81,7 @@ class IcpVerifier:
         """``verify_candidate`` after its ``max_predicted_distance_m`` check, for a caller that made
         that check itself: ICP from the yaw seeds, the post-ICP and odometry-agreement gates.
         ``scores`` is filled in place."""
-        moving = prepare_source(match.points, self.icp)
-        fixed = query_target.get()
-        if fixed is None or len(moving) == 0:
-            failure = GateFailure("min_correspondences", 0.0, float(self.gates.min_correspondences))
-            return LoopDecision(candidate, False, None, {**scores, "icp_correspondences": 0.0}, failure)
-        best_yaw, best = 0.0, None
-        for yaw in self.yaw_seeds(candidate):
-            trial = refine_match_pose(fixed, moving, make_transform(yaw_matrix(yaw)), self.icp, self.gates.inlier_distance_m)
-            if best is None or (trial.quality.overlap, -trial.quality.rmse_m) > (best.quality.overlap, -best.quality.rmse_m):
-                best_yaw, best = yaw, trial
-        scores.update(yaw_seed_rad=best_yaw, icp_iterations=float(best.icp.iterations), icp_converged=float(best.icp.converged))
-        failure = alignment_failure(best.quality, self.gates, scores) or odometry_failure(best.T_match_query, prior, self.gates, scores)
-        decision = LoopDecision(candidate, failure is None, best.T_match_query, scores, failure)
+        seeds = [IcpSeed(make_transform(yaw_matrix(yaw)), {"yaw_seed_rad": float(yaw)}) for yaw in self.yaw_seeds(candidate)]
+        decision = align_from_seeds(query_target, match, candidate, seeds, self.icp, self.gates, prior, scores)
         logger.debug("ICP verification %d -> %d: %s", candidate.query_id, candidate.match_id, decision.reason)
         return decision

@@ -5,6 +5,13 @@ from __future__ import annotations
 import numpy as np
 
 
+def spans_a_plane(points: np.ndarray) -> bool:
+    """Whether (n, 3) points fix a rigid motion: they are not all on one line (nor one point),
+    i.e. their centred coordinates have numerical rank >= 2 (numpy's default SVD tolerance)."""
+    points = np.asarray(points, dtype=np.float64)
+    return len(points) >= 3 and int(np.linalg.matrix_rank(points - points.mean(axis=0))) >= 2
+
+
 def kabsch_transform(source: np.ndarray, target: np.ndarray) -> np.ndarray:
     """Rigid transforms ``T_target_source`` minimising sum ||R s_i + t - t_i||^2, batched.
 

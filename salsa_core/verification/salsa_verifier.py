@@ -34,12 +34,13 @@ from salsa_core.config.verification import IcpConfig, IcpGatesConfig, RansacConf
 from salsa_core.descriptor.salsa_descriptor import SalsaDescriptor
 from salsa_core.geometry import invert_transform
 from salsa_core.types import GateFailure, Keyframe, LoopCandidate, LoopDecision
-from salsa_core.verification.gates import alignment_failure, ambiguity_check, odometry_failure, per_candidate_odometry, prediction_failure
-from salsa_core.verification.icp import LazyTarget, prepare_source, refine_match_pose
+from salsa_core.verification.gates import ambiguity_check, per_candidate_odometry, prediction_failure
+from salsa_core.verification.icp import LazyTarget
 from salsa_core.verification.icp_verifier import IcpVerifier
 from salsa_core.verification.matching import mutual_nearest_neighbours, normalize_features
-from salsa_core.verification.sampling import uniform_subsample
 from salsa_core.verification.ransac import RansacResult, ransac_pose
+from salsa_core.verification.sampling import uniform_subsample
+from salsa_core.verification.seeded_icp import IcpSeed, align_from_seeds
 from salsa_core.verification.spectral_gv import SpectralGV, SpectralGVResult
 
 logger = logging.getLogger(__name__)
@@ -216,33 +217,11 @@ class SalsaVerifier:
         elif ransac.inlier_ratio < self.gates.min_inlier_ratio:
             ransac_failure = GateFailure("min_inlier_ratio", ransac.inlier_ratio, self.gates.min_inlier_ratio)
         if ransac_failure is None:
-            return self._refine(candidate, T_ransac, match_keyframe, query_target, prior, scores, self.icp.refine_correspondence_m)
+            seed = IcpSeed(T_ransac)
+            return align_from_seeds(query_target, match_keyframe, candidate, [seed], self.icp, self.icp_gates, prior, scores, self.icp.refine_correspondence_m)
         if not self.gates.icp_when_ransac_fails:
             return LoopDecision(candidate, False, T_ransac, scores, ransac_failure)
         if self.gates.icp_seed_when_ransac_fails == "spectral_gv" and np.all(np.isfinite(T_query_match_sgv)):
-            return self._refine(candidate, invert_transform(T_query_match_sgv), match_keyframe, query_target, prior, {**scores, "icp_from_sgv": 1.0}, None)
+            seed = IcpSeed(invert_transform(T_query_match_sgv), {"icp_from_sgv": 1.0})
+            return align_from_seeds(query_target, match_keyframe, candidate, [seed], self.icp, self.icp_gates, prior, scores)
         return self._yaw_icp.align_candidate(query_target, match_keyframe, candidate, prior, {**scores, "icp_from_yaw": 1.0})
-
-    def _refine(
-        self,
-        candidate: LoopCandidate,
-        T_match_query_init: np.ndarray,
-        match_keyframe: Keyframe,
-        query_target: LazyTarget,
-        prior: np.ndarray | None,
-        scores: dict[str, float],
-        initial_correspondence_m: float | None,
-    ) -> LoopDecision:
-        """ICP from ``T_match_query_init`` (4, 4), then the post-ICP and odometry-agreement gates;
-        ``initial_correspondence_m`` None = ``icp.initial_correspondence_m``. Fills ``scores``."""
-        moving = prepare_source(match_keyframe.points, self.icp)
-        fixed = query_target.get()
-        if fixed is None or len(moving) == 0:
-            failure = GateFailure("min_correspondences", 0.0, float(self.icp_gates.min_correspondences))
-            return LoopDecision(candidate, False, T_match_query_init, scores, failure)
-        refined = refine_match_pose(fixed, moving, T_match_query_init, self.icp, self.icp_gates.inlier_distance_m, initial_correspondence_m)
-        scores.update(icp_iterations=float(refined.icp.iterations), icp_converged=float(refined.icp.converged))
-        failure = alignment_failure(refined.quality, self.icp_gates, scores) or odometry_failure(
-            refined.T_match_query, prior, self.icp_gates, scores
-        )
-        return LoopDecision(candidate, failure is None, refined.T_match_query, scores, failure)

@@ -44,7 +44,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from salsa_core.config.verification import SpectralGVConfig
-from salsa_core.verification.kabsch import kabsch_transform
+from salsa_core.verification.kabsch import kabsch_transform, spans_a_plane
 from salsa_core.verification.matching import nearest_neighbours, normalize_features
 from salsa_core.verification.sampling import uniform_subsample
 
@@ -57,7 +57,7 @@ class SpectralGVResult:
         scores: (B,) float64 v^T M v / N per candidate (0 for a candidate without keypoints).
         motions: (B, 4, 4) float64 ``T_query_candidate`` per candidate: the rigid motion (Kabsch)
             of the correspondences that carry its consistent cluster, mapping candidate-sensor
-            points into the query's sensor frame; all NaN when fewer than 3 carry it.
+            points into the query's sensor frame; all NaN when fewer than 3 carry it or they lie on one line.
         overlaps: (B,) float64 share in [0, 1] of the candidate's keypoints (``overlap_points`` of them) within
             ``SpectralGVConfig.overlap_radius_m`` of a query keypoint once moved by that motion
             (0 without one); all 1 when the overlap is not computed.
@@ -175,9 +175,13 @@ def _power_scores(compatibility: torch.Tensor, row_sums: torch.Tensor, iteration
 def _consistent_motion(query_points: np.ndarray, matched_points: np.ndarray, weights: np.ndarray, weight_ratio: float) -> np.ndarray | None:
     """(4, 4) ``T_query_candidate``: the rigid motion (Kabsch) that maps the (N, 3) matched
     candidate points onto the (N, 3) query points, fitted on the pairs whose (N,) eigenvector
-    weight is at least ``weight_ratio`` x the largest; None when fewer than 3."""
+    weight is at least ``weight_ratio`` x the largest; None when fewer than 3, or when the points of
+    either side lie on one line (e.g. many query keypoints matched to two candidate keypoints),
+    which leaves the rotation about that line undetermined."""
     keep = weights >= weight_ratio * weights.max()
     if weights.max() <= 0.0 or np.count_nonzero(keep) < 3:
+        return None
+    if not (spans_a_plane(matched_points[keep]) and spans_a_plane(query_points[keep])):
         return None
     return kabsch_transform(matched_points[keep], query_points[keep])
 
