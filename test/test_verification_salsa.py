@@ -248,6 +248,25 @@ def test_icp_from_spectral_gvs_motion_aligns_a_turned_revisit_that_icp_from_the_
     assert not from_yaw.accepted or _pose_error(from_yaw.T_match_query, T_match_query)[0] > 1.0
 
 
+def test_the_fallback_from_both_seeds_keeps_whichever_aligns(world):
+    """``icp_seed_when_ransac_fails: both``: ICP from SpectralGV's motion and from the view's yaw,
+    the larger overlap gated. Where the yaw is 120 deg off, SpectralGV's motion aligns; where
+    SpectralGV's motion is 20 m off (the candidate's keypoints shifted from its points), the yaw does."""
+    gates = SalsaGatesConfig(min_inliers=1_000_000, icp_seed_when_ransac_fails="both")
+    rng = np.random.default_rng(31)
+    query, match, T_match_query = _revisit(world, rng, 120.0, 8.0, 0.5, outliers="swapped")
+    (turned,) = SalsaVerifier(gates=gates).verify(query, [(match, candidate(50, 3, yaw_rad=0.0))])
+    assert turned.accepted and turned.scores["icp_from_sgv"] == 1.0 and "icp_from_yaw" not in turned.scores, turned.reason
+    assert _pose_error(turned.T_match_query, T_match_query)[0] < 0.1
+    rng = np.random.default_rng(23)
+    query, match, T_match_query = _revisit(world, rng, 10.0, 2.0, 0.0)
+    shifted = SalsaDescriptor(match.descriptor.global_descriptor, match.descriptor.keypoints + np.float32([20.0, 0.0, 0.0]), match.descriptor.local_features)
+    (near,) = SalsaVerifier(gates=gates).verify(query, [(keyframe(3, match.points, shifted), candidate(50, 3, yaw_rad=0.0))])
+    assert near.scores["sgv_distance_m"] > 15.0  # SpectralGV's motion is far off
+    assert near.accepted and near.scores["icp_from_yaw"] == 1.0 and "icp_from_sgv" not in near.scores, near.reason
+    assert _pose_error(near.T_match_query, T_match_query)[0] < 0.1
+
+
 def test_without_a_spectral_gv_motion_the_fallback_icp_starts_from_the_view_yaw(world):
     """A candidate without keypoints: SpectralGV has no motion and RANSAC fails, so the default
     fallback aligns it by ICP from the view's yaw on the keyframes' points."""

@@ -131,9 +131,10 @@ class SalsaGatesConfig(Section):
         "icp.initial_correspondence_m, where icp_seed_when_ransac_fails says), and the icp_gates decide; False = such a "
         "candidate is rejected",
     )
-    icp_seed_when_ransac_fails: Literal["view_yaw", "spectral_gv"] = Field(
-        "spectral_gv",
+    icp_seed_when_ransac_fails: Literal["view_yaw", "spectral_gv", "both"] = Field(
+        "both",
         description="with icp_when_ransac_fails, where that ICP starts: view_yaw = the yaw of the query view the candidate was "
         "retrieved through, translation 0 (as the Scan Context baseline aligns its candidates); spectral_gv = the rigid motion "
-        "(Kabsch) of SpectralGV's consistent correspondences (the view's yaw where fewer than 3 carry it)",
+        "(Kabsch) of SpectralGV's consistent correspondences (the view's yaw where it has none: fewer than 3 carry it, or they "
+        "lie on one line); both = ICP from each, the alignment with the larger overlap gated (twice the ICP work)",
     )

@@ -16,11 +16,10 @@ from collections.abc import Sequence
 import numpy as np
 
 from salsa_core.config.verification import IcpConfig, IcpGatesConfig
-from salsa_core.geometry import make_transform, yaw_matrix
 from salsa_core.types import Keyframe, LoopCandidate, LoopDecision
 from salsa_core.verification.gates import ambiguity_check, per_candidate_odometry, prediction_failure
 from salsa_core.verification.icp import LazyTarget
-from salsa_core.verification.seeded_icp import IcpSeed, align_from_seeds
+from salsa_core.verification.seeded_icp import align_from_seeds, yaw_seeds
 
 logger = logging.getLogger(__name__)
 
@@ -31,12 +30,6 @@ class IcpVerifier:
     def __init__(self, icp: IcpConfig | None = None, gates: IcpGatesConfig | None = None):
         self.icp = icp or IcpConfig()
         self.gates = gates or IcpGatesConfig()
-
-    def yaw_seeds(self, candidate: LoopCandidate) -> list[float]:
-        """Initial yaws (rad) of ``T_match_query``: the descriptor's hint, or evenly spaced seeds."""
-        if candidate.match.yaw_rad is not None:
-            return [float(candidate.match.yaw_rad)]
-        return list(np.arange(self.icp.yaw_seeds) * (2.0 * np.pi / self.icp.yaw_seeds))
 
     def verify(
         self,
@@ -56,9 +49,7 @@ class IcpVerifier:
         decisions = [self.verify_candidate(fixed, match, candidate, prior) for (match, candidate), prior in zip(candidates, priors)]
         return ambiguity_check(decisions, [match for match, _ in candidates], priors, self.gates)
 
-    def verify_candidate(
-        self, query_target: LazyTarget, match: Keyframe, candidate: LoopCandidate, prior: np.ndarray | None, scores: dict[str, float] | None = None
-    ) -> LoopDecision:
+    def verify_candidate(self, query_target: LazyTarget, match: Keyframe, candidate: LoopCandidate, prior: np.ndarray | None) -> LoopDecision:
         """ICP from the yaw seeds and the gates for one candidate (no ambiguity check).
 
         Args:
@@ -66,22 +57,11 @@ class IcpVerifier:
             match: the candidate's keyframe.
             candidate: its retrieval entry (``match.yaw_rad`` seeds ICP).
             prior: the odometry-implied ``T_match_query``, or None.
-            scores: numbers measured before (e.g. by another verifier's stages), kept in the
-                decision's scores.
         """
-        scores = dict(scores or {})
+        scores: dict[str, float] = {}
         failure = prediction_failure(prior, self.gates, scores)
         if failure is not None:
             return LoopDecision(candidate, False, None, scores, failure)
-        return self.align_candidate(query_target, match, candidate, prior, scores)
-
-    def align_candidate(
-        self, query_target: LazyTarget, match: Keyframe, candidate: LoopCandidate, prior: np.ndarray | None, scores: dict[str, float]
-    ) -> LoopDecision:
-        """``verify_candidate`` after its ``max_predicted_distance_m`` check, for a caller that made
-        that check itself: ICP from the yaw seeds, the post-ICP and odometry-agreement gates.
-        ``scores`` is filled in place."""
-        seeds = [IcpSeed(make_transform(yaw_matrix(yaw)), {"yaw_seed_rad": float(yaw)}) for yaw in self.yaw_seeds(candidate)]
-        decision = align_from_seeds(query_target, match, candidate, seeds, self.icp, self.gates, prior, scores)
+        decision = align_from_seeds(query_target, match, candidate, yaw_seeds(candidate, self.icp.yaw_seeds), self.icp, self.gates, prior, scores)
         logger.debug("ICP verification %d -> %d: %s", candidate.query_id, candidate.match_id, decision.reason)
         return decision

@@ -6,9 +6,9 @@ candidate is neither scored nor ranked, so a far look-alike neither anchors the 
 ranking nor takes one of the ``max_pose_candidates`` places; it follows the ranked candidates),
 ``min_sgv_score``, ``max_pose_candidates`` (re-ranked position), ``min_inliers`` and
 ``min_inlier_ratio`` (RANSAC; with ``icp_when_ransac_fails`` a candidate failing them is aligned by
-ICP instead and goes on to the next gates: from its view's yaw, as the baseline verifier does, or with
-``icp_seed_when_ransac_fails: spectral_gv`` from SpectralGV's rigid motion of its consistent
-correspondences), then the post-ICP ``icp_gates`` (``min_correspondences``,
+ICP instead and goes on to the next gates: by ``icp_seed_when_ransac_fails``, from its view's yaw as
+the baseline verifier does, from SpectralGV's rigid motion of its consistent correspondences, or from
+both, the larger overlap kept), then the post-ICP ``icp_gates`` (``min_correspondences``,
 ``min_overlap``, ``max_rmse_m``) and the odometry agreement (``max_correction_m``,
 ``max_correction_deg``) where an odometry-implied pose is given. Then across the query's
 candidates: ``max_ambiguity_m`` (accepted candidates must agree on where the query is). How many
@@ -36,11 +36,10 @@ from salsa_core.geometry import invert_transform
 from salsa_core.types import GateFailure, Keyframe, LoopCandidate, LoopDecision
 from salsa_core.verification.gates import ambiguity_check, per_candidate_odometry, prediction_failure
 from salsa_core.verification.icp import LazyTarget
-from salsa_core.verification.icp_verifier import IcpVerifier
 from salsa_core.verification.matching import mutual_nearest_neighbours, normalize_features
 from salsa_core.verification.ransac import RansacResult, ransac_pose
 from salsa_core.verification.sampling import uniform_subsample
-from salsa_core.verification.seeded_icp import IcpSeed, align_from_seeds
+from salsa_core.verification.seeded_icp import IcpSeed, align_from_seeds, yaw_seeds
 from salsa_core.verification.spectral_gv import SpectralGV, SpectralGVResult
 
 logger = logging.getLogger(__name__)
@@ -129,7 +128,6 @@ class SalsaVerifier:
         self.icp = icp or IcpConfig()
         self.icp_gates = icp_gates or IcpGatesConfig()
         self.gates = gates or SalsaGatesConfig()
-        self._yaw_icp = IcpVerifier(self.icp, self.icp_gates)
 
     def verify(
         self,
@@ -221,7 +219,16 @@ class SalsaVerifier:
             return align_from_seeds(query_target, match_keyframe, candidate, [seed], self.icp, self.icp_gates, prior, scores, self.icp.refine_correspondence_m)
         if not self.gates.icp_when_ransac_fails:
             return LoopDecision(candidate, False, T_ransac, scores, ransac_failure)
-        if self.gates.icp_seed_when_ransac_fails == "spectral_gv" and np.all(np.isfinite(T_query_match_sgv)):
-            seed = IcpSeed(invert_transform(T_query_match_sgv), {"icp_from_sgv": 1.0})
-            return align_from_seeds(query_target, match_keyframe, candidate, [seed], self.icp, self.icp_gates, prior, scores)
-        return self._yaw_icp.align_candidate(query_target, match_keyframe, candidate, prior, {**scores, "icp_from_yaw": 1.0})
+        return align_from_seeds(
+            query_target, match_keyframe, candidate, self._fallback_seeds(candidate, T_query_match_sgv), self.icp, self.icp_gates, prior, scores
+        )
+
+    def _fallback_seeds(self, candidate: LoopCandidate, T_query_match_sgv: np.ndarray) -> list[IcpSeed]:
+        """Where ICP starts for a candidate that failed RANSAC's gates (``icp_seed_when_ransac_fails``):
+        SpectralGV's motion (4, 4) ``T_query_match_sgv`` where it has one, the view's yaw, or both."""
+        seeds = []
+        if self.gates.icp_seed_when_ransac_fails in ("spectral_gv", "both") and np.all(np.isfinite(T_query_match_sgv)):
+            seeds.append(IcpSeed(invert_transform(T_query_match_sgv), {"icp_from_sgv": 1.0}))
+        if not seeds or self.gates.icp_seed_when_ransac_fails == "both":
+            seeds += yaw_seeds(candidate, self.icp.yaw_seeds, {"icp_from_yaw": 1.0})
+        return seeds

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from salsa_core.config.verification import IcpConfig, IcpGatesConfig
+from salsa_core.geometry import make_transform, yaw_matrix
 from salsa_core.types import GateFailure, Keyframe, LoopCandidate, LoopDecision
 from salsa_core.verification.gates import alignment_failure, odometry_failure
 from salsa_core.verification.icp import LazyTarget, prepare_source, refine_match_pose
@@ -31,6 +32,17 @@ class IcpSeed:
 
     T_match_query: np.ndarray
     scores: dict[str, float] = field(default_factory=dict)
+
+
+def yaw_seeds(candidate: LoopCandidate, count: int, scores: dict[str, float] | None = None) -> list[IcpSeed]:
+    """``T_match_query = [Rz(yaw) | 0]`` seeds: the yaw of the candidate's retrieval match
+    (``DescriptorMatch.yaw_rad``, the yaw of ``T_match_query``), or without one ``count`` yaws
+    evenly spaced over 360 deg. Each records ``yaw_seed_rad`` and ``scores``."""
+    if candidate.match.yaw_rad is not None:
+        yaws = [float(candidate.match.yaw_rad)]
+    else:
+        yaws = [float(yaw) for yaw in np.arange(count) * (2.0 * np.pi / count)]
+    return [IcpSeed(make_transform(yaw_matrix(yaw)), {**(scores or {}), "yaw_seed_rad": yaw}) for yaw in yaws]
 
 
 def align_from_seeds(
