@@ -179,9 +179,7 @@ def _consistent_motion(query_points: np.ndarray, matched_points: np.ndarray, wei
     either side lie on one line (e.g. many query keypoints matched to two candidate keypoints),
     which leaves the rotation about that line undetermined."""
     keep = weights >= weight_ratio * weights.max()
-    if weights.max() <= 0.0 or np.count_nonzero(keep) < 3:
-        return None
-    if not (spans_a_plane(matched_points[keep]) and spans_a_plane(query_points[keep])):
+    if weights.max() <= 0.0 or not (spans_a_plane(matched_points[keep]) and spans_a_plane(query_points[keep])):
         return None
     return kabsch_transform(matched_points[keep], query_points[keep])
 
