@@ -122,6 +122,7 @@
       seed: 0
     salsa_gates:
       min_sgv_score: 0.0
+      rerank_top_k: 20
       max_pose_candidates: 3
       min_inliers: 30
       min_inlier_ratio: 0.1

@@ -10,7 +10,7 @@ keyframes:
   min_distance_m: 2.0
   min_rotation_deg: 15.0
 database:
-  top_k: 5
+  top_k: 5                    # Scan Context's candidates; SALSA takes salsa_gates.rerank_top_k (20)
   exclude_recent_s: 30.0
 pose_graph:
   robust_kernel: cauchy

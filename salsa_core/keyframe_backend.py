@@ -88,7 +88,7 @@ class KeyframeBackend:
     def reset(self) -> None:
         """Forget every keyframe, descriptor, graph node, decision, counter and latency."""
         with self._lock:
-            self._database = DescriptorDatabase(self.config.database)
+            self._database = DescriptorDatabase(self.config.retrieval_database())
             self._graph = PoseGraph(self.config.pose_graph)
             self._keyframes: dict[int, Keyframe] = {}
             self._T_map_odom = np.eye(4)

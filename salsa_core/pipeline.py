@@ -211,7 +211,7 @@ class LoopClosurePipeline:
         that closes loops against it (multi-session relocalisation)."""
         pipeline = cls(config, **kwargs)
         try:
-            pipeline._restore(read_session(path, pipeline.config.database))
+            pipeline._restore(read_session(path, pipeline.config.retrieval_database()))
         except BaseException:
             pipeline.close()
             raise

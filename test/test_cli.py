@@ -167,7 +167,7 @@ def test_evaluate_verify_runs_the_pipelines_verifier_on_every_query_scan(tmp_pat
     common = ["evaluate", "--sim-preset", "corridor", *TINY_SIM, "--descriptor", "scan_context", "--map-duration", 50, "--verify"]
     result = salsa(*common, "--out", tmp_path / "default")
     assert result.exit_code == 0, result.output
-    assert "| scan_context verified |" in result.output and "database.top_k = 5" in result.output
+    assert "| scan_context verified |" in result.output and "returns for every query scan (scan_context 5)" in result.output
     written = json.loads((tmp_path / "default" / "retrieval.json").read_text())
     (verified,) = written["verified"]
     with (tmp_path / "default" / "verified.csv").open() as handle:

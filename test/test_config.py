@@ -31,6 +31,18 @@ def test_livox_pipeline_yaml_merges_sweeps_for_salsa():
     assert default.crop_radius_m == 50.0 and default.max_voxels == 2500
 
 
+def test_each_descriptor_retrieves_its_own_number_of_candidates():
+    """Scan Context: database.top_k, each candidate gets ICP; SALSA: salsa_gates.rerank_top_k for
+    SpectralGV to re-rank, the pre-selection raised to it where lower, every other field kept."""
+    scan_context = load_config(None, {"database": {"top_k": 4, "preselect": 12, "exclude_recent_s": 7.0}})
+    assert scan_context.retrieval_database() == scan_context.database
+    salsa = scan_context.model_copy(update={"descriptor": "salsa"})
+    assert (salsa.retrieval_database().top_k, salsa.retrieval_database().preselect) == (20, 20)
+    assert salsa.retrieval_database().exclude_recent_s == 7.0 and salsa.database.top_k == 4
+    few = load_config(None, {"descriptor": "salsa", "salsa_gates": {"rerank_top_k": 8}, "database": {"preselect": 50}})
+    assert (few.retrieval_database().top_k, few.retrieval_database().preselect) == (8, 50)
+
+
 def test_yaml_overrides_defaults(tmp_path):
     path = tmp_path / "c.yaml"
     path.write_text("odometry:\n  voxel_size_m: 0.75\ndatabase:\n  top_k: 7\n")

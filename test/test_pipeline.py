@@ -20,6 +20,7 @@ from salsa_core.pipeline import KeyframeWorkerError, LoopClosurePipeline
 from salsa_core.replay import replay
 from salsa_core.sim import simulate_sequence, simulation_preset
 from salsa_core.session import SessionFileError, read_session
+from salsa_core.types import GateFailure, LoopDecision
 
 SHORT_DRIVE = {"max_scans": 150, "sensor": {"columns": 512}}
 """The demo world's first 15 s (no revisit), cheap enough for the session and threading tests."""
@@ -161,6 +162,32 @@ def test_keyframes_merge_the_last_scans_in_the_keyframe_frame(short_drive):
         # nearest-neighbour distance to the keyframe's own scan (m): the same surfaces when mapped right
         ratios.append(np.median(tree.query(earlier)[0]) / np.median(tree.query(wrong)[0]))
     assert max(ratios) < 1.0 and np.median(ratios) < 0.7, ratios
+
+
+class _CandidateCounter:
+    """A verifier that refuses every candidate and records how many each keyframe was given."""
+
+    def __init__(self):
+        self.counts: list[int] = []
+
+    def verify(self, query, candidates, T_match_query_odom=None):
+        self.counts.append(len(candidates))
+        return [LoopDecision(candidate, False, None, {}, GateFailure("min_overlap", 0.0, 0.5)) for _, candidate in candidates]
+
+
+@pytest.mark.parametrize(("descriptor", "rerank_top_k", "expected"), [("scan_context", 20, 5), ("salsa", 20, 20), ("salsa", 8, 8)])
+def test_the_verifier_gets_the_descriptors_number_of_candidates(short_drive, descriptor, rerank_top_k, expected):
+    """Scan Context's verifier gets database.top_k candidates per keyframe, SALSA's
+    salsa_gates.rerank_top_k (SpectralGV re-ranks them); the same Scan Context descriptors
+    stand in for both, so only the configured number differs."""
+    from salsa_core.factories import make_extractor
+
+    config = _config(worker="inline", descriptor=descriptor, database={"exclude_recent_s": 0.0}, salsa_gates={"rerank_top_k": rerank_top_k})
+    counter = _CandidateCounter()
+    with LoopClosurePipeline(config, extractor=make_extractor(_config()), verifier=counter) as pipeline:
+        replay(pipeline, _clouds(short_drive), progress=False)
+    assert len(counter.counts) > expected + 1
+    assert max(counter.counts) == expected and counter.counts[:expected] == list(range(1, expected + 1))  # each earlier keyframe, up to the number
 
 
 @pytest.mark.parametrize("worker", ["thread", "process"])

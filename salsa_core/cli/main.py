@@ -129,7 +129,7 @@ def evaluate(
         None, "--rerank-top", min=5, max=100,
         help="--rerank: the nearest entries of each query that SpectralGV re-orders (default 20, the field's protocol; at least 5 for Recall@5; another number names the row salsa+sgv@K)",
     ),
-    verify: bool = typer.Option(False, "--verify", help="also run the pipeline's verifier (config: database.top_k candidates, the gates) on every query scan and count the revisits its accepted loops close and the loops with a wrong pose (verified.csv)"),
+    verify: bool = typer.Option(False, "--verify", help="also run the pipeline's verifier (config: database.top_k candidates for Scan Context, salsa_gates.rerank_top_k for SALSA, the gates) on every query scan and count the revisits its accepted loops close and the loops with a wrong pose (verified.csv)"),
     map_duration: float = typer.Option(170.0, min=0.0, help="the first seconds form the map, later scans are queries (s)"),
     exclusion: float = typer.Option(30.0, min=0.0, help="F1max: scans newer than this before the query are not searched (s)"),
     out: Optional[Path] = typer.Option(None, "--out", help="write retrieval.json and retrieval.csv here"),

@@ -8,7 +8,11 @@ from salsa_core.config.base import Section
 
 
 class DatabaseConfig(Section):
-    top_k: int = Field(5, ge=1, le=100, description="candidates returned per query at most")
+    top_k: int = Field(
+        5, ge=1, le=100,
+        description="candidates returned per query at most (Scan Context: each gets ICP); SALSA keyframes take "
+        "salsa_gates.rerank_top_k instead",
+    )
     preselect: int = Field(
         20, ge=1, le=1000,
         description="entries pre-selected by L2 on the retrieval key before the full comparison; "

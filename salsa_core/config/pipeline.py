@@ -52,3 +52,12 @@ class PipelineConfig(Section):
     ransac: RansacConfig = RansacConfig()
     salsa_gates: SalsaGatesConfig = SalsaGatesConfig()
     pose_graph: PoseGraphConfig = PoseGraphConfig()
+
+    def retrieval_database(self) -> DatabaseConfig:
+        """The database settings the descriptor retrieves with: ``database`` as given for Scan Context;
+        for SALSA its ``top_k`` replaced by ``salsa_gates.rerank_top_k`` (the candidates SpectralGV
+        re-ranks) and ``preselect`` raised to it where lower."""
+        if self.descriptor != "salsa":
+            return self.database
+        top_k = self.salsa_gates.rerank_top_k
+        return self.database.model_copy(update={"top_k": top_k, "preselect": max(self.database.preselect, top_k)})

@@ -122,6 +122,11 @@ class RansacConfig(Section):
 
 class SalsaGatesConfig(Section):
     min_sgv_score: float = Field(0.0, ge=0.0, description="minimum SpectralGV score")
+    rerank_top_k: int = Field(
+        20, ge=1, le=100,
+        description="the database returns this many candidates per SALSA keyframe, in place of database.top_k (which is Scan "
+        "Context's), and SpectralGV re-ranks them all (the paper re-ranks the top 20); at most database.preselect is raised to it",
+    )
     max_pose_candidates: int = Field(3, ge=1, le=100, description="only the best this many candidates after SpectralGV re-ranking get RANSAC + ICP (all of them, so that their agreement can be checked)")
     min_inliers: int = Field(30, ge=3, description="minimum RANSAC inliers")
     min_inlier_ratio: float = Field(0.1, ge=0.0, le=1.0, description="minimum RANSAC inlier ratio (inliers / mutual nearest-neighbour correspondences)")

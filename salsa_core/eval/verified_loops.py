@@ -3,7 +3,7 @@
 Retrieval figures say whether a scan of the right place is among a query's candidates. This runs
 the pipeline's own verifier (``make_verifier``: SpectralGV, RANSAC, ICP and the gates for SALSA;
 ICP and the gates for Scan Context) on the candidates the pipeline's database returns
-(``database.top_k`` of them), and scores the loops it accepts by their relative pose against the
+(``PipelineConfig.retrieval_database``'s ``top_k`` of them), and scores the loops it accepts by their relative pose against the
 ground truth. The map is another session, as when the node loads a saved map, and the query scans
 are the live session's keyframes, with the ground truth as their odometry. Until a loop joins the
 two, there is no odometry prior, so the odometry-agreement gates do not apply, and a loop is
