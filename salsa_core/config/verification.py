@@ -125,7 +125,7 @@ class SalsaGatesConfig(Section):
     rerank_top_k: int = Field(
         20, ge=1, le=100,
         description="the database returns this many candidates per SALSA keyframe, in place of database.top_k (which is Scan "
-        "Context's), and SpectralGV re-ranks them all (the paper re-ranks the top 20); at most database.preselect is raised to it",
+        "Context's), and SpectralGV re-ranks them all (the paper re-ranks the top 20); database.preselect is raised to it where lower",
     )
     max_pose_candidates: int = Field(3, ge=1, le=100, description="only the best this many candidates after SpectralGV re-ranking get RANSAC + ICP (all of them, so that their agreement can be checked)")
     min_inliers: int = Field(30, ge=3, description="minimum RANSAC inliers")
