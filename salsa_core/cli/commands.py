@@ -553,16 +553,18 @@ def run_evaluate(
 
     overrides: dict[str, Any] = {"salsa": {"checkpoint": str(checkpoint)}} if checkpoint is not None else {}
     base = load_config(config_path, overrides)
-    evaluations, verified, notes = [], [], []
+    evaluations, verified, notes, depths = [], [], [], []
     options = {"map_duration_s": map_duration_s, "exclusion_s": exclusion_s}
     for name in descriptors:
         config = base.model_copy(update={"descriptor": name})
         extractor = make_extractor(config)
         per_scan = _descriptors(sequence, extractor, salsa=name == "salsa", keep_local=rerank or verify, workers=workers)
         if verify:
+            database = config.retrieval_database()
+            depths.append(f"{name} {database.top_k}")
             verified.append(verify_map_queries(
                 per_scan, sequence, split_by_time(sequence.stamps, map_duration_s), make_verifier(config),
-                f"{name} verified", database=config.retrieval_database(), keyframes=config.keyframes, gates=config.icp_gates,
+                f"{name} verified", database=database, keyframes=config.keyframes, gates=config.icp_gates,
                 pose_graph=config.pose_graph,
             ))
         if name == "salsa":
@@ -598,11 +600,8 @@ def run_evaluate(
     if verified:
         typer.echo(format_verified_table(verified))
         first = verified[0]
-        depths = ", ".join(
-            f"{name} {base.model_copy(update={'descriptor': name}).retrieval_database().top_k}" for name in descriptors
-        )
         typer.echo(
-            f"(the pipeline's verifier on the candidates its database returns for every query scan ({depths}), the map "
+            f"(the pipeline's verifier on the candidates its database returns for every query scan ({', '.join(depths)}), the map "
             f"as another session: revisits = query scans with a map scan within {first.revisit_radius_m:g} m, closed = those with an "
             f"accepted loop within {first.tolerance_m:g} m / {first.tolerance_deg:g} deg of the true relative pose, in %; "
             "wrong = accepted loops beyond that; pose error medians of the right ones)"
