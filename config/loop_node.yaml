@@ -23,6 +23,7 @@
     worker: process
     queue_size: 4
     worker_niceness: 19
+    worker_describe_ahead: true
     queue_full: drop
     stamp_reference: sweep_end
     odometry:

@@ -110,11 +110,24 @@ class KeyframeBackend:
     def process(self, job: KeyframeJob) -> None:
         """Descriptor, retrieval, verification against the candidates, graph update and
         optimisation for one keyframe; its decisions wait for ``drain_decisions``."""
-        keyframe = job.keyframe
+        self.describe(job)
+        self.close_loops(job)
+
+    def describe(self, job: KeyframeJob) -> None:
+        """The descriptor stage alone: sets ``job.keyframe.descriptor``. It reads no other state, so
+        a runner may describe the next keyframe while ``close_loops`` works on this one.
+
+        Raises:
+            what the extractor raises for a scan it cannot describe (SALSA: EmptyCloudError).
+        """
         t0 = time.perf_counter()
-        keyframe.descriptor = self._extractor.compute(job.scan_points)
+        job.keyframe.descriptor = self._extractor.compute(job.scan_points)
         self._record("descriptor", t0)
 
+    def close_loops(self, job: KeyframeJob) -> None:
+        """Retrieval, verification against the candidates, graph update and optimisation of a
+        keyframe that ``describe`` has described, after every keyframe before it."""
+        keyframe = job.keyframe
         t0 = time.perf_counter()
         candidates = self._database.query(keyframe.id, keyframe.stamp, keyframe.descriptor, keyframe.session)
         self._record("retrieval", t0)
@@ -163,7 +176,8 @@ class KeyframeBackend:
         return {i: T for s in sorted(sessions) for i, T in self._graph.estimates(s).items()}
 
     def _record(self, stage: str, t0: float) -> None:
-        self._latency[stage].append((time.perf_counter() - t0) * 1e3)
+        with self._lock:
+            self._latency[stage].append((time.perf_counter() - t0) * 1e3)
 
     # --- queries -------------------------------------------------------------------------
 

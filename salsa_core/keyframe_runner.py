@@ -8,7 +8,9 @@
   command queue; results, replies and the worker's log records come back on one result queue,
   read by a listener thread in the parent that keeps the latest BackendSummary and the pending
   loop decisions. Requests (``call``) are answered after every job queued before them, so
-  ``flush``/``save`` see every keyframe submitted so far. A worker process that dies makes the
+  ``flush``/``save`` see every keyframe submitted so far. With ``worker_describe_ahead`` a second
+  thread of the worker describes the next keyframe while the first closes the loops of the one
+  before (the same results: the descriptor reads no other state). A worker process that dies makes the
   next call raise ``KeyframeWorkerError`` instead of hanging.
 
 Every runner has ``submit(job, block) -> bool`` (False: the queue was full and ``block`` is
@@ -45,12 +47,62 @@ class KeyframeWorkerError(RuntimeError):
     """The keyframe worker process failed to start or died; the pipeline cannot go on."""
 
 
-def _run_job(backend: KeyframeBackend, job: KeyframeJob) -> None:
-    """A worker's keyframe: a failure is logged and the pipeline goes on without the keyframe."""
+def _run_job(backend: KeyframeBackend, job: KeyframeJob, stage: str = "process") -> bool:
+    """A worker's keyframe stage (a ``KeyframeBackend`` method taking the job): a failure is
+    logged and the pipeline goes on without the keyframe (False)."""
     try:
-        backend.process(job)
+        getattr(backend, stage)(job)
     except Exception:
         logger.exception("keyframe %d failed; the pipeline goes on without it", job.keyframe.id)
+        return False
+    return True
+
+
+class _CommandsInOrder:
+    """The worker process's command queue as it comes; a job leaving it is reported ``("taken",)``
+    and gets every keyframe stage (``remaining_stage``) on the worker's main thread."""
+
+    remaining_stage = "process"
+
+    def __init__(self, backend: KeyframeBackend, commands, results) -> None:
+        self._commands, self._results = commands, results
+
+    def get(self) -> Any:
+        command = self._commands.get()
+        if isinstance(command, KeyframeJob):
+            self._results.put(("taken",))
+        return command
+
+
+class _DescribeAhead(_CommandsInOrder):
+    """The command queue read on a thread of its own that describes each keyframe job as it
+    arrives (``KeyframeBackend.describe``), so that the next keyframe's descriptor is computed
+    while the worker's main thread closes this one's loops (``remaining_stage``); on two cores the
+    two overlap (``PipelineConfig.worker_describe_ahead``).
+
+    ``get`` returns the commands in their order, jobs described; a job whose description failed
+    is logged and left out. One described command at most waits for ``get``, so the worker holds
+    up to three keyframes: one being closed, one described, one being described.
+    """
+
+    remaining_stage = "close_loops"
+
+    def __init__(self, backend: KeyframeBackend, commands, results) -> None:
+        super().__init__(backend, commands, results)
+        self._backend = backend
+        self._described: queue.Queue = queue.Queue(maxsize=1)
+        threading.Thread(target=self._work, name="salsa-describe-ahead", daemon=True).start()
+
+    def _work(self) -> None:
+        try:
+            while (command := super().get()) is not None:
+                if not isinstance(command, KeyframeJob) or _run_job(self._backend, command, "describe"):
+                    self._described.put(command)
+        finally:
+            self._described.put(None)  # the commands' end, or this thread's: the main thread ends too
+
+    def get(self) -> Any:
+        return self._described.get()
 
 
 class InlineRunner:
@@ -149,13 +201,13 @@ def _worker_main(config: PipelineConfig, extractor, verifier, commands, results,
         results.put(("init_error", f"{type(error).__name__}: {error}\n{traceback.format_exc()}"))
         return
     results.put(("ready",))
+    source = (_DescribeAhead if config.worker_describe_ahead else _CommandsInOrder)(backend, commands, results)
     while True:
-        command = commands.get()
+        command = source.get()
         if command is None:
             break
         if isinstance(command, KeyframeJob):
-            results.put(("taken",))
-            _run_job(backend, command)
+            _run_job(backend, command, source.remaining_stage)
             results.put(("job", backend.drain_decisions(), backend.summary()))
             continue
         request_id, method, args = command

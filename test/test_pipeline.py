@@ -85,14 +85,23 @@ def _clouds(sequence, time_shift_s: float = 0.0):
         yield dataclasses.replace(cloud, stamp=cloud.stamp + time_shift_s)
 
 
+WORKERS = {
+    "inline": {"worker": "inline"},
+    "thread": {"worker": "thread"},
+    "process": {"worker": "process"},
+    "process, describing in order": {"worker": "process", "worker_describe_ahead": False},
+}
+"""Each runner, and the worker process with and without its describe-ahead thread."""
+
+
 def test_thread_and_process_workers_equal_inline(short_drive):
     runs = {}
-    for worker in ("inline", "thread", "process"):
-        with LoopClosurePipeline(_config(worker=worker, queue_full="wait")) as pipeline:
+    for worker, settings in WORKERS.items():
+        with LoopClosurePipeline(_config(**settings, queue_full="wait")) as pipeline:
             runs[worker] = replay(pipeline, _clouds(short_drive), progress=False)
     inline = runs["inline"]
     assert inline.keyframe_stamps, "the drive must make keyframes"
-    for worker in ("thread", "process"):
+    for worker in list(WORKERS)[1:]:
         other = runs[worker]
         np.testing.assert_allclose(inline.T_odom_sensor, other.T_odom_sensor)
         assert inline.keyframe_stamps == other.keyframe_stamps, worker
@@ -119,6 +128,38 @@ class _SlowExtractor:
     def compute(self, points):
         time.sleep(self.delay_s)
         return self.inner.compute(points)
+
+
+class _FailingExtractor:
+    """Wraps the real extractor, logs the thread each scan is described on, and fails on one call."""
+
+    def __init__(self, inner, failing_call: int):
+        self.inner, self.failing_call, self.calls = inner, failing_call, 0
+
+    def compute(self, points):
+        self.calls += 1
+        logging.getLogger("test.extractor").warning("describing call %d", self.calls)
+        if self.calls == self.failing_call:
+            raise ValueError("this scan cannot be described")
+        return self.inner.compute(points)
+
+
+@pytest.mark.parametrize(("worker", "describer"), [("thread", "salsa-keyframes"), ("process", "salsa-describe-ahead"), ("process, describing in order", "MainThread")])
+def test_a_keyframe_that_cannot_be_described_is_left_out_and_the_rest_go_on(short_drive, caplog, worker, describer):
+    """The third keyframe's descriptor fails: the error is logged, that keyframe joins neither
+    the pose graph nor the database, every other keyframe does, in order. The worker process
+    describes on its describe-ahead thread unless ``worker_describe_ahead`` is off."""
+    from salsa_core.factories import make_extractor
+
+    config = _config(**WORKERS[worker], queue_full="wait")
+    with caplog.at_level(logging.WARNING):
+        with LoopClosurePipeline(config, extractor=_FailingExtractor(make_extractor(config), failing_call=3)) as pipeline:
+            run = replay(pipeline, _clouds(short_drive), progress=False)
+    described = [r for r in caplog.records if r.name == "test.extractor"]
+    assert len(described) > 5 and {r.threadName for r in described} == {describer}
+    assert sum("keyframe 2 failed" in r.getMessage() for r in caplog.records) == 1
+    assert "this scan cannot be described" in caplog.text  # the traceback is logged
+    assert sorted(run.keyframe_poses) == sorted(run.keyframe_stamps) == [k for k in range(len(described)) if k != 2]
 
 
 class _RecordingExtractor:

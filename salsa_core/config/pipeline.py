@@ -33,6 +33,12 @@ class PipelineConfig(Section):
     worker_niceness: int = Field(
         19, ge=0, le=19, description="worker process only: added to its scheduling niceness, so that odometry gets the CPU first when cores are short (0 = same priority; 19, the lowest priority, measured p95 odometry latency 336 ms against 887 ms at 10 on 2 cores)"
     )
+    worker_describe_ahead: bool = Field(
+        True,
+        description="worker process only: a second thread of the worker computes the next keyframe's descriptor while the current "
+        "one is verified and optimised, so the two use both cores (the same results; the worker then holds up to 2 keyframes "
+        "besides its queue)",
+    )
     queue_full: Literal["drop", "wait"] = Field(
         "drop", description="when the worker queue is full: drop the keyframe with a warning (live) or wait for room (offline replay)"
     )
