@@ -3,8 +3,9 @@
 The drive is the ``demo`` city and route with an HDL-64E-like sensor (64 beams x 1024 columns
 unless --columns says otherwise), rendered once into memory and then fed scan by scan, as fast as
 the pipeline goes, through ``LoopClosurePipeline`` with the default config (Scan Context + ICP
-verifier; the keyframe stages run on a worker process, as in the node, or a worker thread with
---worker thread). Prints:
+verifier; the keyframe stages run on a worker process, as in the node, which describes the next
+keyframe on a second thread unless --describe-ahead off, or on a worker thread with --worker thread).
+Prints:
 - median ms per call of each stage (odometry per scan; descriptor, retrieval, verification and
   optimisation per keyframe);
 - wall ms per scan over the whole replay and the ratio to real time (the sensor's 10 Hz);
@@ -12,7 +13,7 @@ verifier; the keyframe stages run on a worker process, as in the node, or a work
   shared cores);
 - the load average, so a noisy figure can be recognised as such.
 
-Run:  .venv/bin/python bench/bench_pipeline.py [--seconds 90] [--columns 1024] [--descriptor scan_context] [--worker process]
+Run:  .venv/bin/python bench/bench_pipeline.py [--seconds 90] [--columns 1024] [--descriptor scan_context] [--worker process] [--describe-ahead on]
 """
 
 from __future__ import annotations
@@ -43,6 +44,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--columns", type=int, default=1024, help="firings per revolution of the 64-beam sensor")
     parser.add_argument("--descriptor", choices=["scan_context", "salsa"], default="scan_context")
     parser.add_argument("--worker", choices=["inline", "thread", "process"], default="process", help="where the keyframe stages run")
+    parser.add_argument(
+        "--describe-ahead", choices=["on", "off"], default="on",
+        help="worker process only: describe the next keyframe on a second thread while the current one is verified (worker_describe_ahead)",
+    )
     args = parser.parse_args(argv)
 
     sensor = {**SENSOR_PRESETS["hdl64"], "columns": args.columns}
@@ -51,7 +56,13 @@ def main(argv: list[str] | None = None) -> None:
     )
     clouds = list(sequence.clouds())
     points = sum(len(c) for c in clouds) / len(clouds)
-    config = load_config(None, {"descriptor": args.descriptor, "worker": args.worker, "queue_full": "wait", "stamp_reference": "sweep_start"})
+    config = load_config(
+        None,
+        {
+            "descriptor": args.descriptor, "worker": args.worker, "worker_describe_ahead": args.describe_ahead == "on",
+            "queue_full": "wait", "stamp_reference": "sweep_start",
+        },
+    )
 
     cpu_start = _cpu_s()
     with LoopClosurePipeline(config) as pipeline:
@@ -67,7 +78,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"whole pipeline: {wall_ms:.1f} ms per scan wall ({period_ms / wall_ms:.2f}x real time at {1e3 / period_ms:.0f} Hz), "
           f"{cpu_ms:.1f} ms per scan CPU (all threads and the worker process); keyframes dropped {stats.keyframes_dropped}")
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
-    print(f"rerun: {COMMAND} --seconds {args.seconds:g} --columns {args.columns} --descriptor {args.descriptor} --worker {args.worker}")
+    print(f"rerun: {COMMAND} --seconds {args.seconds:g} --columns {args.columns} --descriptor {args.descriptor} --worker {args.worker} --describe-ahead {args.describe_ahead}")
 
 
 if __name__ == "__main__":

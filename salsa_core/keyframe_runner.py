@@ -41,6 +41,11 @@ POLL_S = 0.2
 """How often a waiting parent thread checks that the worker process is still alive (s)."""
 CLOSE_TIMEOUT_S = 30.0
 """How long ``close`` waits for a worker process to exit after its queue is done (s)."""
+TERM_IDLE_S = 5.0
+"""A worker process that got SIGTERM goes on serving its queue and exits once no command has come
+for this long (s): a SIGTERM to the whole process group (``timeout``, ``kill -- -PGID``, systemd)
+leaves the parent to finish and close it in order, and a parent that never closes it (its exit
+hook terminating daemon children, then joining them) is not kept waiting."""
 
 
 class KeyframeWorkerError(RuntimeError):
@@ -60,15 +65,25 @@ def _run_job(backend: KeyframeBackend, job: KeyframeJob, stage: str = "process")
 
 class _CommandsInOrder:
     """The worker process's command queue as it comes; a job leaving it is reported ``("taken",)``
-    and gets every keyframe stage (``remaining_stage``) on the worker's main thread."""
+    and gets every keyframe stage (``remaining_stage``) on the worker's main thread. After
+    ``terminated`` is set (SIGTERM), TERM_IDLE_S without a command read as the end (None)."""
 
     remaining_stage = "process"
 
-    def __init__(self, backend: KeyframeBackend, commands, results) -> None:
-        self._commands, self._results = commands, results
+    def __init__(self, backend: KeyframeBackend, commands, results, terminated: threading.Event) -> None:
+        self._commands, self._results, self._terminated = commands, results, terminated
 
     def get(self) -> Any:
-        command = self._commands.get()
+        idle_s = 0.0
+        while True:
+            try:
+                command = self._commands.get(timeout=POLL_S)
+                break
+            except queue.Empty:
+                idle_s = idle_s + POLL_S if self._terminated.is_set() else 0.0
+                if idle_s >= TERM_IDLE_S:
+                    logger.warning("the keyframe worker got SIGTERM and no command for %.0f s; it ends", TERM_IDLE_S)
+                    return None
         if isinstance(command, KeyframeJob):
             self._results.put(("taken",))
         return command
@@ -87,8 +102,8 @@ class _DescribeAhead(_CommandsInOrder):
 
     remaining_stage = "close_loops"
 
-    def __init__(self, backend: KeyframeBackend, commands, results) -> None:
-        super().__init__(backend, commands, results)
+    def __init__(self, backend: KeyframeBackend, commands, results, terminated: threading.Event) -> None:
+        super().__init__(backend, commands, results, terminated)
         self._backend = backend
         self._described: queue.Queue = queue.Queue(maxsize=1)
         threading.Thread(target=self._work, name="salsa-describe-ahead", daemon=True).start()
@@ -190,6 +205,8 @@ def _worker_main(config: PipelineConfig, extractor, verifier, commands, results,
     exception, summary)``, ``("log", LogRecord)``, ``("closed",)``.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent closes us in order
+    terminated = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: terminated.set())  # so may a SIGTERM (TERM_IDLE_S)
     if config.worker_niceness:
         os.nice(config.worker_niceness)  # keyframes can wait; the odometry of the next scan cannot
     root = logging.getLogger()
@@ -201,7 +218,7 @@ def _worker_main(config: PipelineConfig, extractor, verifier, commands, results,
         results.put(("init_error", f"{type(error).__name__}: {error}\n{traceback.format_exc()}"))
         return
     results.put(("ready",))
-    source = (_DescribeAhead if config.worker_describe_ahead else _CommandsInOrder)(backend, commands, results)
+    source = (_DescribeAhead if config.worker_describe_ahead else _CommandsInOrder)(backend, commands, results, terminated)
     while True:
         command = source.get()
         if command is None:
@@ -298,9 +315,14 @@ class ProcessRunner:
                 self._fail(f"the keyframe worker process failed to start: {message[1]}")
                 return
             elif kind == "closed":
+                with self._cond:
+                    closing = self._closed
+                if not closing:  # it ended on its own, after a SIGTERM (TERM_IDLE_S)
+                    self._fail(f"the keyframe worker process (pid {self._process.pid}) ended after a SIGTERM")
                 return
 
     def _fail(self, reason: str) -> None:
+        self._commands.cancel_join_thread()  # nothing reads the commands any more: exiting must not wait to send them
         with self._cond:
             if self._error is None:
                 self._error = KeyframeWorkerError(reason)
@@ -390,8 +412,6 @@ class ProcessRunner:
             self._process.kill()
             self._process.join()
         self._listener.join()
-        if self._error is not None:
-            self._commands.cancel_join_thread()
         self._commands.close()
         self._results.close()
 

@@ -334,6 +334,56 @@ def test_a_killed_worker_process_is_a_clear_error(short_drive):
         assert time.monotonic() - t0 < 10.0
 
 
+_GROUP_SIGTERM_SCRIPT = """
+import json, os, signal, sys
+from salsa_core.config import load_config
+from salsa_core.pipeline import LoopClosurePipeline
+from salsa_core.sim import simulate_sequence, simulation_preset
+
+
+def main(mode):
+    signalled = []
+    signal.signal(signal.SIGTERM, lambda *_: signalled.append(True))
+    sequence = simulate_sequence(simulation_preset("demo", {"max_scans": 80, "sensor": {"columns": 512}}))
+    config = load_config(None, {"stamp_reference": "sweep_start", "worker": "process", "queue_full": "wait", "keyframes": {"min_distance_m": 0.0}})
+    pipeline = LoopClosurePipeline(config)
+    keyframes = 0
+    for index, cloud in enumerate(sequence.clouds()):
+        if index == 40:
+            os.killpg(0, signal.SIGTERM)  # as timeout, kill -- -PGID or systemd do: the worker gets it too
+        keyframes += pipeline.process_scan(cloud.points, cloud.times, cloud.stamp).keyframe_id is not None
+    if mode == "close":
+        pipeline.flush()
+        print(json.dumps({"signalled": bool(signalled), "made": keyframes, "in_graph": pipeline.stats().keyframes}))
+        pipeline.close()
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])
+"""
+
+
+@pytest.mark.parametrize("mode", ["close", "never close"])
+def test_a_sigterm_to_the_whole_process_group_leaves_the_worker_to_the_pipeline(tmp_path, mode):
+    """A SIGTERM to the process group reaches the worker process too. It goes on: the caller, which
+    handles the signal, still gets every keyframe into the graph and closes it in order. A caller
+    that never closes it still exits: the worker ends once no command has come for TERM_IDLE_S."""
+    import json
+    import subprocess
+    import sys
+
+    script = tmp_path / "group_sigterm.py"
+    script.write_text(_GROUP_SIGTERM_SCRIPT)
+    done = subprocess.run(
+        [sys.executable, str(script), mode], capture_output=True, text=True, timeout=120, start_new_session=True,
+        cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    if mode == "close":
+        result = json.loads(done.stdout.strip().splitlines()[-1])
+        assert result["signalled"] and result["made"] == result["in_graph"] == 80
+
+
 def test_the_worker_process_runs_at_lower_priority_than_odometry():
     """Keyframe work yields the cores to odometry: the worker's niceness is raised by worker_niceness."""
     own = os.getpriority(os.PRIO_PROCESS, 0)
