@@ -128,7 +128,7 @@
       min_inliers: 30
       min_inlier_ratio: 0.1
       icp_when_ransac_fails: true
-      icp_seed_when_ransac_fails: both
+      icp_seed_when_ransac_fails: spectral_gv
     pose_graph:
       odom_sigma_rot_x_rad: 0.0053
       odom_sigma_rot_y_rad: 0.005

@@ -31,3 +31,9 @@ salsa:
 spectral_gv:
   overlap_radius_m: null
   nearest_score_ratio: 0.9
+salsa_gates:
+  # Where RANSAC fails, ICP from SpectralGV's motion only, not also from the view's yaw (the default, `both`):
+  # on the validation worlds 104 and 106 (4 merged sweeps, this config, top 20) it closed as many revisits
+  # (183 and 194, no wrong loop), and the Livox demo replay ran 2.7 times as fast with the same loops (session 31;
+  # docs/EXPERIMENTS.md, "Loops the verifier closes").
+  icp_seed_when_ransac_fails: spectral_gv
