@@ -29,6 +29,7 @@ import queue
 import signal
 import threading
 import traceback
+from collections.abc import Callable
 from typing import Any
 
 from salsa_core.config import PipelineConfig
@@ -52,11 +53,11 @@ class KeyframeWorkerError(RuntimeError):
     """The keyframe worker process failed to start or died; the pipeline cannot go on."""
 
 
-def _run_job(backend: KeyframeBackend, job: KeyframeJob, stage: str = "process") -> bool:
+def _run_job(stage: Callable[[KeyframeJob], None], job: KeyframeJob) -> bool:
     """A worker's keyframe stage (a ``KeyframeBackend`` method taking the job): a failure is
     logged and the pipeline goes on without the keyframe (False)."""
     try:
-        getattr(backend, stage)(job)
+        stage(job)
     except Exception:
         logger.exception("keyframe %d failed; the pipeline goes on without it", job.keyframe.id)
         return False
@@ -65,13 +66,15 @@ def _run_job(backend: KeyframeBackend, job: KeyframeJob, stage: str = "process")
 
 class _CommandsInOrder:
     """The worker process's command queue as it comes; a job leaving it is reported ``("taken",)``
-    and gets every keyframe stage (``remaining_stage``) on the worker's main thread. After
+    and gets every keyframe stage (``run_job``) on the worker's main thread. After
     ``terminated`` is set (SIGTERM), TERM_IDLE_S without a command read as the end (None)."""
 
-    remaining_stage = "process"
-
     def __init__(self, backend: KeyframeBackend, commands, results, terminated: threading.Event) -> None:
-        self._commands, self._results, self._terminated = commands, results, terminated
+        self._backend, self._commands, self._results, self._terminated = backend, commands, results, terminated
+
+    def run_job(self, job: KeyframeJob) -> None:
+        """The keyframe stages ``get`` has not run on a job it returned."""
+        _run_job(self._backend.process, job)
 
     def get(self) -> Any:
         idle_s = 0.0
@@ -92,7 +95,7 @@ class _CommandsInOrder:
 class _DescribeAhead(_CommandsInOrder):
     """The command queue read on a thread of its own that describes each keyframe job as it
     arrives (``KeyframeBackend.describe``), so that the next keyframe's descriptor is computed
-    while the worker's main thread closes this one's loops (``remaining_stage``); on two cores the
+    while the worker's main thread closes this one's loops (``run_job``); on two cores the
     two overlap (``PipelineConfig.worker_describe_ahead``).
 
     ``get`` returns the commands in their order, jobs described; a job whose description failed
@@ -100,24 +103,24 @@ class _DescribeAhead(_CommandsInOrder):
     up to three keyframes: one being closed, one described, one being described.
     """
 
-    remaining_stage = "close_loops"
-
     def __init__(self, backend: KeyframeBackend, commands, results, terminated: threading.Event) -> None:
         super().__init__(backend, commands, results, terminated)
-        self._backend = backend
         self._described: queue.Queue = queue.Queue(maxsize=1)
         threading.Thread(target=self._work, name="salsa-describe-ahead", daemon=True).start()
 
     def _work(self) -> None:
         try:
             while (command := super().get()) is not None:
-                if not isinstance(command, KeyframeJob) or _run_job(self._backend, command, "describe"):
+                if not isinstance(command, KeyframeJob) or _run_job(self._backend.describe, command):
                     self._described.put(command)
         finally:
             self._described.put(None)  # the commands' end, or this thread's: the main thread ends too
 
     def get(self) -> Any:
         return self._described.get()
+
+    def run_job(self, job: KeyframeJob) -> None:
+        _run_job(self._backend.close_loops, job)
 
 
 class InlineRunner:
@@ -165,7 +168,7 @@ class ThreadRunner(InlineRunner):
             try:
                 if job is None:
                     return
-                _run_job(self.backend, job)
+                _run_job(self.backend.process, job)
             finally:
                 self._queue.task_done()
 
@@ -224,7 +227,7 @@ def _worker_main(config: PipelineConfig, extractor, verifier, commands, results,
         if command is None:
             break
         if isinstance(command, KeyframeJob):
-            _run_job(backend, command, source.remaining_stage)
+            source.run_job(command)
             results.put(("job", backend.drain_decisions(), backend.summary()))
             continue
         request_id, method, args = command
