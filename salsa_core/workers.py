@@ -2,8 +2,11 @@
 ``spawn``-started pool whose workers leave Ctrl-C to the caller.
 
 ``spawn``, never ``fork``: the caller may hold torch's or ROS's threads. Each worker ignores
-SIGINT, so that Ctrl-C reaches the caller alone, which then ends the pool. As with any ``spawn``
-start, a script that uses such a pool must guard its entry point with ``if __name__ == "__main__":``.
+SIGINT, so that Ctrl-C reaches the caller alone, which then ends the pool. A SIGTERM to the whole
+process group (``timeout``, ``kill -- -PGID``, a cluster's time limit) ends the workers with the
+caller; a caller that stops cleanly on it reads the broken pool as its stop (the trainer's mining).
+As with any ``spawn`` start, a script that uses such a pool must guard its entry point with
+``if __name__ == "__main__":``.
 """
 
 from __future__ import annotations
@@ -62,8 +65,18 @@ def worker_count(workers: int, items: int, min_items_per_worker: int) -> int:
 
 
 def spawn_pool(workers: int, initializer: Callable[..., None] | None = None, initargs: tuple[Any, ...] = ()) -> ProcessPoolExecutor:
-    """``workers`` ``spawn``-started processes that ignore SIGINT, each running ``initializer(*initargs)`` first."""
-    return ProcessPoolExecutor(workers, multiprocessing.get_context("spawn"), _start_worker, (initializer, initargs))
+    """``workers`` ``spawn``-started processes that ignore SIGINT, each running ``initializer(*initargs)`` first.
+
+    Every worker is started here, not on demand: a ``spawn`` pool starts a worker at a submit that
+    finds none idle, and one started after the others died (a SIGTERM to the process group) was
+    never terminated by the pool's clean-up, which then waited for it forever (CPython 3.11's
+    ``terminate_broken`` joins every process it knows, including those added after it terminated
+    the rest).
+    """
+    pool = ProcessPoolExecutor(workers, multiprocessing.get_context("spawn"), _start_worker, (initializer, initargs))
+    for _ in range(workers):
+        pool.submit(os.getpid)  # no result has come back yet, so each submit starts a worker
+    return pool
 
 
 def ordered_map(pool: ProcessPoolExecutor, function: Callable[[T], R], items: Iterable[T], in_flight: int) -> Iterator[R]:

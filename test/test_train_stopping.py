@@ -2,8 +2,12 @@
 
 import csv
 import dataclasses
+import json
 import os
 import signal
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 from torch.nn import functional as F
@@ -11,6 +15,7 @@ from torch.nn import functional as F
 from salsa_core.train.checkpoint import load_train_state, save_train_state
 from salsa_core.train.datasets import TrainingSet
 from salsa_core.stopping import StopRequest
+from salsa_core.train import model_workers
 from salsa_core.train.toy import PointMlpModel, toy_sequence
 from salsa_core.train.trainer import FINAL_CHECKPOINT, train
 from test_train_trainer import assert_same_weights, copies_of, tiny_config
@@ -101,6 +106,64 @@ def test_a_signal_during_the_first_mining_stops_before_any_step_and_loses_nothin
     state = load_train_state(stopped.checkpoint)
     assert (state.progress.epoch, state.progress.subset, state.progress.step, state.progress.batch) == (0, 0, 0, 0) and state.subset is None
     assert_same_weights(train(config, training_set, tmp_path / "run", model=fresh()), straight)
+
+
+_GROUP_SIGTERM_SCRIPT = """
+import json, os, signal, sys
+sys.path.insert(0, sys.argv[3])
+import torch
+from salsa_core.stopping import StopRequest
+from salsa_core.train import model_workers
+from salsa_core.train.datasets import TrainingSet
+from salsa_core.train.toy import PointMlpModel, toy_sequence
+from salsa_core.train.trainer import train
+from test_train_stopping import WORKER_MINING
+from test_train_trainer import tiny_config
+
+
+class SignallingSet(TrainingSet):
+    loads = 0
+
+    def load(self, frame):  # in this process only: the workers get loaded clouds
+        SignallingSet.loads += 1
+        if SignallingSet.loads == int(sys.argv[2]):
+            os.killpg(0, signal.SIGTERM)
+        return super().load(frame)
+
+
+if __name__ == "__main__":
+    model_workers.MIN_FRAMES_PER_WORKER = 1
+    torch.manual_seed(0)
+    result = train(tiny_config(**WORKER_MINING), SignallingSet([toy_sequence(0)]), sys.argv[1], model=PointMlpModel(), stop=StopRequest())
+    print(json.dumps({"stopped": result.stopped, "steps": result.trained_steps, "checkpoint": str(result.checkpoint)}))
+"""
+
+WORKER_MINING = {"triplets": {"mining_batch_size": 2}, "describe_workers": 2}
+"""Mining in batches of 2 frames by 2 worker processes (with MIN_FRAMES_PER_WORKER at 1)."""
+
+
+@pytest.mark.parametrize("signal_at_load", [3, 7])
+def test_a_sigterm_to_the_process_group_during_worker_mining_stops_the_run_with_its_checkpoint(tmp_path, monkeypatch, signal_at_load):
+    """The workers die with the trainer's SIGTERM; the run still stops at its subset's start and resumes exactly.
+
+    Load 3 comes while the workers start, load 7 while they describe. Before, the run died of
+    BrokenProcessPool, or hung in the pool's clean-up when a worker had started after the signal.
+    """
+    script = tmp_path / "group_sigterm.py"
+    script.write_text(_GROUP_SIGTERM_SCRIPT)
+    run = tmp_path / "run"
+    done = subprocess.run(
+        [sys.executable, str(script), str(run), str(signal_at_load), str(Path(__file__).parent)],
+        capture_output=True, text=True, timeout=120, start_new_session=True,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result["stopped"] == "SIGTERM received" and result["steps"] == 0
+    state = load_train_state(Path(result["checkpoint"]))
+    assert (state.progress.step, state.progress.batch) == (0, 0) and state.subset is None
+    monkeypatch.setattr(model_workers, "MIN_FRAMES_PER_WORKER", 1)
+    config, training_set, fresh = tiny_config(**WORKER_MINING), TrainingSet([toy_sequence(0)]), copies_of(PointMlpModel)
+    assert_same_weights(train(config, training_set, run, model=fresh()), train(config, training_set, tmp_path / "straight", model=fresh()))
 
 
 def test_a_time_limit_reached_during_a_later_mining_stops_at_that_subset_s_start(tmp_path, fresh):

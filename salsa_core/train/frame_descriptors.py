@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import logging
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,7 +78,9 @@ def describe_frames(
     ``whitened`` False gives the raw (pre-PCA) descriptors mining and PCA fitting use; True the
     PCA-whitened descriptors the pipeline retrieves with. ``progress``, when given, is the label
     of a progress bar over the frames. ``interrupted``, when given, is asked before each batch is
-    handed out; once it says True the description ends with :class:`DescriptionInterrupted`.
+    handed out; once it says True the description ends with :class:`DescriptionInterrupted`, as it
+    does when the workers die while it says True (a SIGTERM to the whole process group reaches
+    them with the caller).
     ``workers`` processes describe the batches (0 = one per available core; 1 = this process;
     see :func:`~salsa_core.train.model_workers.model_workers`; always this process on CUDA).
 
@@ -91,6 +94,7 @@ def describe_frames(
         ValueError: ``frames`` is not empty but none has a voxel after preprocessing, or
             ``workers`` is negative.
         DescriptionInterrupted: ``interrupted`` said True.
+        BrokenProcessPool: a worker died while ``interrupted`` (if given) said False.
     """
     frames = np.asarray(frames, dtype=np.int64)
     count = model_workers(workers, len(frames), device)
@@ -117,6 +121,10 @@ def describe_frames(
                 blocks.append(batch.descriptors)
                 rows.extend(start + i for i in batch.present)
             bar.update(min(batch_size, len(frames) - start))
+    except BrokenProcessPool:
+        if interrupted is None or not interrupted():
+            raise
+        raise DescriptionInterrupted(f"the describing workers ended with the stop, after {len(rows)} of {len(frames)} frames") from None
     finally:
         bar.close()
         model.train(was_training)
