@@ -210,9 +210,16 @@ def test_train_fit_pca_and_evaluate_the_checkpoint(trained, toy_kitti, tmp_path)
     assert result.exit_code == 0, result.output
     assert "| salsa |" in result.output and "| salsa+sgv |" in result.output and str(trained["pca"]) in result.output
     assert [r["descriptor"] for r in json.loads((tmp_path / "retrieval.json").read_text())["rows"]] == ["salsa", "salsa+sgv"]
-    deeper = salsa("evaluate", toy_kitti, "--descriptor", "salsa", "--checkpoint", trained["pca"], "--map-duration", 50, "--rerank", "--rerank-top", 5, "--out", tmp_path / "top5")
+    assert "ranking score (score times overlap)" in result.output
+    by_score = tmp_path / "by_score.yaml"
+    by_score.write_text("spectral_gv:\n  overlap_radius_m: null\n")
+    deeper = salsa(
+        "evaluate", toy_kitti, "--descriptor", "salsa", "--checkpoint", trained["pca"], "--map-duration", 50, "--rerank", "--rerank-top", 5,
+        "--config", by_score, "--out", tmp_path / "top5",
+    )
     assert deeper.exit_code == 0, deeper.output
     assert "| salsa+sgv@5 |" in deeper.output and "the top 5 of each query" in deeper.output
+    assert "ranking score (score alone)" in deeper.output
 
 
 def test_evaluate_a_held_out_sensor_every_other_sweep(tmp_path):

@@ -587,11 +587,12 @@ def run_evaluate(
             "lower --map-duration so that revisits fall after the map part"
         )
     if rerank:
+        ranking_score = "score alone" if base.spectral_gv.overlap_radius_m is None else "score times overlap"
         notes.append(
             f"salsa+sgv: the top {rerank_top} of each query re-ordered by SpectralGV as the verifier ranks them (scores within "
             f"{base.spectral_gv.nearest_score_ratio:g} of the best nearest first; Recall and MRR over those {rerank_top}); "
             f"F1max of the sequential top {rerank_top}'s first-ranked candidate, thresholded on the best SpectralGV ranking score "
-            f"(score times overlap) of that top {rerank_top}"
+            f"({ranking_score}) of that top {rerank_top}"
         )
     table = format_table(evaluations)
     typer.echo(f"{sequence.name}: {len(sequence)} scans, map = first {map_duration_s:g} s, F1max exclusion window {exclusion_s:g} s")
