@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"scans published {len(sent)}, odometry received {len(received)}, dropped {len(sent) - len(received)}")
     node_side = {k: v for k, v in diagnostics.items() if k.startswith(("scan_to_odometry", "keyframe_to_loop", "stage_ms"))}
     print("node diagnostics (last 200 scans / 100 keyframes): " + ", ".join(f"{k} {v}" for k, v in node_side.items()))
-    counters = ("keyframes", "loops_accepted", "loops_rejected", "keyframes_dropped", "scans_received", "scans_published", "scans_dropped")
+    counters = ("keyframes", "loops_accepted", "loops_rejected", "keyframes_dropped", "keyframes_as_seen", "scans_received", "scans_published", "scans_dropped")
     print("counters: " + ", ".join(f"{k} {diagnostics.get(k, '?')}" for k in counters)
           + ", skipped " + str(sum(int(v) for k, v in diagnostics.items() if k.startswith("skipped_"))))
     print(f"node log: {log}")

@@ -15,6 +15,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -23,7 +24,7 @@ from salsa_core.database import DescriptorDatabase
 from salsa_core.factories import make_extractor, make_verifier
 from salsa_core.pose_graph import PoseGraph
 from salsa_core.session import SessionData, write_session
-from salsa_core.types import Keyframe, LoopDecision
+from salsa_core.types import Keyframe, LoopDecision, PlaceDescriptor
 from salsa_core.verification.loop_acceptance import LoopAcceptance
 
 logger = logging.getLogger(__name__)
@@ -41,10 +42,21 @@ class KeyframeJob:
         keyframe: the keyframe (its descriptor still None), odometry pose T_odom_sensor (4, 4).
         scan_points: (N, 3) float64 deskewed sensor-frame points (m) the descriptor is computed on:
             the keyframe's scan, merged with the ones before it when ``keyframes.accumulate_scans`` > 1.
+        as_seen_only: describe the scan as seen only, without the extractor's turned query views,
+            if it has them (SALSA; see ``PipelineConfig.shed_turned_views_at``).
     """
 
     keyframe: Keyframe
     scan_points: np.ndarray
+    as_seen_only: bool = False
+
+
+@runtime_checkable
+class AsSeenExtractor(Protocol):
+    """An extractor that can leave out its turned query views (SALSA's ``DescriptorExtractor``)."""
+
+    def compute_as_seen(self, points: np.ndarray) -> PlaceDescriptor:
+        """The descriptor of the scan as seen only ((N, 3) sensor-frame points, m)."""
 
 
 @dataclass(frozen=True)
@@ -55,6 +67,8 @@ class BackendSummary:
         keyframes: keyframes in the pose graph (all sessions).
         loops_accepted / loops_rejected: loops added to the pose graph / candidates rejected (by
             any gate, ``icp_gates.max_accepted`` included) so far.
+        keyframes_as_seen: keyframes described without their turned query views, the worker being
+            behind (``KeyframeJob.as_seen_only``).
         stage_ms: median latency (ms) per keyframe stage over the last LATENCY_WINDOW calls.
         database_bytes_per_keyframe: descriptor database memory per entry (B).
         T_map_odom: (4, 4) float64 map->odom correction after the latest optimisation.
@@ -63,6 +77,7 @@ class BackendSummary:
     keyframes: int = 0
     loops_accepted: int = 0
     loops_rejected: int = 0
+    keyframes_as_seen: int = 0
     stage_ms: dict[str, float] = field(default_factory=dict)
     database_bytes_per_keyframe: float = 0.0
     T_map_odom: np.ndarray = field(default_factory=lambda: np.eye(4))
@@ -96,6 +111,7 @@ class KeyframeBackend:
             self._acceptance = LoopAcceptance(self._verifier, self.config.icp_gates)
             self._accepted = 0
             self._rejected = 0
+            self._as_seen = 0
             self._latency = {stage: deque(maxlen=LATENCY_WINDOW) for stage in KEYFRAME_STAGES}
 
     def restore(self, data: SessionData) -> None:
@@ -121,7 +137,12 @@ class KeyframeBackend:
             what the extractor raises for a scan it cannot describe (SALSA: EmptyCloudError).
         """
         t0 = time.perf_counter()
-        job.keyframe.descriptor = self._extractor.compute(job.scan_points)
+        if job.as_seen_only and isinstance(self._extractor, AsSeenExtractor):
+            job.keyframe.descriptor = self._extractor.compute_as_seen(job.scan_points)
+            with self._lock:
+                self._as_seen += 1
+        else:
+            job.keyframe.descriptor = self._extractor.compute(job.scan_points)
         self._record("descriptor", t0)
 
     def close_loops(self, job: KeyframeJob) -> None:
@@ -208,6 +229,7 @@ class KeyframeBackend:
                 keyframes=len(self._keyframes),
                 loops_accepted=self._accepted,
                 loops_rejected=self._rejected,
+                keyframes_as_seen=self._as_seen,
                 stage_ms={s: float(np.median(v)) for s, v in self._latency.items() if v},
                 database_bytes_per_keyframe=self._database.bytes_per_keyframe(),
                 T_map_odom=self._T_map_odom.copy(),

@@ -45,6 +45,8 @@ class PipelineStats:
         keyframes: keyframes in the pose graph (all sessions).
         queue_depth: keyframes waiting for the worker (not counting the one it works on).
         keyframes_dropped: keyframes dropped because the worker queue was full.
+        keyframes_as_seen: keyframes described without their turned query views because the worker
+            was behind (``shed_turned_views_at``).
         loops_accepted / loops_rejected: loops added to the pose graph / candidates rejected (by
             any gate, ``icp_gates.max_accepted`` included) so far.
         stage_ms: median latency per stage over the last 100 calls (ms).
@@ -56,6 +58,7 @@ class PipelineStats:
     keyframes: int
     queue_depth: int
     keyframes_dropped: int
+    keyframes_as_seen: int
     loops_accepted: int
     loops_rejected: int
     stage_ms: dict[str, float] = field(default_factory=dict)
@@ -96,6 +99,7 @@ class LoopClosurePipeline:
         self._scans = 0
         self._dropped = 0
         self._last_drop_warning = -np.inf
+        self._last_shed_note = -np.inf
 
     # --- the caller's thread -------------------------------------------------------------
 
@@ -143,7 +147,17 @@ class LoopClosurePipeline:
         )
 
     def _submit(self, job: KeyframeJob) -> None:
-        if self._runner.submit(job, block=self.config.queue_full == "wait"):
+        config = self.config
+        sheds = config.queue_full == "drop" and config.shed_turned_views_at > 0 and config.descriptor == "salsa" and config.salsa.num_turned_views > 0
+        depth = self._runner.queue_depth()
+        job.as_seen_only = sheds and depth >= config.shed_turned_views_at
+        if job.as_seen_only and time.monotonic() - self._last_shed_note > 5.0:
+            self._last_shed_note = time.monotonic()
+            logger.info(
+                "keyframe worker is behind (%d keyframes waiting): keyframe %d is described without its turned query views "
+                "(shed_turned_views_at %d)", depth, job.keyframe.id, config.shed_turned_views_at,
+            )
+        if self._runner.submit(job, block=config.queue_full == "wait"):
             return
         self._dropped += 1
         now = time.monotonic()
@@ -191,6 +205,7 @@ class LoopClosurePipeline:
             keyframes=backend.keyframes,
             queue_depth=self._runner.queue_depth(),
             keyframes_dropped=self._dropped,
+            keyframes_as_seen=backend.keyframes_as_seen,
             loops_accepted=backend.loops_accepted,
             loops_rejected=backend.loops_rejected,
             stage_ms=stage_ms,

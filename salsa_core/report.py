@@ -167,6 +167,7 @@ def write_report(
         "realtime_factor": round(duration / run.wall_s, 3) if run.wall_s > 0 and duration > 0 else None,
         "stage_ms_median": {k: round(v, 2) for k, v in (stats.stage_ms if stats else {}).items()},
         "keyframes_dropped": stats.keyframes_dropped if stats else 0,
+        "keyframes_as_seen": stats.keyframes_as_seen if stats else 0,
         "database_bytes_per_keyframe": round(stats.database_bytes_per_keyframe) if stats else 0,
         "stopped": run.stopped,
         "evaluation": evaluation,

@@ -64,6 +64,7 @@ class DiagnosticsReporter:
             "loops_accepted": str(stats.loops_accepted),
             "loops_rejected": str(stats.loops_rejected),
             "keyframes_dropped": str(stats.keyframes_dropped),
+            "keyframes_as_seen": str(stats.keyframes_as_seen),
             "database_bytes_per_keyframe": f"{stats.database_bytes_per_keyframe:.0f}",
         }
         values.update({name: str(count) for name, count in sorted(counters.items())})

@@ -81,6 +81,10 @@ def test_turned_views_describe_the_scan_turned_with_keypoints_in_its_own_frame(e
     assert not np.allclose(view.global_descriptor, descriptor.global_descriptor, atol=1e-2)
     np.testing.assert_allclose(view.keypoints, of_turned.keypoints * np.array([-1.0, -1.0, 1.0]), atol=1e-4)
     assert DescriptorExtractor(SalsaConfig(seed=0, num_turned_views=0)).compute(scan).turned == ()
+    as_seen = extractor.compute_as_seen(scan)  # a keyframe described while the worker is behind
+    assert as_seen.turned == ()
+    np.testing.assert_allclose(as_seen.global_descriptor, descriptor.global_descriptor, atol=5e-4)  # batches of 1 and 4 clouds
+    np.testing.assert_array_equal(as_seen.keypoints, descriptor.keypoints)
 
 
 def test_global_descriptor_is_invariant_to_the_order_of_the_points(model):

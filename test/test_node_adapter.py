@@ -89,7 +89,7 @@ class FakePipeline:
         return decisions
 
     def stats(self):
-        return PipelineStats(scans=self.scans, keyframes=len(self.poses), queue_depth=0, keyframes_dropped=0, loops_accepted=1, loops_rejected=1)
+        return PipelineStats(scans=self.scans, keyframes=len(self.poses), queue_depth=0, keyframes_dropped=0, keyframes_as_seen=0, loops_accepted=1, loops_rejected=1)
 
     def save(self, path):
         self._check_worker()

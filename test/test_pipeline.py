@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from salsa_core.config import load_config
+from salsa_core.descriptor.extractor import DescriptorExtractor
 from salsa_core.eval.replay_metrics import evaluate_replay
 from salsa_core.geometry import invert_transform
 from salsa_core.pipeline import KeyframeWorkerError, LoopClosurePipeline
@@ -128,6 +129,26 @@ class _SlowExtractor:
     def compute(self, points):
         time.sleep(self.delay_s)
         return self.inner.compute(points)
+
+
+class _SlowSalsa(DescriptorExtractor):
+    """The shipped SALSA extractor, slower by ``delay_s`` per keyframe, recording which views each
+    keyframe got ("all" or "as seen"; in the process that describes it)."""
+
+    def __init__(self, config, delay_s: float):
+        super().__init__(config)
+        self.delay_s = delay_s
+        self.views: list[str] = []
+
+    def compute(self, points):
+        time.sleep(self.delay_s)
+        self.views.append("all")
+        return super().compute(points)
+
+    def compute_as_seen(self, points):
+        time.sleep(self.delay_s)
+        self.views.append("as seen")
+        return super().compute_as_seen(points)
 
 
 class _FailingExtractor:
@@ -246,6 +267,29 @@ def test_a_full_queue_drops_keyframes_with_a_warning(short_drive, caplog, worker
     assert any("dropped keyframe" in r.getMessage() for r in caplog.records)
 
 
+@pytest.mark.parametrize(("worker", "queue_full"), [("thread", "drop"), ("process", "drop"), ("thread", "wait")])
+def test_a_salsa_worker_behind_sheds_the_turned_views_before_it_drops_keyframes(short_drive, caplog, worker, queue_full):
+    """Keyframes queued while shed_turned_views_at wait are described as seen only, and counted;
+    never when the pipeline waits for the worker (replay), where nothing is dropped either."""
+    config = _config(worker=worker, descriptor="salsa", queue_size=3, queue_full=queue_full, shed_turned_views_at=1, keyframes={"min_distance_m": 0.0})
+    extractor = _SlowSalsa(config.salsa, 0.3)
+    with caplog.at_level(logging.INFO, logger="salsa_core.pipeline"):
+        with LoopClosurePipeline(config, extractor=extractor) as pipeline:
+            for cloud in list(short_drive.clouds())[:12]:
+                pipeline.process_scan(cloud.points, cloud.times, cloud.stamp)
+        stats = pipeline.stats()  # after close: the queued keyframes are done
+    assert stats.keyframes + stats.keyframes_dropped == 12
+    shed_notes = [r for r in caplog.records if "described without its turned query views" in r.getMessage()]
+    if queue_full == "wait":
+        assert stats.keyframes == 12 and stats.keyframes_as_seen == 0 and not shed_notes
+        assert extractor.views == ["all"] * 12
+        return
+    assert 0 < stats.keyframes_as_seen < stats.keyframes and shed_notes
+    if worker == "thread":  # the extractor is this process's
+        assert extractor.views.count("as seen") == stats.keyframes_as_seen and len(extractor.views) == stats.keyframes
+        assert extractor.views[0] == "all", "the first keyframe finds the queue empty"
+
+
 @pytest.mark.parametrize("worker", ["inline", "process"])
 def test_saved_session_relocalises_a_second_drive(short_drive, tmp_path, worker):
     """Session 0 drives the route and is saved; a new pipeline loads it and drives the same route
@@ -337,6 +381,7 @@ def test_a_killed_worker_process_is_a_clear_error(short_drive):
 _GROUP_SIGTERM_SCRIPT = """
 import json, os, signal, sys
 from salsa_core.config import load_config
+from salsa_core.descriptor.extractor import DescriptorExtractor
 from salsa_core.pipeline import LoopClosurePipeline
 from salsa_core.sim import simulate_sequence, simulation_preset
 

@@ -143,14 +143,24 @@ class DescriptorExtractor:
         """
         return self.compute_batch([points])[0]
 
-    def compute_batch(self, scans: Sequence[np.ndarray]) -> list[SalsaDescriptor]:
+    def compute_as_seen(self, points: np.ndarray) -> SalsaDescriptor:
+        """:meth:`compute` without the turned views (``turned`` is empty): one network pass instead
+        of ``1 + config.num_turned_views``, for a keyframe described while the worker is behind.
+
+        Raises:
+            EmptyCloudError: as :meth:`compute`.
+        """
+        return self.compute_batch([points], turned_views=False)[0]
+
+    def compute_batch(self, scans: Sequence[np.ndarray], turned_views: bool = True) -> list[SalsaDescriptor]:
         """Descriptors of several scans in one forward pass (see :meth:`compute`), each with its
-        views turned by ``config.num_turned_views`` (described in the same pass).
+        views turned by ``config.num_turned_views`` (described in the same pass), or none when
+        ``turned_views`` is False.
 
         Raises:
             EmptyCloudError: a scan has no point left after preprocessing (its index is named).
         """
-        turns = self.config.turned_view_yaws_rad
+        turns = self.config.turned_view_yaws_rad if turned_views else ()
         clouds = [self.preprocess(points) for points in scans]
         empty = [index for index, cloud in enumerate(clouds) if len(cloud) == 0]
         if empty:
