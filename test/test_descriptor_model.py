@@ -82,7 +82,7 @@ def test_turned_views_describe_the_scan_turned_with_keypoints_in_its_own_frame(e
     np.testing.assert_allclose(view.keypoints, of_turned.keypoints * np.array([-1.0, -1.0, 1.0]), atol=1e-4)
     assert DescriptorExtractor(SalsaConfig(seed=0, num_turned_views=0)).compute(scan).turned == ()
     as_seen = extractor.compute_as_seen(scan)  # a keyframe described while the worker is behind
-    assert as_seen.turned == ()
+    assert as_seen.turned == () and as_seen.turned_views_shed
     np.testing.assert_allclose(as_seen.global_descriptor, descriptor.global_descriptor, atol=5e-4)  # batches of 1 and 4 clouds
     np.testing.assert_array_equal(as_seen.keypoints, descriptor.keypoints)
 

@@ -1,5 +1,7 @@
 """SalsaDescriptor's turned views: closest-view comparison, the view for verification, storage form."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -33,6 +35,9 @@ def test_compare_goes_through_the_closest_view_and_reports_its_yaw():
     assert match.distance == pytest.approx(float(np.linalg.norm(near - entry.global_descriptor)), rel=1e-5)
     assert _descriptor(rng, near, turned_globals=(far,)).compare(entry).yaw_rad == 0.0
     assert _descriptor(rng, near).compare(entry).yaw_rad is None  # no views: no yaw estimate
+    shed = dataclasses.replace(_descriptor(rng, far), turned_views_shed=True)  # described while the worker was behind
+    assert shed.compare(entry).yaw_rad == 0.0  # as the scan as seen, not one of ICP's evenly spaced yaws
+    assert shed.for_storage().turned_views_shed is False and shed.view(np.pi).turned_views_shed is False
 
 
 def test_view_returns_the_view_turned_closest_to_the_yaw():

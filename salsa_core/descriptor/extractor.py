@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -144,13 +144,14 @@ class DescriptorExtractor:
         return self.compute_batch([points])[0]
 
     def compute_as_seen(self, points: np.ndarray) -> SalsaDescriptor:
-        """:meth:`compute` without the turned views (``turned`` is empty): one network pass instead
-        of ``1 + config.num_turned_views``, for a keyframe described while the worker is behind.
+        """:meth:`compute` without the turned views (``turned`` is empty, ``turned_views_shed`` set):
+        one network pass instead of ``1 + config.num_turned_views``, for a keyframe described while
+        the worker is behind.
 
         Raises:
             EmptyCloudError: as :meth:`compute`.
         """
-        return self.compute_batch([points], turned_views=False)[0]
+        return replace(self.compute_batch([points], turned_views=False)[0], turned_views_shed=bool(self.config.num_turned_views))
 
     def compute_batch(self, scans: Sequence[np.ndarray], turned_views: bool = True) -> list[SalsaDescriptor]:
         """Descriptors of several scans in one forward pass (see :meth:`compute`), each with its

@@ -46,12 +46,16 @@ class SalsaDescriptor:
         local_features: (M, 16) float32 local descriptor per keypoint.
         turned: views of the scan turned about z (see the module docstring), tried when this
             descriptor is a query; empty for database entries.
+        turned_views_shed: the query's turned views were left out (its keyframe was described while
+            the worker was behind, ``DescriptorExtractor.compute_as_seen``): its matches get the
+            yaw 0 of the scan as seen, as when that view is the closest, not an unknown yaw.
     """
 
     global_descriptor: np.ndarray
     keypoints: np.ndarray
     local_features: np.ndarray
     turned: tuple[SalsaView, ...] = ()
+    turned_views_shed: bool = False
 
     @property
     def retrieval_key(self) -> np.ndarray:
@@ -66,11 +70,15 @@ class SalsaDescriptor:
         """L2 distance to ``other``'s global descriptor through the closest view.
 
         ``yaw_rad`` is None without turned views (SALSA alone estimates no yaw); with them it is
-        the closest view's turn (0.0 for the scan as seen), a coarse yaw of ``T_match_query``.
+        the closest view's turn (0.0 for the scan as seen), a coarse yaw of ``T_match_query``;
+        0.0 when they were shed (``turned_views_shed``).
         """
         distances = np.linalg.norm(self.query_keys - np.asarray(other.retrieval_key)[None, :], axis=1)
         best = int(np.argmin(distances))
-        yaw = None if not self.turned else (0.0 if best == 0 else self.turned[best - 1].yaw_rad)
+        if self.turned:
+            yaw = 0.0 if best == 0 else self.turned[best - 1].yaw_rad
+        else:
+            yaw = 0.0 if self.turned_views_shed else None
         return DescriptorMatch(distance=float(distances[best]), yaw_rad=yaw)
 
     def view(self, yaw_rad: float | None) -> SalsaDescriptor:
@@ -89,7 +97,7 @@ class SalsaDescriptor:
 
     def for_storage(self) -> SalsaDescriptor:
         """This descriptor without its turned views, as database entries keep it."""
-        return replace(self, turned=()) if self.turned else self
+        return replace(self, turned=(), turned_views_shed=False) if self.turned or self.turned_views_shed else self
 
     def without_local_features(self) -> SalsaDescriptor:
         """Global descriptors only (every view's), for retrieval without re-ranking (saves memory)."""
