@@ -25,7 +25,7 @@
     worker_niceness: 19
     worker_describe_ahead: true
     queue_full: drop
-    shed_turned_views_at: 2
+    shed_turned_views_at: 0
     stamp_reference: sweep_end
     odometry:
       voxel_size_m: 1.0

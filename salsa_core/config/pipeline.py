@@ -43,11 +43,12 @@ class PipelineConfig(Section):
         "drop", description="when the worker queue is full: drop the keyframe with a warning (live) or wait for room (offline replay)"
     )
     shed_turned_views_at: int = Field(
-        2, ge=0, le=1000,
+        0, ge=0, le=1000,
         description="queue_full drop only: a SALSA keyframe queued while at least this many wait for the worker is described as seen "
         "only, without its turned query views (salsa.num_turned_views; about half the descriptor's cost), so that a worker falling "
         "behind sheds work before it drops keyframes; such a keyframe can still be found by later ones, but finds no "
-        "opposite-direction revisit itself (keyframes; 0 = never)",
+        "opposite-direction revisit itself (keyframes; 0 = never, the default: at 2, on 2 cores at 64 beams and 10 Hz, it dropped "
+        "fewer keyframes in total over three runs but closed fewer true loops in both runs scored against the truth)",
     )
     stamp_reference: Literal["sweep_end", "sweep_start"] = Field(
         "sweep_end",
