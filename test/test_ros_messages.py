@@ -64,7 +64,7 @@ def test_loop_markers_draw_accepted_and_optionally_rejected_edges():
 
 def _stats(dropped: int = 0):
     return SimpleNamespace(
-        queue_depth=2, keyframes=10, loops_accepted=1, loops_rejected=3, keyframes_dropped=dropped,
+        queue_depth=2, keyframes=10, loops_accepted=1, loops_rejected=3, keyframes_dropped=dropped, keyframes_as_seen=4,
         stage_ms={"odometry": 55.5, "descriptor": 12.0}, database_bytes_per_keyframe=5120.4,
     )
 
@@ -78,7 +78,7 @@ def test_diagnostics_report_values_and_warn_only_on_new_problems():
     first = reporter.report(time_msg(1.0), _stats(), counters, latency, LatencyWindow()).status[0]
     values = {kv.key: kv.value for kv in first.values}
     assert values["queue_depth"] == "2" and values["loops_rejected"] == "3"
-    assert values["database_bytes_per_keyframe"] == "5120"
+    assert values["database_bytes_per_keyframe"] == "5120" and values["keyframes_as_seen"] == "4"
     assert values["stage_ms.odometry"] == "55.5" and values["skipped_empty"] == "1"
     assert float(values["scan_to_odometry_ms.median"]) == 50.5 and float(values["scan_to_odometry_ms.p95"]) > 94
     assert "keyframe_to_loop_ms.median" not in values, "no loop yet, no figure"
