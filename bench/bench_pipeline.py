@@ -29,7 +29,6 @@ import argparse
 import os
 import resource
 import time
-
 from collections.abc import Iterator, Sequence
 
 from salsa_core.config import load_config
