@@ -168,13 +168,14 @@ class KeyframeBackend:
                 self._graph.predicted_relative(keyframe.id, c.match_id, query_session=keyframe.session, match_session=self._keyframes[c.match_id].session)
                 for c in candidates
             ]
+            T_map_match = [self._graph.T_map_sensor(c.match_id, self._keyframes[c.match_id].session) for c in candidates]
 
         decisions: list[LoopDecision] = []
         if candidates:
             t0 = time.perf_counter()
             pairs = [(self._keyframes[c.match_id], c) for c in candidates]
             try:
-                decisions = self._acceptance.decide(keyframe, pairs, self._keyframes, predicted)
+                decisions = self._acceptance.decide(keyframe, pairs, self._keyframes, predicted, T_map_match)
             except Exception:
                 logger.exception("keyframe %d: verifying its %d candidates failed; it stays in the map without loops", keyframe.id, len(candidates))
             self._record("verification", t0)

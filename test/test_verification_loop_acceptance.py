@@ -67,3 +67,23 @@ def test_a_prediction_that_agrees_confirms_a_loop_to_the_map_at_once():
     T_match_query = invert_transform(keyframes[1].T_odom_sensor) @ T_MAP_LIVE @ query.T_odom_sensor
     (decision,) = acceptance.decide(query, candidates(query, keyframes, [1]), keyframes, [T_match_query])
     assert decision.accepted and decision.scores["cross_session_agreeing"] == 2.0
+
+
+def test_loops_to_the_map_are_placed_by_the_matches_optimised_poses_given_per_candidate():
+    """Map keyframe 2's odometry pose is 3 m off its optimised one; the verifier measures against the
+    optimised poses. With them the second loop agrees with the first; with the odometry poses it does not."""
+    optimised = {i: keyframe(i, 4.0 * i, session=1).T_odom_sensor for i in range(3)}
+    keyframes = {i: Keyframe(i, float(i), make_transform(np.eye(3), [3.0 * (i == 2), 0.0, 0.0]) @ T, np.zeros((0, 3), np.float32), session=1) for i, T in optimised.items()}
+
+    class AgainstOptimised(AcceptsAll):
+        def verify(self, query, candidates, T_match_query_odom=None):
+            return [LoopDecision(c, True, invert_transform(optimised[c.match_id]) @ T_MAP_LIVE @ query.T_odom_sensor, {}) for _, c in candidates]
+
+    first, second = keyframe(100, 1.0, session=0), keyframe(101, 3.0, session=0)
+    outcomes = []
+    for placed in (False, True):
+        acceptance = LoopAcceptance(AgainstOptimised(keyframes), IcpGatesConfig())
+        acceptance.decide(first, candidates(first, keyframes, [0]), keyframes, [None], [optimised[0]] if placed else None)
+        (decision,) = acceptance.decide(second, candidates(second, keyframes, [2]), keyframes, [None], [optimised[2]] if placed else None)
+        outcomes.append(decision.accepted)
+    assert outcomes == [False, True]

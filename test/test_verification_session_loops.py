@@ -96,3 +96,30 @@ def test_a_prediction_for_another_candidate_confirms_nothing():
     prior = invert_transform(keyframes[3].T_odom_sensor) @ T_MAP_LIVE @ query.T_odom_sensor
     (decision,) = gate.check(query, [loop(query, keyframes[2])], keyframes, {3: prior})
     assert not decision.accepted
+
+
+def test_loops_to_two_passes_of_the_map_that_its_own_loops_corrected_agree_through_the_corrected_poses():
+    """The map drove its street twice (keyframes 0..9, then 10..19 back over them) and its odometry
+    had drifted 3 m by the second pass, which the map's own loops corrected. Two live keyframes that
+    match one pass each place the live session alike only through the corrected poses."""
+    drift = make_transform(yaw_matrix(0.02), [3.0, 0.0, 0.0])
+    keyframes = map_keyframes()
+    T_map_match = {i: kf.T_odom_sensor for i, kf in keyframes.items() if kf.session == 1}
+    for i in range(10, 20):
+        T_map_match[i] = pose(4.0 * (19 - i), np.pi)
+        keyframes[i] = Keyframe(i, float(i), drift @ T_map_match[i], np.zeros((0, 3), np.float32), session=1)
+    first, second = live(200, 1.0), live(201, 3.0)
+
+    def truthful(query, match):
+        T_match_query = invert_transform(T_map_match[match.id]) @ T_MAP_LIVE @ query.T_odom_sensor
+        return LoopDecision(LoopCandidate(query.id, match.id, 0, DescriptorMatch(0.1)), True, T_match_query, {}, None)
+
+    by_odometry = CrossSessionConfirmation()
+    by_odometry.check(first, [truthful(first, keyframes[2])], keyframes)
+    (held,) = by_odometry.check(second, [truthful(second, keyframes[16])], keyframes)
+    assert not held.accepted and held.failure.gate == "cross_session_confirmations"
+
+    corrected = CrossSessionConfirmation()
+    corrected.check(first, [truthful(first, keyframes[2])], keyframes, T_map_match=T_map_match)
+    (accepted,) = corrected.check(second, [truthful(second, keyframes[16])], keyframes, T_map_match=T_map_match)
+    assert accepted.accepted and accepted.scores["cross_session_agreeing"] == 2.0

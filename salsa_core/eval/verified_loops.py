@@ -240,7 +240,8 @@ def verify_map_queries(
         graph.add_keyframe(query.id, query.T_odom_sensor, session=0)
         pairs = [(map_keyframes[c.match_id], c) for c in candidates]
         priors = [graph.predicted_relative(query.id, c.match_id, match_session=MAP_SESSION) for c in candidates]
-        decisions = acceptance.decide(query, pairs, map_keyframes, priors)
+        placed = [graph.T_map_sensor(c.match_id, MAP_SESSION) for c in candidates]
+        decisions = acceptance.decide(query, pairs, map_keyframes, priors, placed)
         accepted = [d for d in decisions if d.accepted]
         for loop in accepted:  # as in the keyframe backend
             graph.add_loop(query.id, loop.candidate.match_id, loop.T_match_query, query_session=0, match_session=MAP_SESSION)

@@ -38,6 +38,7 @@ class LoopAcceptance:
         candidates: Sequence[tuple[Keyframe, LoopCandidate]],
         keyframes: Mapping[int, Keyframe],
         T_match_query_odom: Sequence[np.ndarray | None],
+        T_map_match: Sequence[np.ndarray] | None = None,
     ) -> list[LoopDecision]:
         """One decision per candidate, in the verifier's order; at most ``max_accepted`` accepted.
 
@@ -47,10 +48,13 @@ class LoopAcceptance:
             keyframes: keyframe id -> keyframe, holding every candidate's match.
             T_match_query_odom: per candidate, the (4, 4) ``T_match_query`` the pose graph
                 predicts, or None where it has none (another session not yet joined).
+            T_map_match: per candidate, the (4, 4) latest optimised pose of its match in the map
+                frame, which places a loop to another session; None = the matches' odometry poses.
         """
         decisions = self._verifier.verify(query, candidates, T_match_query_odom)
         priors = {c.match_id: T for (_, c), T in zip(candidates, T_match_query_odom) if T is not None}
-        decisions = self._confirmation.check(query, decisions, keyframes, priors)
+        placed = {} if T_map_match is None else {c.match_id: T for (_, c), T in zip(candidates, T_map_match)}
+        decisions = self._confirmation.check(query, decisions, keyframes, priors, placed)
         return limit_accepted(decisions, self.gates.max_accepted)
 
 

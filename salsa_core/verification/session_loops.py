@@ -8,10 +8,12 @@ misplaces all of it. A verified loop to another session is therefore accepted on
 ``cross_session_window_keyframes`` keyframes before it (by id; accepted or held back) agree on
 where the query session lies.
 
-Each loop places its query in the other session's odometry frame:
-``T_other_query = T_other_match @ T_match_query`` (``T_other_match`` is the match keyframe's
-``T_odom_sensor``). An earlier loop's placement carried along the query session's odometry,
-``T_other_earlier @ inv(T_odom_earlier) @ T_odom_query``, agrees with this one when the two differ by
+Each loop places its query in the map frame through its match:
+``T_map_query = T_map_match @ T_match_query``, where ``T_map_match`` is the match keyframe's latest
+optimised pose (the pose graph's estimate), so that two loops to parts of the other session that its
+own loops have corrected against each other still agree; a match without one is placed by its
+``T_odom_sensor``. An earlier loop's placement carried along the query session's odometry,
+``T_map_earlier @ inv(T_odom_earlier) @ T_odom_query``, agrees with this one when the two differ by
 at most ``cross_session_agreement_m`` and ``cross_session_agreement_deg``. Loops of one query keyframe
 do not confirm each other (the ambiguity gate compares those).
 
@@ -42,13 +44,13 @@ class _Placement:
     Attributes:
         query_id: the query keyframe.
         other_session: the match keyframe's session.
-        T_other_query: (4, 4) the query's pose in that session's odometry frame.
+        T_map_query: (4, 4) the query's pose in the map frame, through its match.
         T_odom_query: (4, 4) the query's pose in its own session's odometry frame.
     """
 
     query_id: int
     other_session: int
-    T_other_query: np.ndarray
+    T_map_query: np.ndarray
     T_odom_query: np.ndarray
 
 
@@ -70,6 +72,7 @@ class CrossSessionConfirmation:
         decisions: Sequence[LoopDecision],
         keyframes: Mapping[int, Keyframe],
         predicted: Mapping[int, np.ndarray] | None = None,
+        T_map_match: Mapping[int, np.ndarray] | None = None,
     ) -> list[LoopDecision]:
         """The decisions, with unconfirmed accepted loops to other sessions turned into
         rejections (gate ``cross_session_confirmations``: the agreeing loops counted, this one
@@ -82,6 +85,8 @@ class CrossSessionConfirmation:
             keyframes: keyframe id -> keyframe, holding every decision's match.
             predicted: match keyframe id -> (4, 4) ``T_match_query`` the caller predicts from
                 earlier loops between the two sessions; candidates without one are absent.
+            T_map_match: match keyframe id -> (4, 4) its latest optimised pose in the map frame;
+                a match absent here is placed by its ``T_odom_sensor``.
         """
         self._placements = [p for p in self._placements if 0 <= query.id - p.query_id <= self.gates.cross_session_window_keyframes]
         earlier = list(self._placements)
@@ -91,7 +96,8 @@ class CrossSessionConfirmation:
             if not decision.accepted or match.session == query.session:
                 result.append(decision)
                 continue
-            placement = _Placement(query.id, match.session, np.asarray(match.T_odom_sensor) @ decision.T_match_query, np.asarray(query.T_odom_sensor))
+            match_pose = (T_map_match or {}).get(match.id, match.T_odom_sensor)
+            placement = _Placement(query.id, match.session, np.asarray(match_pose) @ decision.T_match_query, np.asarray(query.T_odom_sensor))
             self._placements.append(placement)
             agreeing = 1 + sum(self._agree(p, placement) for p in earlier if p.other_session == match.session and p.query_id != query.id)
             prior = (predicted or {}).get(decision.candidate.match_id)
@@ -108,8 +114,8 @@ class CrossSessionConfirmation:
         return result
 
     def _agree(self, earlier: _Placement, current: _Placement) -> bool:
-        carried = earlier.T_other_query @ invert_transform(earlier.T_odom_query) @ current.T_odom_query
-        return self._within(invert_transform(carried) @ current.T_other_query)
+        carried = earlier.T_map_query @ invert_transform(earlier.T_odom_query) @ current.T_odom_query
+        return self._within(invert_transform(carried) @ current.T_map_query)
 
     def _within(self, delta: np.ndarray) -> bool:
         """Whether the (4, 4) difference of two placements is within the agreement tolerances."""
