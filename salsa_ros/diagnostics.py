@@ -42,6 +42,12 @@ class DiagnosticsReporter:
         self.hardware_id = hardware_id
         self._previous_problems: dict[str, int] = {}
 
+    def _new_since_previous(self, name: str, count: int) -> int:
+        """How many of counter ``name`` are new since the previous report; a count below the previous
+        one means the counter started again (``~/reset`` made a new pipeline), so all of it is new."""
+        previous = self._previous_problems.get(name, 0)
+        return count - previous if count >= previous else count
+
     def report(
         self,
         stamp: Time,
@@ -78,7 +84,7 @@ class DiagnosticsReporter:
                     values[f"{name}.{label}"] = f"{latency:.1f}"
         problems = {name: int(count) for name, count in counters.items() if name.startswith("skipped_") or name == "scans_dropped"}
         problems["keyframes_dropped"] = stats.keyframes_dropped
-        new = {name: count - self._previous_problems.get(name, 0) for name, count in problems.items()}
+        new = {name: self._new_since_previous(name, count) for name, count in problems.items()}
         new = {name: count for name, count in new.items() if count > 0}
         self._previous_problems = problems
         if stats.worker_error:

@@ -125,3 +125,13 @@ def test_log_bridge_throttles_repeated_warnings(monkeypatch):
     finally:
         log.removeHandler(handler)
     assert sent == [("warning", "cloud 0 clipped"), ("error", "worker failed"), ("error", "worker failed")]
+
+
+def test_diagnostics_warn_about_keyframes_dropped_by_a_new_pipeline_after_reset():
+    """~/reset makes a new pipeline whose keyframes_dropped starts again at 0: what it drops
+    before the next report is new, even when fewer than the old pipeline had dropped."""
+    reporter = DiagnosticsReporter("/loop_node")
+    assert reporter.report(time_msg(1.0), _stats(dropped=5), {}, LatencyWindow()).status[0].level == DiagnosticStatus.WARN
+    assert reporter.report(time_msg(2.0), _stats(dropped=5), {}, LatencyWindow()).status[0].level == DiagnosticStatus.OK
+    after_reset = reporter.report(time_msg(3.0), _stats(dropped=2), {}, LatencyWindow()).status[0]
+    assert after_reset.level == DiagnosticStatus.WARN and after_reset.message == "since the last report: keyframes_dropped +2"
