@@ -195,13 +195,13 @@ class LoopNode(Node):
         if not child:
             self._skip(Skipped(SkipReason.MALFORMED, "cloud has an empty header.frame_id; set the driver's frame, or the sensor_frame parameter"))
             return
-        outcome = self._gate.admit(msg)
-        if isinstance(outcome, Skipped):
-            self._skip(outcome)
-            return
-        self._note_clipping(outcome)
-        cloud = outcome.cloud
-        with self._pipeline_lock:  # held until this pipeline's keyframe and loops are noted: a ~/reset comes before or after
+        with self._pipeline_lock:  # from the gate until this pipeline's keyframe and loops are noted: a ~/reset comes before or after
+            outcome = self._gate.admit(msg)
+            if isinstance(outcome, Skipped):
+                self._skip(outcome)
+                return
+            self._note_clipping(outcome)
+            cloud = outcome.cloud
             try:
                 result = self._pipeline.process_scan(cloud.points, cloud.times, cloud.stamp)
             except OdometryError as error:

@@ -454,3 +454,32 @@ def test_run_returns_a_failing_exit_code_when_the_node_cannot_start_or_its_execu
         watchdog.cancel()
         rclpy.shutdown()
     assert rc == code and not stop.is_set()
+
+
+def test_a_reset_while_a_scan_is_decoded_leaves_the_new_pipeline_clean(running, monkeypatch):
+    """A ~/reset that comes while the odometry thread decodes and checks a scan comes before or
+    after that scan as a whole: the new pipeline gets no scan checked against the old stream, so a
+    source restarted with earlier stamps (a bag played again) starts it afresh."""
+    node, probe, _ = running
+    probe.publish(cloud_msg(_cloud(1)))
+    assert probe.wait_for(lambda: len(probe.odometry) == 1, 5.0)
+    first = FakePipeline.instances[-1]
+    admit, resets = node._gate.admit, []
+
+    def admit_then_reset(msg):
+        outcome = admit(msg)
+        if not resets:  # the reset arrives while this scan is between the gate and the pipeline
+            caller = threading.Thread(target=lambda: resets.append(node._on_reset(Trigger.Request(), Trigger.Response())))
+            caller.start()
+            caller.join(1.0)
+        return outcome
+
+    monkeypatch.setattr(node._gate, "admit", admit_then_reset)
+    probe.publish(cloud_msg(_cloud(2)))
+    assert probe.wait_for(lambda: resets and len(probe.odometry) == 2, 5.0)
+    assert resets[0].success, resets[0].message
+    assert first.scans == 2, "the scan checked against the old stream went to the old pipeline"
+    assert FakePipeline.instances[-1] is not first and FakePipeline.instances[-1].scans == 0
+    probe.publish(cloud_msg(_cloud(0)))  # the source restarted: an earlier stamp, admitted after the reset
+    assert probe.wait_for(lambda: len(probe.odometry) == 3, 5.0)
+    assert FakePipeline.instances[-1].scans == 1
