@@ -128,6 +128,34 @@ def test_a_truncated_bag_is_refused_with_advice_on_recovery(tmp_path, storage, a
             read_pointclouds(target, "/points")
 
 
+def _damage_mcap_summary(path):
+    """Point the MCAP footer's summary_start (8 bytes after the footer's opcode and length, 28 bytes
+    before the end) into the middle of the messages: the end magic is intact, the index is garbage."""
+    data = bytearray(path.read_bytes())
+    data[-28:-20] = (len(data) // 2).to_bytes(8, "little")
+    path.write_bytes(bytes(data))
+
+
+def _cut_inside_the_last_sqlite_page(path):
+    """Drop 3000 of the last 4096-byte page, which holds only message payload: an interrupted copy that
+    opens (a longer cut fails on open already) and fails once the reader reaches that page."""
+    path.write_bytes(path.read_bytes()[:-3000])
+
+
+@pytest.mark.parametrize(("storage", "damage", "advice"), [
+    ("mcap", _damage_mcap_summary, "mcap recover"),
+    ("sqlite3", _cut_inside_the_last_sqlite_page, "sqlite3 .* .recover"),
+])
+def test_a_damaged_storage_file_is_a_bag_error_whether_it_fails_on_open_or_part_way(tmp_path, storage, damage, advice):
+    path = _write_bag(tmp_path / "bag", storage, frames=30)
+    (data_file,) = [child for child in path.iterdir() if child.suffix in (".mcap", ".db3")]
+    damage(data_file)
+    with pytest.raises(BagError, match=rf"{path.name}.*truncated or corrupt.*{advice}"):
+        list(read_pointclouds(path, "/points"))
+    with pytest.raises(BagError, match=rf"{path.name}.*truncated or corrupt.*{advice}"):
+        read_odometry(path, "/odom")
+
+
 def test_writer_refuses_to_overwrite_unless_asked(tmp_path):
     path = _write_bag(tmp_path / "bag", "mcap", frames=2)
     with pytest.raises(BagError, match="exists; pass overwrite=True"):

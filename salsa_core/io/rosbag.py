@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import logging
 import shutil
-import sqlite3
 from collections.abc import Iterator
 from pathlib import Path
 from types import TracebackType
@@ -17,7 +16,7 @@ from typing import Any, Literal
 
 import numpy as np
 from rosbags.interfaces import Connection
-from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 
 from salsa_core.io import bag_messages
 from salsa_core.io.markers import LineMarker
@@ -63,9 +62,31 @@ def _open(path: str | Path) -> Reader:
     try:
         reader = Reader(path)
         reader.open()
-    except (ReaderError, OSError, ValueError, KeyError, sqlite3.DatabaseError) as error:
-        raise BagError(f"{path} is not a readable ROS 2 bag ({error}); {_unreadable_advice(path)}") from None
+    except Exception as error:  # a damaged index fails in the storage's parsing with any error (struct, Overflow, Memory)
+        raise BagError(f"{path} is not a readable ROS 2 bag ({type(error).__name__}: {error}); {_unreadable_advice(path)}") from None
     return reader
+
+
+def _messages(reader: Reader, path: str | Path, connections: list[Any]) -> Iterator[tuple[Any, bytes]]:
+    """(connection, raw CDR bytes) of every message on ``connections``, in bag order.
+
+    Raises:
+        BagError: the storage file fails part-way (a page or chunk past the index is missing or
+            damaged, e.g. a copy that stopped early); the message says how many were read.
+    """
+    messages = reader.messages(connections=connections)
+    count = 0
+    while True:
+        try:
+            connection, _, raw = next(messages)
+        except StopIteration:
+            return
+        except Exception as error:  # the storage layer's own errors (apsw, struct, ReaderError) all mean the same
+            raise BagError(
+                f"{path} could not be read past message {count} ({type(error).__name__}: {error}); {_unreadable_advice(Path(path))}"
+            ) from error
+        count += 1
+        yield connection, raw
 
 
 def _topic_types(reader: Reader) -> dict[str, str]:
@@ -123,7 +144,8 @@ def read_pointclouds(path: str | Path, topic: str = "/points", max_points: int |
         max_points: per-cloud cap, see ``decode_pointcloud2``.
 
     Raises:
-        BagError: not a bag, no such topic (the message lists the bag's topics), or not PointCloud2.
+        BagError: not a bag, no such topic (the message lists the bag's topics), or not PointCloud2;
+            during iteration, a storage file that fails part-way (damaged or cut short).
     """
     reader = _open(path)
     try:
@@ -138,7 +160,7 @@ def _iter_pointclouds(path: str | Path, topic: str, max_points: int | None) -> I
     typestore = bag_messages.jazzy_typestore()
     try:
         connections = _topic_connections(reader, path, topic, (bag_messages.POINTCLOUD2,))
-        for connection, _, raw in reader.messages(connections=connections):
+        for connection, raw in _messages(reader, path, connections):
             yield decode_pointcloud2(typestore.deserialize_cdr(raw, connection.msgtype), max_points=max_points)
     finally:
         reader.close()
@@ -150,13 +172,17 @@ def read_odometry(path: str | Path, topic: str) -> list[StampedPose]:
     Returns:
         StampedPose list in bag order; ``T_parent_child`` maps ``child_frame_id`` points into
         ``header.frame_id``.
+
+    Raises:
+        BagError: not a bag, no such topic, not one of those types, or a storage file that fails
+            part-way (damaged or cut short).
     """
     reader = _open(path)
     typestore = bag_messages.jazzy_typestore()
     try:
         connections = _topic_connections(reader, path, topic, _POSE_TYPES)
         poses = []
-        for connection, _, raw in reader.messages(connections=connections):
+        for connection, raw in _messages(reader, path, connections):
             msg = typestore.deserialize_cdr(raw, connection.msgtype)
             pose = msg.pose.pose if connection.msgtype == bag_messages.ODOMETRY else msg.pose
             poses.append(StampedPose(stamp=RosTime.from_msg(msg.header.stamp).seconds, T_parent_child=bag_messages.matrix_from_pose(pose)))
