@@ -229,6 +229,18 @@ def test_pose_stamped_topics_read_as_odometry(tmp_path):
     np.testing.assert_allclose(poses[2].T_parent_child, _pose(2), atol=1e-12)
 
 
+def test_an_odometry_message_without_a_rotation_names_the_topic_and_message(tmp_path):
+    with BagWriter(tmp_path / "b") as bag:
+        for index in range(3):
+            msg = bag_messages.odometry(float(index + 1), _pose(index), "odom", "base")
+            if index == 1:  # as a driver publishes before it is initialised: all-zero orientation
+                msg.pose.pose.orientation.w = 0.0
+                msg.pose.pose.orientation.z = 0.0
+            bag.write_message("/odom", bag_messages.ODOMETRY, msg, float(index + 1))
+    with pytest.raises(BagError, match=r"'/odom' message 1 \(stamp 2\.0 s\) in .*b: quaternion .* not a finite non-zero rotation"):
+        read_odometry(tmp_path / "b", "/odom")
+
+
 def test_messages_deserialise_with_the_jazzy_typestore(tmp_path):
     path = _write_bag(tmp_path / "bag", "mcap", frames=2)
     typestore = bag_messages.jazzy_typestore()

@@ -22,7 +22,7 @@ from salsa_core.io import bag_messages
 from salsa_core.io.markers import LineMarker
 from salsa_core.io.pointcloud2 import decode_pointcloud2, encode_pointcloud2
 from salsa_core.io.stamps import RosTime
-from salsa_core.io.trajectory import StampedPose
+from salsa_core.io.trajectory import StampedPose, TrajectoryError
 from salsa_core.types import PointCloud
 
 logger = logging.getLogger(__name__)
@@ -174,8 +174,9 @@ def read_odometry(path: str | Path, topic: str) -> list[StampedPose]:
         ``header.frame_id``.
 
     Raises:
-        BagError: not a bag, no such topic, not one of those types, or a storage file that fails
-            part-way (damaged or cut short).
+        BagError: not a bag, no such topic, not one of those types, a pose without a rotation
+            (all-zero or non-finite quaternion; the message names it), or a storage file that
+            fails part-way (damaged or cut short).
     """
     reader = _open(path)
     typestore = bag_messages.jazzy_typestore()
@@ -185,7 +186,15 @@ def read_odometry(path: str | Path, topic: str) -> list[StampedPose]:
         for connection, raw in _messages(reader, path, connections):
             msg = typestore.deserialize_cdr(raw, connection.msgtype)
             pose = msg.pose.pose if connection.msgtype == bag_messages.ODOMETRY else msg.pose
-            poses.append(StampedPose(stamp=RosTime.from_msg(msg.header.stamp).seconds, T_parent_child=bag_messages.matrix_from_pose(pose)))
+            stamp = RosTime.from_msg(msg.header.stamp).seconds
+            try:
+                T_parent_child = bag_messages.matrix_from_pose(pose)
+            except TrajectoryError as error:
+                raise BagError(
+                    f"topic {topic!r} message {len(poses)} (stamp {stamp!r} s) in {path}: {error}; its source published a pose "
+                    "before it had one (e.g. while initialising): record the topic again, or filter out those messages"
+                ) from None
+            poses.append(StampedPose(stamp=stamp, T_parent_child=T_parent_child))
         return poses
     finally:
         reader.close()
