@@ -97,6 +97,8 @@ def test_tum_skips_comments_and_blank_lines(tmp_path):
         ("1 0 0 0 0 0 0 1\n2 0 0 0 0 0 1\n", r":2: 7 numbers, a TUM line has 8"),
         ("1 0 0 0 0 0 0 1\n\n2 0 0 x 0 0 0 1\n", r":3: not all numbers"),
         ("1 0 0 0 0 0 0 0\n", r":1: quaternion .* is not a finite non-zero rotation"),
+        ("1 0 0 0 0 0 0 1\nnan 0 0 0 0 0 0 1\n", r":2: a non-finite number in 'nan 0 0 0 0 0 0 1'"),
+        ("1 0 nan 0 0 0 0 1\n", r":1: a non-finite number in '1 0 nan 0 0 0 0 1'"),
     ],
 )
 def test_malformed_tum_lines_name_the_line(tmp_path, text, expected):
@@ -113,6 +115,14 @@ def test_kitti_round_trip(tmp_path):
     loaded = read_kitti_poses(path)
     assert loaded.shape == (20, 4, 4)
     np.testing.assert_array_equal(loaded, poses)
+
+
+@pytest.mark.parametrize(("reader", "text"), [(read_kitti_poses, "1 0 0 0 0 1 0 0 0 0 1 inf\n"), (read_times, "0.1\nnan\n")])
+def test_non_finite_kitti_poses_and_times_are_refused(tmp_path, reader, text):
+    path = tmp_path / "bad.txt"
+    path.write_text(text)
+    with pytest.raises(TrajectoryError, match=r"bad.txt:\d: a non-finite number in"):
+        reader(path)
 
 
 def test_kitti_malformed_line(tmp_path):

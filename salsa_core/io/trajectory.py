@@ -96,7 +96,7 @@ def _checked_pose(pose: np.ndarray) -> np.ndarray:
 
 
 def _rows(path: str | Path, width: int, what: str) -> list[tuple[int, np.ndarray]]:
-    """(line number, (width,) float64) for every non-empty, non-# line of ``path``."""
+    """(line number, (width,) float64 finite) for every non-empty, non-# line of ``path``."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{what} file {path} not found")
@@ -111,6 +111,8 @@ def _rows(path: str | Path, width: int, what: str) -> list[tuple[int, np.ndarray
             raise TrajectoryError(f"{path}:{number}: not all numbers in {text!r}; a {what} line has {width} numbers") from None
         if values.size != width:
             raise TrajectoryError(f"{path}:{number}: {values.size} numbers, a {what} line has {width}")
+        if not np.all(np.isfinite(values)):
+            raise TrajectoryError(f"{path}:{number}: a non-finite number in {text!r}; drop the line or fix its source")
         rows.append((number, values))
     return rows
 
