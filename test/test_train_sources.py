@@ -112,12 +112,12 @@ def test_simulated_source_takes_no_path_and_others_need_one():
         TrainConfig.model_validate({"data": [{"kind": "kitti"}]})
 
 
-def _keyframe_folder(root, drive, poses_name="optimized_poses.txt"):
+def _keyframe_folder(root, drive, poses_name="optimized_poses.txt", scan_name="{:06d}.pcd"):
     from salsa_core.io.pcd import write_pcd
     from salsa_core.io.trajectory import write_kitti_poses
 
     for i in range(len(drive)):
-        write_pcd(root / "Scans" / f"{i:06d}.pcd", PointCloud(points=drive.load(i).astype(np.float64), stamp=float(drive.stamps[i])))
+        write_pcd(root / "Scans" / scan_name.format(i), PointCloud(points=drive.load(i).astype(np.float64), stamp=float(drive.stamps[i])))
     write_kitti_poses(root / poses_name, drive.poses)
     (root / "times.txt").write_text("".join(f"{t:.6f}\n" for t in drive.stamps))
     return root
@@ -136,3 +136,13 @@ def test_keyframe_folder_reads_scans_poses_and_times(tmp_path):
     (folder / "times.txt").write_text("0.0\n1.0\n")
     with pytest.raises(ValueError, match=f"{len(drive)} scans, {len(drive)} poses in optimized_poses.txt and 2 times"):
         PcdFolderSequence(folder)
+
+
+def test_keyframe_folder_scans_named_by_unpadded_numbers_pair_with_their_pose_lines(tmp_path):
+    """0.pcd .. 11.pcd: as text 10.pcd and 11.pcd would come before 2.pcd and take lines 2 and 3."""
+    from salsa_core.train.datasets import PcdFolderSequence
+
+    drive = toy_sequence(0, scans=12)
+    sequence = PcdFolderSequence(_keyframe_folder(tmp_path / "unpadded", drive, scan_name="{}.pcd"))
+    for index in (2, 10, 11):
+        np.testing.assert_allclose(sequence.load(index), drive.load(index), atol=1e-6)

@@ -149,7 +149,8 @@ class KittiScanSequence(ScanSequence):
 
 class PcdFolderSequence(ScanSequence):
     """A keyframe folder: ``Scans/*.pcd`` (sensor frame), a KITTI-format pose file (one 3x4
-    ``T_world_sensor`` line per scan, in file-name order) and ``times.txt`` (one stamp per scan),
+    ``T_world_sensor`` line per scan, in file-name order: by number when every name is one, so
+    that ``10.pcd`` follows ``9.pcd``) and ``times.txt`` (one stamp per scan),
     as SLAM tools such as FAST-LIO + Scan Context save them (../shared/data/hku2).
 
     Args:
@@ -166,6 +167,8 @@ class PcdFolderSequence(ScanSequence):
     def __init__(self, root: str | Path, poses: str = "optimized_poses.txt", name: str | None = None, place: str | None = None):
         root = Path(root)
         self._paths = sorted((root / "Scans").glob("*.pcd"))
+        if all(path.stem.isdigit() for path in self._paths):
+            self._paths.sort(key=lambda path: int(path.stem))
         if not self._paths:
             raise DatasetError(f"{root}/Scans holds no .pcd file")
         pose_array = read_kitti_poses(root / poses)
