@@ -181,6 +181,8 @@ def _running(tmp_path: Path, monkeypatch, args: list[str]):
     probe = NodeProbe(DOMAIN_ID)
     assert probe.wait_for_node(30.0)
     assert probe.wait_for(lambda: node.count_publishers("/points") > 0, 30.0)  # the node's side of discovery too
+    volatile = (node._odometry_pub, node._corrected_pub, node._diagnostics_pub)  # what they send before they match the probe is lost
+    assert probe.wait_for(lambda: all(publisher.get_subscription_count() > 0 for publisher in volatile), 30.0)
     yield node, probe, tmp_path
     probe.close()
     executor.shutdown()
@@ -483,3 +485,4 @@ def test_a_reset_while_a_scan_is_decoded_leaves_the_new_pipeline_clean(running, 
     probe.publish(cloud_msg(_cloud(0)))  # the source restarted: an earlier stamp, admitted after the reset
     assert probe.wait_for(lambda: len(probe.odometry) == 3, 5.0)
     assert FakePipeline.instances[-1].scans == 1
+
