@@ -195,6 +195,13 @@ class LoopNode(Node):
         if not child:
             self._skip(Skipped(SkipReason.MALFORMED, "cloud has an empty header.frame_id; set the driver's frame, or the sensor_frame parameter"))
             return
+        if child in (settings.map_frame, settings.odom_frame):  # TF would get odom->odom, or odom->map beside map->odom
+            self._skip(Skipped(
+                SkipReason.MALFORMED,
+                f"cloud frame {child!r} is the node's map_frame or odom_frame; subscribe to the LiDAR driver's own cloud "
+                "(points in the sensor frame), or rename map_frame / odom_frame if the sensor frame has that name",
+            ))
+            return
         with self._pipeline_lock:  # from the gate until this pipeline's keyframe and loops are noted: a ~/reset comes before or after
             outcome = self._gate.admit(msg)
             if isinstance(outcome, Skipped):

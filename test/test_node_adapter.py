@@ -486,3 +486,17 @@ def test_a_reset_while_a_scan_is_decoded_leaves_the_new_pipeline_clean(running, 
     assert probe.wait_for(lambda: len(probe.odometry) == 3, 5.0)
     assert FakePipeline.instances[-1].scans == 1
 
+
+@pytest.mark.parametrize("frame", ["odom", "/map"])
+def test_a_cloud_in_the_odom_or_map_frame_is_skipped_not_published_as_a_transform_to_itself(running_in_cloud_frames, frame):
+    """With the default sensor_frame the child frame is the cloud's own: a cloud already in odom_frame
+    or map_frame (a registered cloud, not the driver's) would give TF odom->odom or a map<->odom loop."""
+    _, probe, _ = running_in_cloud_frames
+    in_world_frame = cloud_msg(_cloud(0))
+    in_world_frame.header.frame_id = frame
+    probe.publish(in_world_frame)
+    assert probe.wait_for(lambda: probe.latest_diagnostics().get("skipped_malformed") == "1", 5.0), probe.latest_diagnostics()
+    probe.publish(cloud_msg(_cloud(1)))
+    assert probe.wait_for(lambda: len(probe.odometry) == 1, 5.0)
+    assert probe.odometry[0].msg.child_frame_id == "velodyne" and FakePipeline.instances[-1].scans == 1
+    assert all(tf.child_frame_id != tf.header.frame_id for sent in RecordingBroadcaster.sent for tf in sent)
