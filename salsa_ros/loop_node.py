@@ -179,7 +179,10 @@ class LoopNode(Node):
         dropped = self._scan_worker.submit((msg, time.perf_counter()))
         if dropped is not None:
             self._counters["scans_dropped"] += 1
-            self._warn_throttled("scans_dropped", f"odometry is behind: dropped the oldest waiting scan (qos_depth={self._config.node.qos_depth} scans wait at most)")
+            self._warn_throttled("scans_dropped", (
+                f"odometry is behind: dropped the oldest waiting scan (qos_depth={self._config.node.qos_depth} scans wait at most); "
+                "lower max_points or raise odometry.voxel_size_m to make each scan cheaper (qos_depth only absorbs bursts)"
+            ))
 
     def _handle_scan(self, item: tuple[PointCloud2, float]) -> None:
         """The odometry thread's work on one scan (arrival time ``t0``, perf_counter seconds)."""

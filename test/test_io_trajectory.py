@@ -159,3 +159,25 @@ def test_shared_trajectories_load(shared_data):
     times = read_times(shared_data / "hku2" / "times.txt")
     assert hku.shape == (266, 4, 4) and times.shape == (266,)
     assert np.all(np.diff(times) > 0)
+
+
+@pytest.mark.parametrize("kind", ["tum", "kitti"])
+def test_a_trajectory_write_that_fails_leaves_the_previous_file_whole(tmp_path, monkeypatch, kind):
+    import salsa_core.io.atomic_write as atomic_write
+
+    def write(path, poses):
+        if kind == "tum":
+            return write_tum(path, [StampedPose(float(i), T) for i, T in enumerate(poses)])
+        return write_kitti_poses(path, poses)
+
+    path = tmp_path / f"trajectory.{kind}"
+    write(path, [np.eye(4)] * 3)
+    before = path.read_bytes()
+
+    def disk_full(_):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(atomic_write.os, "fsync", disk_full)
+    with pytest.raises(OSError, match="No space left"):
+        write(path, [np.eye(4)] * 5)
+    assert path.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == [path.name]

@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from salsa_core.io.atomic_write import write_atomically
+
 logger = logging.getLogger(__name__)
 
 
@@ -135,12 +137,12 @@ def read_tum(path: str | Path) -> list[StampedPose]:
 
 
 def write_tum(path: str | Path, poses: Sequence[StampedPose]) -> Path:
-    """Write ``poses`` as a TUM trajectory (full float precision); returns the path."""
+    """Write ``poses`` as a TUM trajectory (full float precision), replacing the file whole or not
+    at all; returns the path."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     rows = poses_to_xyzquat(np.array([_checked_pose(pose.T_parent_child) for pose in poses]).reshape(-1, 4, 4))
     lines = [f"{float(pose.stamp)!r} {_format(row)}" for pose, row in zip(poses, rows)]
-    path.write_text("".join(line + "\n" for line in lines))
+    write_atomically(path, ["".join(line + "\n" for line in lines).encode()])
     return path
 
 
@@ -158,11 +160,11 @@ def read_kitti_poses(path: str | Path) -> np.ndarray:
 
 
 def write_kitti_poses(path: str | Path, poses: np.ndarray | Sequence[np.ndarray]) -> Path:
-    """Write (N, 4, 4) poses as a KITTI pose file (top 3x4 row-major per line); returns the path."""
+    """Write (N, 4, 4) poses as a KITTI pose file (top 3x4 row-major per line), replacing the file
+    whole or not at all; returns the path."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     lines = [_format(_checked_pose(pose)[:3, :].reshape(-1)) for pose in poses]
-    path.write_text("".join(line + "\n" for line in lines))
+    write_atomically(path, ["".join(line + "\n" for line in lines).encode()])
     return path
 
 
