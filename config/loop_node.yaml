@@ -17,6 +17,7 @@
     save_on_shutdown: false
     map_pcd_file: salsa_map.pcd
     map_cloud_voxel_m: 0.5
+    map_cloud_period_s: 0.0
     max_points: 300000
     diagnostics_period_s: 1.0
     map_publish_period_s: 1.0

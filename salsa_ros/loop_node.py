@@ -125,6 +125,8 @@ class LoopNode(Node):
         self._loops_lock = threading.Lock()  # _edges and _keyframe_t0: the scan callback and the map timer both use them
         self._map_published: tuple[int, int] | None = None
         self._map_throttle = Throttle(settings.map_publish_period_s)
+        self._map_cloud_keyframes = 0  # keyframes in the last ~/map published
+        self._map_cloud_throttle = Throttle(settings.map_cloud_period_s)
         self._diagnostics = DiagnosticsReporter(hardware_id=self.get_fully_qualified_name())
 
         scan_group = MutuallyExclusiveCallbackGroup()
@@ -282,6 +284,7 @@ class LoopNode(Node):
             self._note_loops(self._pipeline.drain_decisions())
             if self._map_state() != self._map_published and self._map_throttle.allow("map") is not None:
                 self._publish_map()
+            self._publish_map_cloud_periodically()
         except KeyframeWorkerError as error:  # odometry goes on; the map outputs wait for ~/reset
             held = self._warnings.allow("keyframe_worker")
             if held is not None:
@@ -299,6 +302,23 @@ class LoopNode(Node):
         with self._loops_lock:
             edges = list(self._edges)
         self._markers_pub.publish(marker_array_msg(loop_line_markers(edges, poses, settings.map_frame, settings.publish_rejected), stamp))
+
+    def _publish_map_cloud_periodically(self) -> None:
+        """Rebuild and publish ``~/map`` when ``map_cloud_period_s`` > 0, keyframes came since the last
+        one, and that period has passed."""
+        settings = self._config.node
+        if settings.map_cloud_period_s <= 0.0 or self._pipeline.stats().keyframes == self._map_cloud_keyframes:
+            return
+        if self._map_cloud_throttle.allow("map_cloud") is not None:
+            self._map_cloud_pub.publish(cloud_msg(self._map_cloud(settings)))
+
+    def _map_cloud(self, settings: NodeConfig) -> PointCloud:
+        """The loop-corrected map cloud of every keyframe queued so far (map frame, m), thinned to
+        ``map_cloud_voxel_m``; ``_map_cloud_keyframes`` counts the keyframes it holds."""
+        keyframes = self._pipeline.stats().keyframes
+        points = self._pipeline.map_cloud(settings.map_cloud_voxel_m)
+        self._map_cloud_keyframes = keyframes
+        return PointCloud(points=points.astype(np.float64), stamp=self.get_clock().now().nanoseconds * 1e-9, frame_id=settings.map_frame)
 
     def _publish_diagnostics(self) -> None:
         stamp = self.get_clock().now().to_msg()
@@ -329,8 +349,7 @@ class LoopNode(Node):
         publish it on the latched ``~/map`` (without the pipeline lock: odometry goes on meanwhile)."""
         settings = self._config.node
         try:
-            points = self._pipeline.map_cloud(settings.map_cloud_voxel_m)
-            cloud = PointCloud(points=points.astype(np.float64), stamp=self.get_clock().now().nanoseconds * 1e-9, frame_id=settings.map_frame)
+            cloud = self._map_cloud(settings)
             path = write_pcd(settings.map_pcd_file, cloud)
         except (OSError, ValueError, KeyframeWorkerError) as error:
             response.success, response.message = False, f"could not save the map: {error}"
@@ -339,7 +358,7 @@ class LoopNode(Node):
         self._map_cloud_pub.publish(cloud_msg(cloud))
         response.success = True
         response.message = (
-            f"saved the map of {self._pipeline.stats().keyframes} keyframes, {len(points)} points in {settings.map_frame} "
+            f"saved the map of {self._pipeline.stats().keyframes} keyframes, {len(cloud.points)} points in {settings.map_frame} "
             f"({settings.map_cloud_voxel_m:g} m voxels), to {path} and published it on ~/map"
         )
         self.get_logger().info(response.message)
@@ -359,6 +378,7 @@ class LoopNode(Node):
             with self._loops_lock:
                 self._keyframe_t0.clear()
                 self._edges = []
+            self._map_cloud_keyframes = 0
         previous.close()
         try:
             self._publish_map()
@@ -376,6 +396,7 @@ class LoopNode(Node):
         self._gate.max_points = settings.max_points
         self._warnings.period_s = settings.warn_throttle_s
         self._map_throttle.period_s = settings.map_publish_period_s
+        self._map_cloud_throttle.period_s = settings.map_cloud_period_s
         pipeline_names = sorted(n for n in names if n not in NodeConfig.model_fields)
         if pipeline_names:
             self.get_logger().info(f"{', '.join(pipeline_names)} changed; applied to the pipeline at the next ~/reset")

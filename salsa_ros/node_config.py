@@ -39,6 +39,11 @@ class NodeConfig(Section):
     map_cloud_voxel_m: float = Field(
         MAP_VOXEL_SIZE_M, gt=0.01, le=100.0, description="~/save_map keeps one point per voxel of this edge in the map frame (m)"
     )
+    map_cloud_period_s: float = Field(
+        0.0, ge=0.0, le=3600.0,
+        description="~/map is also rebuilt and published at most once per this period while keyframes come (s); each rebuild "
+        "takes the keyframe worker about 1 ms per keyframe; 0 = only on ~/save_map",
+    )
     max_points: int = Field(
         300_000, ge=1000, le=10_000_000, description="clouds with more points are subsampled to this many (points)"
     )

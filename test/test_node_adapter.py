@@ -500,3 +500,32 @@ def test_a_cloud_in_the_odom_or_map_frame_is_skipped_not_published_as_a_transfor
     assert probe.wait_for(lambda: len(probe.odometry) == 1, 5.0)
     assert probe.odometry[0].msg.child_frame_id == "velodyne" and FakePipeline.instances[-1].scans == 1
     assert all(tf.child_frame_id != tf.header.frame_id for sent in RecordingBroadcaster.sent for tf in sent)
+
+
+@pytest.fixture
+def running_with_a_map_period(tmp_path: Path, monkeypatch):
+    yield from _running(tmp_path, monkeypatch, ["-p", "map_cloud_period_s:=0.2", "-p", "map_cloud_voxel_m:=2.0"])
+
+
+def test_with_a_map_cloud_period_the_map_is_published_while_keyframes_come_and_not_again_without_them(running_with_a_map_period):
+    _, probe, _ = running_with_a_map_period
+    pipeline = FakePipeline.instances[-1]
+    for k in range(3):
+        probe.publish(cloud_msg(_cloud(k)))
+    assert probe.wait_for(lambda: probe.map_clouds and len(decode_pointcloud2(probe.map_clouds[-1].msg).points) == 2, 5.0)
+    assert decode_pointcloud2(probe.map_clouds[-1].msg).frame_id == "map" and set(pipeline.map_voxels) == {2.0}
+    built = len(pipeline.map_voxels)
+    time.sleep(0.6)  # three periods without a new keyframe
+    assert len(pipeline.map_voxels) == built, "no keyframe came: the map is not rebuilt"
+    for k in range(3, 5):
+        probe.publish(cloud_msg(_cloud(k)))
+    assert probe.wait_for(lambda: len(decode_pointcloud2(probe.map_clouds[-1].msg).points) == 3, 5.0)
+
+
+def test_without_a_map_cloud_period_only_save_map_builds_the_map(running):
+    _, probe, _ = running
+    for k in range(3):
+        probe.publish(cloud_msg(_cloud(k)))
+    assert probe.wait_for(lambda: len(probe.odometry) == 3, 5.0)
+    time.sleep(0.3)
+    assert FakePipeline.instances[-1].map_voxels == [] and not probe.map_clouds
