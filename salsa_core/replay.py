@@ -30,9 +30,10 @@ class ReplayRun:
         T_odom_sensor: (S, 4, 4) odometry pose per scan.
         T_map_sensor_online: (S, 4, 4) corrected pose as published at that scan.
         keyframe_of_scan: (S,) id of the latest keyframe at or before each scan (-1 before the first).
-        keyframe_poses: final T_map_sensor per keyframe id, after the last optimisation.
-        keyframe_odometry: T_odom_sensor per keyframe id.
-        keyframe_stamps: stamp per keyframe id.
+        keyframe_poses: final T_map_sensor per keyframe id, after the last optimisation (every
+            session: also the keyframes of a session the pipeline loaded before the replay).
+        keyframe_odometry: T_odom_sensor per keyframe id of the replayed session.
+        keyframe_stamps: stamp per keyframe id (every session).
         decisions: every loop decision, in the order they completed.
         skipped: scans odometry could not use, with the reason.
         wall_s: wall-clock seconds for the whole replay.
@@ -56,6 +57,18 @@ class ReplayRun:
     stats: PipelineStats | None = None
     stopped: str | None = None
     map_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), dtype=np.float32))
+
+    @property
+    def map_keyframe_ids(self) -> set[int]:
+        """Keyframes of the sessions loaded before the replay (``LoopClosurePipeline.load``): those
+        without odometry in this run."""
+        return set(self.keyframe_stamps) - set(self.keyframe_odometry)
+
+    @property
+    def loops_to_map(self) -> int:
+        """Accepted loops from the replayed session to a keyframe of a loaded session."""
+        map_ids = self.map_keyframe_ids
+        return sum(d.accepted and d.candidate.match_id in map_ids for d in self.decisions)
 
     def corrected_trajectory(self) -> np.ndarray:
         """(S, 4, 4) final T_map_sensor per scan: each scan's odometry re-anchored on its latest

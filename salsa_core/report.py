@@ -100,7 +100,8 @@ def _loop_segments(decisions: list[LoopDecision], poses: dict[int, np.ndarray], 
 
 def write_result_bag(run: ReplayRun, path: Path, frames: Frames = Frames()) -> Path:
     """MCAP bag: ~/odometry (odom frame), ~/odometry_corrected (map frame) and /tf map->odom per
-    scan; the final corrected ~/path and the loop markers at the end."""
+    scan; the final corrected ~/path of the replayed session's keyframes and the loop markers (to
+    loaded sessions too) at the end."""
     with BagWriter(path, storage="mcap", overwrite=True) as bag:
         for stamp, T_odom, T_map in zip(run.stamps, run.T_odom_sensor, run.T_map_sensor_online):
             bag.write_odometry("/salsa/odometry", stamp, T_odom, frames.odom, frames.sensor)
@@ -110,7 +111,7 @@ def write_result_bag(run: ReplayRun, path: Path, frames: Frames = Frames()) -> P
             bag.write_tf(stamp, T_odom, frames.odom, frames.sensor)
         if len(run.stamps):
             end = float(run.stamps[-1])
-            ids = sorted(run.keyframe_poses)
+            ids = sorted(run.keyframe_odometry)  # the replayed session's, as the node's ~/path
             bag.write_path("/salsa/path", end, [run.keyframe_poses[i] for i in ids], frames.map)
             markers = []
             for marker_id, (accepted, rgba) in enumerate(((True, ACCEPTED_RGBA), (False, REJECTED_RGBA))):
@@ -124,12 +125,17 @@ def write_result_bag(run: ReplayRun, path: Path, frames: Frames = Frames()) -> P
 
 
 def plot_trajectory(run: ReplayRun, path: Path, reference: np.ndarray | None = None) -> Path:
-    """Top view: odometry, corrected trajectory, optional reference, and the accepted loop edges
-    (rejected candidates are in loops.csv and the result bag; drawn here they hide the rest)."""
+    """Top view: odometry, corrected trajectory, optional reference, the keyframes of a loaded map
+    (map frame) and the accepted loop edges (rejected candidates are in loops.csv and the result bag;
+    drawn here they hide the rest)."""
     corrected = run.corrected_trajectory()
     fig, ax = pyplot().subplots(figsize=(8, 8))
     if reference is not None:
         ax.plot(reference[:, 0], reference[:, 1], color="0.6", lw=3, label="reference", zorder=1)
+    map_ids = sorted(run.map_keyframe_ids)
+    if map_ids:
+        xy = np.array([run.keyframe_poses[i][:2, 3] for i in map_ids])
+        ax.scatter(xy[:, 0], xy[:, 1], s=6, color="tab:purple", alpha=0.5, label=f"loaded map keyframes ({len(map_ids)})", zorder=2)
     ax.plot(run.T_odom_sensor[:, 0, 3], run.T_odom_sensor[:, 1, 3], color="tab:orange", lw=1.2, label="odometry (KISS-ICP)")
     ax.plot(corrected[:, 0, 3], corrected[:, 1, 3], color="tab:blue", lw=1.2, label="loop-corrected")
     a, b = _loop_segments(run.decisions, run.keyframe_poses, True)
@@ -163,8 +169,14 @@ def write_report(
     config: PipelineConfig,
     evaluation: dict | None = None,
     reference_xyz: np.ndarray | None = None,
+    sessions: dict[str, str | None] | None = None,
 ) -> dict:
-    """Write every replay output into ``out`` and return the summary (also in summary.json)."""
+    """Write every replay output into ``out`` and return the summary (also in summary.json).
+
+    Args:
+        sessions: ``map_session`` (the session file the pipeline loaded before the replay) and
+            ``saved_session`` (where the session was saved after it), each None when absent.
+    """
     out.mkdir(parents=True, exist_ok=True)
     dump_config(config, out / "config.yaml")
     files = {k: str(v) for k, v in write_trajectories(run, out).items()}
@@ -178,7 +190,11 @@ def write_report(
     summary = {
         "scans": scans,
         "scans_skipped": len(run.skipped),
-        "keyframes": len(run.keyframe_poses),
+        "keyframes": len(run.keyframe_odometry),
+        "map_session": (sessions or {}).get("map_session"),
+        "saved_session": (sessions or {}).get("saved_session"),
+        "map_keyframes": len(run.map_keyframe_ids),
+        "loops_to_map": run.loops_to_map,
         "descriptor": config.descriptor,
         "loops_accepted": sum(d.accepted for d in run.decisions),
         "loops_rejected": sum(not d.accepted for d in run.decisions),

@@ -20,6 +20,7 @@ from salsa_core.io.pcd import read_pcd
 from salsa_core.io.rosbag import BagWriter
 from salsa_core.io.trajectory import StampedPose, read_tum, write_tum
 from salsa_core.map_cloud import MAP_VOXEL_SIZE_M
+from salsa_core.session import read_session
 from salsa_core.train.checkpoint import load_train_state
 from salsa_core.train.toy import toy_sequence, write_kitti_folder
 from salsa_core.types import PointCloud
@@ -174,6 +175,55 @@ def test_progress_bars_refresh_rarely_unless_stderr_is_a_terminal():
 
     assert progress_interval(Terminal()) == TERMINAL_INTERVAL_S == 0.1
     assert progress_interval(io.StringIO()) == LOG_INTERVAL_S >= 10
+
+
+SHORT_DEMO = ["--preset", "demo", "--set", "max_scans=150", "--set", "sensor.columns=512"]
+"""The demo city's first 15 s at 16 x 512 beams (no revisit within it): 150 scans, rendered in ~3 s."""
+
+
+def test_replay_against_a_saved_session_relocalises_and_saves_both_sessions(tmp_path):
+    """The first drive is replayed and saved; the same route driven again an hour later (new sensor
+    noise) relocalises against it with --map: its loops go to the map, are true with the map
+    drive's reference, and the saved session holds both drives' keyframes."""
+    first, second = tmp_path / "first", tmp_path / "second"
+    assert salsa("simulate", "--out", first, *SHORT_DEMO).exit_code == 0
+    assert salsa("simulate", "--out", second, *SHORT_DEMO, "--set", "noise_seed=1", "--set", "start_time_s=1700003600").exit_code == 0
+    common = ["--stamp-reference", "sweep_start"]
+    result = salsa("replay", first / "bag", "--reference", first / "ground_truth.tum", *common, "--out", tmp_path / "r1", "--save-session", tmp_path / "map.salsa")
+    assert result.exit_code == 0, result.output
+    alone = json.loads((tmp_path / "r1" / "summary.json").read_text())
+    assert alone["map_keyframes"] == 0 and alone["loops_to_map"] == 0 and alone["evaluation"]["revisits"] == 0
+
+    result = salsa(
+        "replay", second / "bag", "--reference", second / "ground_truth.tum", "--map", tmp_path / "map.salsa",
+        "--map-reference", first / "ground_truth.tum", *common, "--out", tmp_path / "r2", "--save-session", tmp_path / "both.salsa",
+    )
+    assert result.exit_code == 0, result.output
+    summary = json.loads((tmp_path / "r2" / "summary.json").read_text())
+    evaluation = summary["evaluation"]
+    assert summary["map_keyframes"] == alone["keyframes"] and summary["map_session"] == str(tmp_path / "map.salsa")
+    assert summary["loops_to_map"] >= 3 and summary["loops_to_map"] == summary["loops_accepted"]
+    assert evaluation["loops_true"] == summary["loops_to_map"] and evaluation["loops_false"] == 0
+    assert evaluation["revisits"] == summary["keyframes"], "every keyframe of the second drive revisits the map"
+    assert evaluation["loop_recall"] >= 0.9
+    assert evaluation["map_offset_corrected_m"] < 0.2
+    assert f"loops to it {summary['loops_to_map']}" in result.output and "offset from the loaded map" in result.output
+    both = read_session(tmp_path / "both.salsa")
+    assert len(both.keyframes) == alone["keyframes"] + summary["keyframes"]
+
+    result = salsa("replay", second / "bag", "--reference", second / "ground_truth.tum", "--map", tmp_path / "map.salsa", *common, "--out", tmp_path / "r3")
+    assert result.exit_code == 0, result.output
+    unscored = json.loads((tmp_path / "r3" / "summary.json").read_text())
+    assert unscored["loops_to_map"] >= 3 and unscored["evaluation"]["loops_true"] == 0 and unscored["evaluation"]["revisits"] == 0
+    assert unscored["evaluation"]["map_offset_corrected_m"] is None
+
+
+def test_replay_refuses_a_missing_map_and_a_map_reference_without_a_map(sim_dir, tmp_path):
+    result = salsa("replay", sim_dir / "bag", "--map", tmp_path / "nowhere.salsa", "--out", tmp_path / "out")
+    assert result.exit_code == 2 and "--map" in result.output and "no such file" in result.output
+    result = salsa("replay", sim_dir / "bag", "--reference", sim_dir / "ground_truth.tum", "--map-reference", sim_dir / "ground_truth.tum", "--out", tmp_path / "out")
+    assert result.exit_code == 2 and "give it with --map" in result.output
+    assert not (tmp_path / "out").exists()
 
 
 def test_replay_with_a_reference_of_another_clock_keeps_its_outputs_and_says_why_it_cannot_evaluate(sim_dir, tmp_path):

@@ -86,3 +86,15 @@ def test_revisit_errors_measure_the_offset_between_passes(out_and_back):
     # revisits: 11..14 (10 is within 30 s of 9); each is off by its drift
     np.testing.assert_allclose(errors, [1.0, 1.5, 2.0, 2.5])
     assert revisit_errors(poses, poses, stamps).max() == pytest.approx(0.0)
+
+
+def test_only_the_named_queries_count_as_revisits(out_and_back):
+    """A replay against a loaded map names its own keyframes: the map's revisits of itself, which
+    that replay did not decide, are not counted (here 13 and 14 stand for the map's)."""
+    poses, stamps = out_and_back
+    loops = [loop(11, 7), loop(14, 1)]
+    every = evaluate_loops(loops, poses, stamps)
+    own = evaluate_loops(loops, poses, stamps, queries={10, 11, 12})
+    assert (every.num_revisits, every.num_revisits_closed) == (4, 2)
+    assert (own.num_revisits, own.num_revisits_closed) == (2, 1) and own.recall == 0.5
+    assert (own.num_true, own.num_accepted) == (2, 2), "the loops themselves are all scored"

@@ -81,8 +81,14 @@ def run_replay(
     descriptor: str | None,
     stamp_reference: str | None = None,
     stop: StopRequest | None = None,
+    *,
+    map_session: Path | None = None,
+    map_reference: Path | None = None,
+    save_session: Path | None = None,
 ) -> dict | None:
-    """Replay ``bag`` through a fresh pipeline and write every output into ``out``.
+    """Replay ``bag`` through a fresh pipeline, or one that loaded ``map_session`` (a saved session
+    the bag's scans relocalise against), and write every output into ``out``; ``save_session``
+    then receives the session with every keyframe, the loaded ones included.
 
     With ``stop`` (its signals caught while the replay runs) the replay may end early; its outputs
     then cover the scans before the stop. Returns the summary, or None when it stopped before the
@@ -96,24 +102,33 @@ def run_replay(
     from salsa_core.report import write_report
 
     _refuse_a_file_as_out(out, "the replay's outputs")
+    if map_reference is not None and (map_session is None or reference is None):
+        raise CommandError("--map-reference scores the loops to a loaded map: give it with --map and --reference")
+    if map_session is not None and not map_session.is_file():
+        raise CommandError(f"--map {map_session}: no such file; give a session written by salsa replay --save-session or the node's ~/save_session")
     config = _pipeline_config(config_path, descriptor, stamp_reference)
     reference_poses = read_tum(reference) if reference is not None else None
+    map_reference_poses = read_tum(map_reference) if map_reference is not None else None
     clouds = read_pointclouds(bag, topic)
     total = count_messages(bag, topic)
-    with LoopClosurePipeline(config) as pipeline, stop.signals_caught() if stop is not None else nullcontext():
+    pipeline = LoopClosurePipeline(config) if map_session is None else LoopClosurePipeline.load(map_session, config)
+    with pipeline, stop.signals_caught() if stop is not None else nullcontext():
         run = replay(pipeline, clouds, total=total, stop=stop)
+        if save_session is not None and len(run.stamps):
+            pipeline.save(save_session)
     if run.stopped is not None and len(run.stamps) == 0:
         typer.echo(f"replay stopped ({run.stopped}) before its first scan; nothing written to {out}")
         return None
     evaluation, reference_xyz, failure = None, None, None
     if reference_poses is not None:
         try:
-            evaluation = evaluate_replay(run, reference_poses).as_dict()
+            evaluation = evaluate_replay(run, reference_poses, map_reference=map_reference_poses).as_dict()
         except ValueError as error:  # e.g. a reference of another drive: keep the replay's outputs all the same
             failure = error
         else:
             reference_xyz = _aligned_reference_xyz(run, reference_poses)
-    summary = write_report(run, out, config, evaluation, reference_xyz)
+    sessions = {"map_session": None if map_session is None else str(map_session), "saved_session": None if save_session is None else str(save_session)}
+    summary = write_report(run, out, config, evaluation, reference_xyz, sessions)
     if failure is not None:
         raise CommandError(f"--reference {reference}: {failure}. The replay's outputs are in {out}/, without the evaluation")
     return summary
@@ -140,6 +155,8 @@ def print_summary(summary: dict, out: Path) -> None:
     typer.secho("salsa_ros replay summary", bold=True)
     typer.echo(f"  scans {summary['scans']} (skipped {summary['scans_skipped']}), keyframes {summary['keyframes']}, descriptor {summary['descriptor']}")
     typer.echo(f"  loops accepted {summary['loops_accepted']}, candidates rejected {summary['loops_rejected']}")
+    if summary.get("map_session"):
+        typer.echo(f"  map {summary['map_session']}: {summary['map_keyframes']} keyframes loaded, loops to it {summary['loops_to_map']}")
     evaluation = summary.get("evaluation")
     if evaluation:
         typer.echo(
@@ -155,9 +172,13 @@ def print_summary(summary: dict, out: Path) -> None:
             f"  revisit offset (RMS, same place on two passes) odometry {evaluation['revisit_error_odometry_m']:.3f} m "
             f"-> corrected {evaluation['revisit_error_corrected_m']:.3f} m"
         )
+        if evaluation.get("map_offset_corrected_m") is not None:
+            typer.echo(f"  offset from the loaded map where the drive passes through it (RMS): {evaluation['map_offset_corrected_m']:.3f} m")
     rt = summary.get("realtime_factor")
     typer.echo(f"  {summary['ms_per_scan']:.1f} ms per scan" + (f", {rt:.2f}x real time" if rt else ""))
     typer.echo(f"  results in {out}/ (summary.json, trajectory.png, loops.csv, map.pcd, result_bag/)")
+    if summary.get("saved_session"):
+        typer.echo(f"  session of every keyframe saved to {summary['saved_session']}")
     if summary.get("stopped"):
         typer.secho(f"  stopped early ({summary['stopped']}): these cover the first {summary['scans']} scans only", bold=True)
 

@@ -75,8 +75,21 @@ def replay(
     stamp_reference: Optional[str] = typer.Option(
         None, help="what the clouds' header stamps mark: sweep_end (default) or sweep_start (salsa simulate, Ouster)"
     ),
+    map_session: Optional[Path] = typer.Option(
+        None, "--map", help="saved session to relocalise against (--save-session, or the node's ~/save_session); the bag's keyframes form a new session"
+    ),
+    map_reference: Optional[Path] = typer.Option(
+        None, help="reference trajectory (TUM) of the drive that made --map, in --reference's world frame: scores the loops to the map too "
+        "(the map's drive must lie earlier in time for its places to count as revisits)"
+    ),
+    save_session: Optional[Path] = typer.Option(
+        None, help="write the session after the replay: every keyframe, the loaded map's too (the node's map_file loads it)"
+    ),
 ) -> None:
     """Run the loop-closure pipeline over a bag as fast as it goes and write every result.
+
+    With --map the bag relocalises against a saved session: loops to it are accepted once a second
+    nearby keyframe confirms them, and the drive is then drawn in the map's frame.
 
     Ctrl-C or SIGTERM ends the replay before the next scan; the outputs are written for the scans
     replayed so far (summary.json says why it stopped) and the exit code is 128 + the signal's number.
@@ -85,7 +98,10 @@ def replay(
     from salsa_core.stopping import REPLAY_STOPS, StopRequest
 
     stop = StopRequest(on_signal=REPLAY_STOPS)
-    summary = _guard(lambda: run_replay(bag, out, topic, reference, config, descriptor, stamp_reference, stop))
+    summary = _guard(lambda: run_replay(
+        bag, out, topic, reference, config, descriptor, stamp_reference, stop,
+        map_session=map_session, map_reference=map_reference, save_session=save_session,
+    ))
     if summary is not None:
         print_summary(summary, out)
     if stop.signal_number is not None:

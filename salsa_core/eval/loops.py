@@ -3,7 +3,7 @@ error of their measured relative poses."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,6 +52,7 @@ def evaluate_loops(
     true_radius_m: float = 4.0,
     false_radius_m: float = 20.0,
     exclusion_s: float = 30.0,
+    queries: Collection[int] | None = None,
 ) -> LoopEvaluation:
     """Score accepted loops (e.g. ``[d.candidate for d in decisions if d.accepted]``).
 
@@ -61,6 +62,8 @@ def evaluate_loops(
         stamps: keyframe id -> stamp (s), for the revisit exclusion window.
         true_radius_m, false_radius_m: radii of true and false loops (m).
         exclusion_s: earlier keyframes within this many seconds do not make a revisit (s).
+        queries: the keyframes that may count as revisits (e.g. a replayed session's, not those
+            of a map it loaded, whose own loops it did not decide); None = every keyframe.
 
     Raises:
         ValueError: ``false_radius_m < true_radius_m``. KeyError: a loop names a keyframe
@@ -81,7 +84,7 @@ def evaluate_loops(
     nearest = nearest_past_distance(
         np.array([position[i] for i in ids]).reshape(-1, 3), np.array([stamps[i] for i in ids]), exclusion_s
     )
-    revisits = {i for i, d in zip(ids, nearest) if d <= true_radius_m}
+    revisits = {i for i, d in zip(ids, nearest) if d <= true_radius_m and (queries is None or i in queries)}
     closed = revisits & {loop.query_id for loop, true in zip(loops, is_true) if true}
     return LoopEvaluation(
         num_accepted=len(loops),
@@ -193,10 +196,13 @@ def revisit_errors(
     truth = np.array([ground_truth[i] for i in ids], dtype=np.float64)
     estimate = np.array([estimates[i] for i in ids], dtype=np.float64)
     distance, earlier = nearest_past(truth[:, :3, 3], np.array([stamps[i] for i in ids], dtype=np.float64), exclusion_s)
-    errors = []
-    for q in np.flatnonzero(distance <= radius_m):
-        m = earlier[q]
-        true_rel = invert_transform(truth[m]) @ truth[q]
-        estimated_rel = invert_transform(estimate[m]) @ estimate[q]
-        errors.append(float(np.linalg.norm(true_rel[:3, 3] - estimated_rel[:3, 3])))
+    errors = [relative_position_error(truth[earlier[q]], truth[q], estimate[earlier[q]], estimate[q]) for q in np.flatnonzero(distance <= radius_m)]
     return np.array(errors, dtype=np.float64)
+
+
+def relative_position_error(true_a: np.ndarray, true_b: np.ndarray, estimated_a: np.ndarray, estimated_b: np.ndarray) -> float:
+    """How far (m) the estimate puts pose b from pose a, against the truth: the norm of the difference of
+    the translations of ``inv(T_a) @ T_b``, truth and estimate (each pair (4, 4), in its own world frame)."""
+    true_rel = invert_transform(true_a) @ true_b
+    estimated_rel = invert_transform(estimated_a) @ estimated_b
+    return float(np.linalg.norm(true_rel[:3, 3] - estimated_rel[:3, 3]))

@@ -9,8 +9,9 @@ from dataclasses import asdict, dataclass
 import logging
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-from salsa_core.eval.loops import evaluate_loops, loop_pose_errors, revisit_errors
+from salsa_core.eval.loops import evaluate_loops, loop_pose_errors, relative_position_error, revisit_errors
 from salsa_core.eval.trajectory import associate, evaluate_trajectory
 from salsa_core.io.trajectory import StampedPose, pose_arrays
 from salsa_core.replay import ReplayRun
@@ -40,6 +41,14 @@ class ReplayEvaluation:
             (salsa_core.eval.loops.revisit_errors): how far apart two passes of the same place
             are drawn, before and after loop closure (m); 0.0 when there is no revisit keyframe
             (``revisits`` is 0), as are the loop pose errors when no loop was accepted.
+            Both over the replayed session's keyframes only.
+            Loops to a session the pipeline loaded before the replay (``salsa replay --map``) are
+            in the loop figures when ``map_reference`` gives their map keyframes a pose, and the
+            replayed keyframes that revisit the map in ``revisits``.
+        map_offset_corrected_m: RMSE over the replayed keyframes within ``true_radius_m`` of a
+            loaded map keyframe (by the references) of their corrected position relative to that
+            nearest map keyframe, against the references (m): how far from the map a second drive
+            is drawn where it drives through it; None without a map reference or such a keyframe.
     """
 
     ate_odometry_m: float
@@ -60,15 +69,47 @@ class ReplayEvaluation:
     loops_wrong_pose: int
     revisit_error_odometry_m: float
     revisit_error_corrected_m: float
+    map_offset_corrected_m: float | None = None
 
     def as_dict(self) -> dict:
         return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in asdict(self).items()}
+
+
+def _keyframe_truth(ref_stamps: np.ndarray, ref_poses: np.ndarray, stamps: dict[int, float], max_time_diff_s: float) -> dict[int, np.ndarray]:
+    """Reference T_world_sensor (4, 4) per keyframe id of ``stamps`` (id -> s) with a reference stamp
+    within ``max_time_diff_s``; ``ref_stamps`` (R,) sorted, ``ref_poses`` (R, 4, 4)."""
+    ids = sorted(stamps, key=lambda i: stamps[i])
+    pairs = associate(ref_stamps, np.array([stamps[i] for i in ids], dtype=np.float64), max_time_diff_s)
+    return {ids[e]: ref_poses[r] for r, e in zip(pairs.reference_indices, pairs.estimate_indices)}
+
+
+def _sorted_reference(reference: Sequence[StampedPose]) -> tuple[np.ndarray, np.ndarray]:
+    """(R,) stamps (s) in time order and their (R, 4, 4) poses."""
+    trajectory = pose_arrays(reference)
+    order = np.argsort(trajectory.stamps, kind="stable")
+    return trajectory.stamps[order], trajectory.poses[order]
+
+
+def _map_offset(live_truth: dict[int, np.ndarray], map_truth: dict[int, np.ndarray], poses: dict[int, np.ndarray], radius_m: float) -> float | None:
+    """RMSE (m) over the live keyframes within ``radius_m`` of a map keyframe (by the truth) of their
+    estimated position relative to that nearest map keyframe; None when there is none."""
+    live = [i for i in live_truth if i in poses]
+    maps = [i for i in map_truth if i in poses]
+    if not live or not maps:
+        return None
+    distance, nearest = cKDTree(np.array([map_truth[i][:3, 3] for i in maps])).query(np.array([live_truth[i][:3, 3] for i in live]))
+    errors = [
+        relative_position_error(map_truth[maps[j]], live_truth[i], poses[maps[j]], poses[i])
+        for i, d, j in zip(live, distance, nearest) if d <= radius_m
+    ]
+    return _rms(np.array(errors)) if errors else None
 
 
 def evaluate_replay(
     run: ReplayRun,
     reference: Sequence[StampedPose],
     *,
+    map_reference: Sequence[StampedPose] | None = None,
     max_time_diff_s: float = 0.02,
     true_radius_m: float = 4.0,
     false_radius_m: float = 20.0,
@@ -78,29 +119,38 @@ def evaluate_replay(
 ) -> ReplayEvaluation:
     """Compare ``run`` with ``reference`` (T_world_sensor per stamp, any world frame).
 
+    Args:
+        map_reference: the reference of the drive that made the session the pipeline loaded
+            before the replay, in the same world frame as ``reference``; its keyframes and the
+            loops to them are then scored too. Without it they are left out of the loop figures.
+
     Raises:
         ValueError: fewer than 3 scan stamps associate with the reference within
             ``max_time_diff_s`` (check the clocks). Keyframes without a reference pose are left
             out of the loop figures, with a warning.
     """
-    trajectory = pose_arrays(reference)
-    ref_stamps, ref_poses = trajectory.stamps, trajectory.poses
-    order = np.argsort(ref_stamps, kind="stable")
-    ref_stamps, ref_poses = ref_stamps[order], ref_poses[order]
+    ref_stamps, ref_poses = _sorted_reference(reference)
     _check_coverage(ref_stamps, run.stamps, max_time_diff_s)
     odometry = evaluate_trajectory(ref_stamps, ref_poses, run.stamps, run.T_odom_sensor, max_time_diff_s)
     corrected = evaluate_trajectory(ref_stamps, ref_poses, run.stamps, run.corrected_trajectory(), max_time_diff_s)
 
-    kf_ids = sorted(run.keyframe_stamps, key=lambda i: run.keyframe_stamps[i])
-    kf_stamps = np.array([run.keyframe_stamps[i] for i in kf_ids], dtype=np.float64)
-    pairs = associate(ref_stamps, kf_stamps, max_time_diff_s)
-    ground_truth = {kf_ids[e]: ref_poses[r] for r, e in zip(pairs.reference_indices, pairs.estimate_indices)}
-    missing = len(kf_ids) - len(ground_truth)
+    map_ids = run.map_keyframe_ids
+    live_truth = _keyframe_truth(ref_stamps, ref_poses, {i: t for i, t in run.keyframe_stamps.items() if i not in map_ids}, max_time_diff_s)
+    missing = len(run.keyframe_stamps) - len(map_ids) - len(live_truth)
     if missing:
         logger.warning(
             "%d of %d keyframes have no reference pose within %g s (e.g. after the reference ends); "
-            "they and their loops are left out of the loop figures", missing, len(kf_ids), max_time_diff_s,
+            "they and their loops are left out of the loop figures", missing, len(run.keyframe_stamps) - len(map_ids), max_time_diff_s,
         )
+    map_truth: dict[int, np.ndarray] = {}
+    if map_ids and map_reference is None:
+        logger.info("the %d keyframes of the loaded map have no reference; the loops to them are left out of the loop figures", len(map_ids))
+    elif map_ids:
+        map_truth = _keyframe_truth(*_sorted_reference(map_reference), {i: run.keyframe_stamps[i] for i in map_ids}, max_time_diff_s)
+        if len(map_truth) < len(map_ids):
+            logger.warning("%d of the loaded map's %d keyframes have no map reference pose within %g s; they and their loops are left out of the loop figures",
+                           len(map_ids) - len(map_truth), len(map_ids), max_time_diff_s)
+    ground_truth = {**map_truth, **live_truth}
     accepted = [d for d in run.decisions if d.accepted and {d.candidate.query_id, d.candidate.match_id} <= ground_truth.keys()]
     loops = evaluate_loops(
         [d.candidate for d in accepted],
@@ -109,6 +159,7 @@ def evaluate_replay(
         true_radius_m=true_radius_m,
         false_radius_m=false_radius_m,
         exclusion_s=exclusion_s,
+        queries=live_truth.keys(),
     )
     pose_errors = loop_pose_errors(
         [(d.candidate, d.T_match_query) for d in accepted if d.T_match_query is not None],
@@ -117,7 +168,7 @@ def evaluate_replay(
         tolerance_deg=pose_tolerance_deg,
     )
     revisit = {
-        name: revisit_errors(ground_truth, poses, run.keyframe_stamps, radius_m=true_radius_m, exclusion_s=exclusion_s)
+        name: revisit_errors(live_truth, poses, run.keyframe_stamps, radius_m=true_radius_m, exclusion_s=exclusion_s)
         for name, poses in (("odometry", run.keyframe_odometry), ("corrected", run.keyframe_poses))
     }
     return ReplayEvaluation(
@@ -135,6 +186,7 @@ def evaluate_replay(
         **pose_errors.summary(),
         revisit_error_odometry_m=_rms(revisit["odometry"]),
         revisit_error_corrected_m=_rms(revisit["corrected"]),
+        map_offset_corrected_m=_map_offset(live_truth, map_truth, run.keyframe_poses, true_radius_m),
     )
 
 
