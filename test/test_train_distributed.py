@@ -44,7 +44,7 @@ WORKER = textwrap.dedent(
 )
 
 
-def _config(tmp_path, mining_batch_size=16):
+def _config(tmp_path, mining_batch_size=16, batch_size=4):
     config = TrainConfig.model_validate(
         {
             "seed": 3,
@@ -59,7 +59,7 @@ def _config(tmp_path, mining_batch_size=16):
             # no subsampling inside the local loss, so both runs see the same pairs
             "loss": {"max_positive_pairs": 100000, "hard_negative_samples": 100000},
             "augment": {"enabled": False},
-            "optim": {"epochs": 2, "batch_size": 4},
+            "optim": {"epochs": 2, "batch_size": batch_size},
         }
     )
     path = tmp_path / "config.json"
@@ -74,22 +74,38 @@ def _run(command, tmp_path):
     assert completed.returncode == 0, completed.stdout[-3000:] + completed.stderr[-3000:]
 
 
-def test_torchrun_two_cpu_processes_match_one_process(tmp_path):
+def _ddp_and_single(tmp_path, config):
+    """Train with torchrun (2 processes) and in one process; returns the rank-0 weights of both
+    and their training logs."""
     script = tmp_path / "worker.py"
     script.write_text(WORKER)
-    config = _config(tmp_path)
     _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script), str(config), str(tmp_path / "ddp")], tmp_path)
     _run([sys.executable, str(script), str(config), str(tmp_path / "single")], tmp_path)
+    ddp_log = list(csv.DictReader((tmp_path / "ddp" / "train_log.csv").open()))
+    single_log = list(csv.DictReader((tmp_path / "single" / "train_log.csv").open()))
+    return torch.load(tmp_path / "ddp" / "rank0.pt", weights_only=True), torch.load(tmp_path / "single" / "rank0.pt", weights_only=True), ddp_log, single_log
 
+
+def test_torchrun_two_cpu_processes_weigh_an_uneven_split_as_one_process(tmp_path):
+    # every query kept: two batches of 5 triplets per subset, 3 on rank 0 and 2 on rank 1
+    ddp, single, ddp_log, single_log = _ddp_and_single(tmp_path, _config(tmp_path, batch_size=5))
+    assert [r["step"] for r in ddp_log] == [r["step"] for r in single_log] and len(ddp_log) >= 4
+    assert all(int(r["triplets"]) == 5 for r in ddp_log)
+    for ours, reference in zip(ddp_log, single_log):
+        for column in ("loss", "triplet_loss", "local_loss", "local_pairs"):
+            assert float(ours[column]) == pytest.approx(float(reference[column]), rel=1e-4), (ours["step"], column)
+    for name, value in ddp.items():
+        torch.testing.assert_close(value, single[name], rtol=0, atol=1e-3, msg=f"DDP and single-process differ on {name}")
+
+
+def test_torchrun_two_cpu_processes_match_one_process(tmp_path):
+    _, single, ddp_log, single_log = _ddp_and_single(tmp_path, _config(tmp_path))
     rank0 = torch.load(tmp_path / "ddp" / "rank0.pt", weights_only=True)
     rank1 = torch.load(tmp_path / "ddp" / "rank1.pt", weights_only=True)
-    single = torch.load(tmp_path / "single" / "rank0.pt", weights_only=True)
     for name, value in rank0.items():
         torch.testing.assert_close(rank1[name], value, rtol=0, atol=0, msg=f"ranks disagree on {name}")
         # Adam turns float-rounding differences of near-zero gradients into ~1e-4 weight differences
         torch.testing.assert_close(value, single[name], rtol=0, atol=1e-3, msg=f"DDP and single-process differ on {name}")
-    ddp_log = list(csv.DictReader((tmp_path / "ddp" / "train_log.csv").open()))
-    single_log = list(csv.DictReader((tmp_path / "single" / "train_log.csv").open()))
     assert [r["step"] for r in ddp_log] == [r["step"] for r in single_log] and len(ddp_log) >= 6
     for ours, reference in zip(ddp_log, single_log):
         assert float(ours["loss"]) == pytest.approx(float(reference["loss"]), rel=1e-4)

@@ -24,7 +24,7 @@ class StepRecord:
         triplet_loss: global triplet term.
         local_loss: local consistency term (before its weight).
         triplets: triplets in the step (all processes).
-        local_pairs: corresponding voxel pairs used (this process, mean per triplet).
+        local_pairs: corresponding voxel pairs used (mean per triplet, all processes).
         mined: triplets mined in this step's subset.
         skipped: queries of the subset without a violating negative.
     """

@@ -4,7 +4,7 @@
 ``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``, ``MASTER_ADDR``, ``MASTER_PORT``) starts one process per
 device; without those variables training runs in a single process. Every process mines the same
 triplets (descriptors are computed on a shard each and gathered), then trains on its share of
-each batch; DistributedDataParallel averages the gradients.
+each batch, its loss weighed by the share's size; DistributedDataParallel averages the gradients.
 """
 
 from __future__ import annotations
@@ -139,11 +139,12 @@ def gather_objects(value: Any, context: DistributedContext) -> list[Any]:
     return gathered
 
 
-def mean_over_processes(values: dict[str, float], context: DistributedContext) -> dict[str, float]:
-    """Average named scalars over the processes (for logging)."""
+def mean_over_processes(values: dict[str, float], context: DistributedContext, weight: float = 1.0) -> dict[str, float]:
+    """Average named scalars over the processes (for logging), each process's scaled by its
+    ``weight`` (weights that sum to the number of processes give a weighted mean)."""
     if not context.enabled or not values:
         return values
     keys = sorted(values)
-    tensor = torch.tensor([values[k] for k in keys], dtype=torch.float64, device=context.device)
+    tensor = torch.tensor([values[k] * weight for k in keys], dtype=torch.float64, device=context.device)
     dist.all_reduce(tensor)
     return {k: float(v) / context.world_size for k, v in zip(keys, tensor.tolist())}

@@ -410,18 +410,25 @@ class _Trainer:
         return None if prepared is None else batch_losses(self.network, prepared, self.config, generator)
 
     def _step(self, batch: list[Triplet], rng: np.random.Generator, generator: torch.Generator) -> StepLosses | None:
-        """One optimisation step on this process's share of ``batch``; None when skipped everywhere."""
-        losses = self._losses(batch[self.context.rank :: self.context.world_size], rng, generator)
+        """One optimisation step on this process's share of ``batch``; None when skipped everywhere.
+
+        Each process's loss (a mean over its share) is weighed by ``world_size * share / batch``,
+        so that DistributedDataParallel's mean of the gradients, and the logged mean of the losses,
+        are those of the mean over the whole batch also when it does not split evenly.
+        """
+        share = batch[self.context.rank :: self.context.world_size]
+        losses = self._losses(share, rng, generator)
         if not all_true(losses is not None, self.context):
             return None
         loss, terms = losses
+        weight = self.context.world_size * len(share) / len(batch)
         self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        (loss * weight).backward()
         if self.config.optim.grad_clip_norm is not None:
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.optim.grad_clip_norm)
         self.optimizer.step()
         averaged = mean_over_processes(
-            {"total": terms.total, "triplet": terms.triplet, "local": terms.local, "local_pairs": terms.local_pairs}, self.context
+            {"total": terms.total, "triplet": terms.triplet, "local": terms.local, "local_pairs": terms.local_pairs}, self.context, weight
         )
         return StepLosses(averaged["total"], averaged["triplet"], averaged["local"], averaged["local_pairs"])
 
