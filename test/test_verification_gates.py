@@ -144,3 +144,25 @@ def test_icp_verifier_refuses_a_nan_prior():
     points = np.random.default_rng(0).uniform(-20.0, 20.0, (2000, 3))
     with pytest.raises(ValueError, match="T_match_query_odom"):
         IcpVerifier().verify(keyframe(1, points), [(keyframe(0, points), candidate(1, 0, yaw_rad=0.0))], [np.full((4, 4), np.nan)])
+
+
+def test_look_alikes_in_a_map_not_joined_yet_refuse_only_their_own_loops():
+    """The query's own loop agrees with its odometry (a prior); two loops to a saved map that no loop
+    has joined yet place it in two bays 6 m apart: those two are refused, the query's own loop is not.
+    Ambiguity among the candidates with priors still refuses the map's loops too."""
+    bays = []
+    for k in range(2):
+        bay = keyframe(10 + k, np.zeros((1, 3)), T_odom_sensor=make_transform(translation=[6.0 * k, 0, 0]))
+        bay.session = 1
+        bays.append(bay)
+    prior = make_transform(translation=[4.0, 0, 0])
+    own = keyframe(1, np.zeros((1, 3)))
+    decisions = [_accepted(1, prior), _accepted(10, np.eye(4)), _accepted(11, np.eye(4))]
+    checked = ambiguity_check(decisions, [own, *bays], [prior, None, None], IcpGatesConfig(max_ambiguity_m=2.0))
+    assert [d.accepted for d in checked] == [True, False, False]
+    assert checked[0].scores["ambiguity_m"] == 0.0 and checked[1].failure.value == pytest.approx(6.0)
+
+    second_own = keyframe(2, np.zeros((1, 3)))
+    aliased = [_accepted(1, prior), _accepted(2, prior @ make_transform(translation=[-6.0, 0, 0])), _accepted(10, np.eye(4))]
+    checked = ambiguity_check(aliased, [own, second_own, bays[0]], [prior, prior, None], IcpGatesConfig(max_ambiguity_m=2.0))
+    assert [d.accepted for d in checked] == [False, False, False]

@@ -136,32 +136,38 @@ def ambiguity_check(
     priors: Sequence[np.ndarray | None],
     gates: IcpGatesConfig,
 ) -> list[LoopDecision]:
-    """Reject every accepted decision of a query whose accepted candidates disagree on where the
+    """Reject the accepted decisions of a query whose accepted candidates disagree on where the
     query is (repeated geometry: corridors, identical bays, parking decks).
 
     Each accepted decision implies a query pose; within a group sharing a frame (candidates with an
-    odometry prior, or candidates of one session) the largest pairwise distance between implied
-    query positions is the ambiguity (m). Above ``gates.max_ambiguity_m`` all accepted decisions
-    are turned into rejections with gate ``max_ambiguity_m``; accepted decisions get the score
-    ``ambiguity_m``. ``decisions``, ``matches`` and ``priors`` are aligned.
+    odometry prior, or the candidates of one session without one) the largest pairwise distance
+    between implied query positions is that group's spread (m). The ambiguity of a decision is the
+    spread of the group with priors, which is the query's own odometry (and of sessions already
+    joined to it) and so judges every candidate, or, for a candidate of a session not joined yet,
+    the larger of that and its own session's spread: look-alike places in a map the query cannot
+    place yet do not refuse a loop that agrees with the query's odometry. Above
+    ``gates.max_ambiguity_m`` the decision is turned into a rejection with gate ``max_ambiguity_m``;
+    accepted decisions get the score ``ambiguity_m``. ``decisions``, ``matches`` and ``priors`` are
+    aligned.
     """
     accepted = [i for i, d in enumerate(decisions) if d.accepted]
     if gates.max_ambiguity_m is None or len(accepted) < 2:
         return list(decisions)
-    groups: dict[str, list[np.ndarray]] = {}
+    groups: dict[str, list[int]] = {}
     for i in accepted:
-        key = "prior" if priors[i] is not None else f"session {matches[i].session}"
-        groups.setdefault(key, []).append(_implied_query_position(decisions[i], matches[i], priors[i]))
-    spread = 0.0
-    for positions in groups.values():
-        stacked = np.stack(positions)
-        spread = max(spread, float(np.linalg.norm(stacked[:, None] - stacked[None], axis=2).max()))
+        groups.setdefault("prior" if priors[i] is not None else f"session {matches[i].session}", []).append(i)
+    spread = {}
+    for key, members in groups.items():
+        stacked = np.stack([_implied_query_position(decisions[i], matches[i], priors[i]) for i in members])
+        spread[key] = float(np.linalg.norm(stacked[:, None] - stacked[None], axis=2).max())
     result = list(decisions)
-    for i in accepted:
-        scores = {**decisions[i].scores, "ambiguity_m": spread}
-        if spread > gates.max_ambiguity_m:
-            failure = GateFailure("max_ambiguity_m", spread, gates.max_ambiguity_m)
-            result[i] = replace(decisions[i], accepted=False, scores=scores, failure=failure)
-        else:
-            result[i] = replace(decisions[i], scores=scores)
+    for key, members in groups.items():
+        ambiguity = max(spread.get("prior", 0.0), spread[key])
+        for i in members:
+            scores = {**decisions[i].scores, "ambiguity_m": ambiguity}
+            if ambiguity > gates.max_ambiguity_m:
+                failure = GateFailure("max_ambiguity_m", ambiguity, gates.max_ambiguity_m)
+                result[i] = replace(decisions[i], accepted=False, scores=scores, failure=failure)
+            else:
+                result[i] = replace(decisions[i], scores=scores)
     return result
