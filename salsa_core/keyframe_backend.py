@@ -122,6 +122,17 @@ class KeyframeBackend:
             self._database = data.database
             self._keyframes = {kf.id: kf for kf in data.keyframes}
 
+    def place_session(self, session: int, T_map_odom: np.ndarray) -> None:
+        """Place a session that no loop has joined to the map yet (``PoseGraph.place_session``): its
+        loops to the map are checked against the placement, and map->odom is the placement at once.
+
+        Raises:
+            salsa_core.pose_graph.PoseGraphError: the session is already tied to the map frame.
+        """
+        with self._lock:
+            self._graph.place_session(session, T_map_odom)
+            self._T_map_odom = self._graph.correction(session)
+
     # --- the keyframe stages -------------------------------------------------------------
 
     def process(self, job: KeyframeJob) -> None:

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from salsa_core.config import PipelineConfig
+from salsa_core.geometry import as_transform, invert_transform
 from salsa_core.keyframe_backend import KEYFRAME_STAGES, LATENCY_WINDOW, KeyframeJob
 from salsa_core.keyframe_runner import KeyframeWorkerError, make_runner
 from salsa_core.keyframes import KeyframeSelector
@@ -252,6 +253,23 @@ class LoopClosurePipeline:
             pipeline.close()
             raise
         return pipeline
+
+    def set_initial_pose(self, T_map_sensor: np.ndarray) -> None:
+        """Say where the sensor is in the map frame of a loaded map, as an operator's initial pose
+        does: (4, 4) ``T_map_sensor`` at the latest scan's pose (before the first scan, at the first
+        one's). Until a loop joins the live session to the map, its loops to the map are checked
+        against this placement (``icp_gates.max_correction_m`` / ``_deg``, ``max_predicted_distance_m``),
+        so look-alike places far from it are refused, and ``T_map_odom`` is the placement at once.
+        The joining loop, confirmed as usual, then places the session by itself.
+
+        Raises:
+            salsa_core.pose_graph.PoseGraphError: a loop has already joined the live session to the
+                map, or no map is loaded and the live session defines the map frame since its first
+                keyframe.
+            ValueError: the pose is not rigid.
+        """
+        T_map_odom = as_transform(T_map_sensor, "T_map_sensor") @ invert_transform(self._odometry.T_odom_sensor)
+        self._runner.call("place_session", self._session, T_map_odom)
 
     def _restore(self, data: SessionData) -> None:
         with self._lock:

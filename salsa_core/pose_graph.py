@@ -17,7 +17,9 @@ rebuilt. A robust kernel alone could not do this: the initial residual of such a
 so the kernel would down-weight it to nothing. A wrong first joining loop therefore misplaces the
 session; the keyframe backend therefore accepts an inter-session loop only once nearby keyframes'
 loops confirm it (salsa_core.verification.session_loops). Loops between two floating sessions are added
-without re-initialisation.
+without re-initialisation. An outside placement of a floating session (``place_session``: an
+operator's initial pose) moves it the same way but leaves it floating: it only lets the verifier
+check its loops against a prediction until the first loop joins it.
 
 REP-105: only ``T_map_odom`` (per session) changes when a loop closes; odometry poses never do.
 """
@@ -133,6 +135,7 @@ class PoseGraph:
         self._last_in_session: dict[int, NodeKey] = {}
         self._session_prior: dict[int, np.ndarray] = {}  # first-appearance order
         self._anchored: dict[int, bool] = {}
+        self._placed: dict[int, np.ndarray] = {}  # T_map_odom given by place_session, until a loop joins the session
         self._loops: dict[int, LoopRecord] = {}
         self._loop_factor_index: dict[int, int] = {}
         self._next_handle = 0
@@ -169,10 +172,10 @@ class PoseGraph:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         if previous is None:
-            self._session_prior[session] = T_odom
+            self._session_prior[session] = self._placed.get(session, np.eye(4)) @ T_odom
             self._anchored[session] = not self._odometry
             graph.add(self._prior_factor(session, key))
-            initial = T_odom
+            initial = self._session_prior[session]
         else:
             graph.add(self._odometry_factor(previous, self._odometry[previous], key, T_odom))
             initial = self.correction(session) @ T_odom
@@ -227,6 +230,44 @@ class PoseGraph:
             self._loop_factor_index[record.handle] = int(result.getNewFactorsIndices()[0])
         return record.handle
 
+    def place_session(self, session: int, T_map_odom: np.ndarray) -> None:
+        """Place a session that no loop has tied to the map frame yet where an outside source says
+        its odometry frame lies (an operator's initial pose).
+
+        Its keyframes, and those it adds later, are moved there rigidly, weak prior included: no
+        factor is added and the session stays floating, so the first loop that joins it still moves
+        it so that the loop holds. Until then ``predicted_relative`` predicts its loops to other
+        placed or anchored sessions from the placement, and the verifier's odometry gates refuse
+        look-alikes far from it. A later call replaces an earlier one. Placements are not saved.
+
+        Args:
+            session: the floating session (it may have no keyframe yet).
+            T_map_odom: (4, 4) float64 pose of the session's odometry frame in the map frame.
+
+        Raises:
+            PoseGraphError: the session is already tied to the map frame, or the pose is not rigid.
+        """
+        T = _rigid(T_map_odom, "T_map_odom")
+        if self.is_anchored(session):
+            raise PoseGraphError(f"session {session} is already tied to the map frame (by the graph's first prior or a loop); "
+                                 "a placement applies only before that")
+        self._placed[session] = T
+        if session not in self._session_prior:
+            return
+        values = self._isam.calculateEstimate()
+        initial = {key: values.atPose3(key.gtsam_key).matrix() for key in self._odometry}
+        shift = T @ invert_transform(self.correction(session))  # T_map_new_map_old of the session
+        for key in initial:
+            if key.session == session:
+                initial[key] = shift @ initial[key]
+        self._session_prior[session] = shift @ self._session_prior[session]
+        logger.info("session %d placed in the map frame from outside the graph; graph rebuilt", session)
+        self._rebuild(initial)
+
+    def is_placed(self, session: int) -> bool:
+        """Whether ``session`` lies in the map frame: anchored, or placed by ``place_session``."""
+        return self.is_anchored(session) or session in self._placed
+
     def remove_loop(self, handle: int) -> None:
         """Remove a loop factor added by ``add_loop``; call ``optimize()`` to re-converge.
 
@@ -275,19 +316,22 @@ class PoseGraph:
     def predicted_relative(self, query_id: int, match_id: int, *, query_session: int = 0, match_session: int = 0) -> np.ndarray | None:
         """(4, 4) float64 ``T_match_query`` implied by the current estimate: the odometry-implied
         pose a loop between the two keyframes is checked against. None when either keyframe is not
-        in the graph, and across sessions until a loop has tied both to the map frame (no odometry
-        links them before)."""
+        in the graph, and across sessions until a loop or ``place_session`` has put both in the map
+        frame (no odometry links them before)."""
         query, match = NodeKey(query_session, query_id), NodeKey(match_session, match_id)
         if query not in self._odometry or match not in self._odometry:
             return None
-        if query_session != match_session and not (self.is_anchored(query_session) and self.is_anchored(match_session)):
+        if query_session != match_session and not (self.is_placed(query_session) and self.is_placed(match_session)):
             return None
         return invert_transform(self.T_map_sensor(match_id, match_session)) @ self.T_map_sensor(query_id, query_session)
 
     def correction(self, session: int) -> np.ndarray:
         """(4, 4) float64 ``T_map_odom`` of ``session``: its latest keyframe's optimised pose
-        composed with the inverse of that keyframe's odometry pose."""
+        composed with the inverse of that keyframe's odometry pose; before its first keyframe, its
+        ``place_session`` placement."""
         latest = self._last_in_session.get(session)
+        if latest is None and session in self._placed:
+            return self._placed[session].copy()
         if latest is None:
             raise PoseGraphError(f"session {session} has no keyframes")
         return self.T_map_sensor(latest.id, session) @ invert_transform(self._odometry[latest])
@@ -503,6 +547,7 @@ class PoseGraph:
                 initial[key] = shift @ initial[key]
         self._session_prior[session] = shift @ self._session_prior[session]
         self._anchored[session] = True
+        self._placed.pop(session, None)
         logger.info("session %d joined the map by loop %d (query %s, match %s); graph rebuilt",
                     session, record.handle, record.query, record.match)
         self._rebuild(initial)

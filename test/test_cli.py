@@ -218,11 +218,15 @@ def test_replay_against_a_saved_session_relocalises_and_saves_both_sessions(tmp_
     assert unscored["evaluation"]["map_offset_corrected_m"] is None
 
 
-def test_replay_refuses_a_missing_map_and_a_map_reference_without_a_map(sim_dir, tmp_path):
+def test_replay_refuses_a_missing_map_a_map_reference_or_initial_pose_without_a_map_and_a_bad_initial_pose(sim_dir, tmp_path):
     result = salsa("replay", sim_dir / "bag", "--map", tmp_path / "nowhere.salsa", "--out", tmp_path / "out")
     assert result.exit_code == 2 and "--map" in result.output and "no such file" in result.output
     result = salsa("replay", sim_dir / "bag", "--reference", sim_dir / "ground_truth.tum", "--map-reference", sim_dir / "ground_truth.tum", "--out", tmp_path / "out")
     assert result.exit_code == 2 and "give it with --map" in result.output
+    result = salsa("replay", sim_dir / "bag", "--initial-pose", "0,0,0,0", "--out", tmp_path / "out")
+    assert result.exit_code == 2 and "--initial-pose places the drive in a loaded map's frame: give it with --map" in result.output
+    result = salsa("replay", sim_dir / "bag", "--map", sim_dir / "bag", "--initial-pose", "1,2,90", "--out", tmp_path / "out")
+    assert result.exit_code == 2 and "four comma-separated numbers x,y,z,yaw_deg" in result.output
     assert not (tmp_path / "out").exists()
 
 

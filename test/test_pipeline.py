@@ -17,7 +17,7 @@ import pytest
 from salsa_core.config import load_config
 from salsa_core.descriptor.extractor import DescriptorExtractor
 from salsa_core.eval.replay_metrics import evaluate_replay
-from salsa_core.geometry import invert_transform
+from salsa_core.geometry import invert_transform, make_transform, yaw_matrix
 from salsa_core.keyframe_runner import ThreadRunner
 from salsa_core.map_cloud import MAP_VOXEL_SIZE_M, merge_keyframe_clouds
 from salsa_core.pipeline import KeyframeWorkerError, LoopClosurePipeline
@@ -385,6 +385,31 @@ def test_saved_session_relocalises_a_second_drive(short_drive, tmp_path, worker)
             T_est = invert_transform(poses[old]) @ poses[new]
             errors.append(np.linalg.norm(T_true[:3, 3] - T_est[:3, 3]))
     assert np.median(errors) < 0.5, f"median relative position error {np.median(errors):.2f} m between the sessions"
+
+
+def test_an_initial_pose_in_the_map_lets_the_first_loop_to_it_through_at_once(short_drive, tmp_path):
+    """The second drive starts where the saved one did, and is told so (the map frame is the first
+    drive's first keyframe): map->odom is that placement before any loop, and the first loop to the
+    map, agreeing with it, needs no second keyframe's confirmation. Without it the first loop waits."""
+    path = tmp_path / "map.salsa"
+    with LoopClosurePipeline(_config(worker="inline")) as first:
+        replay(first, _clouds(short_drive), progress=False)
+        first.save(path)
+    second_drive = simulate_sequence(simulation_preset("demo", {**SHORT_DRIVE, "noise_seed": 1}))
+    held_back = {}
+    for told in (False, True):
+        with LoopClosurePipeline.load(path, _config(worker="inline")) as second:
+            if told:
+                hint = make_transform(yaw_matrix(np.radians(1.0)), [0.3, -0.2, 0.0])  # roughly where it starts
+                second.set_initial_pose(hint)
+                np.testing.assert_allclose(second.T_map_odom, hint)
+            run = replay(second, _clouds(second_drive, 3600.0), progress=False)
+        decisions = sorted(run.decisions, key=lambda d: d.candidate.query_id)
+        first_accepted = next(d for d in decisions if d.accepted)
+        held_back[told] = [d for d in decisions if d.failure is not None and d.failure.gate == "cross_session_confirmations"
+                           and d.candidate.query_id <= first_accepted.candidate.query_id]
+    assert held_back[False], "untold, the first loop to the map waits for a confirmation"
+    assert not held_back[True], "told where it starts, the first loop agreeing with that is accepted"
 
 
 def test_a_damaged_session_file_is_refused(short_drive, tmp_path):

@@ -305,3 +305,37 @@ def test_from_state_refuses_an_inconsistent_state_with_a_clear_error(config, nam
     PoseGraph.from_state(config, state)  # the state as saved loads
     with pytest.raises(PoseGraphError, match=message):
         PoseGraph.from_state(config, {**state, name: value})
+
+
+@pytest.mark.parametrize("placed_before_keyframes", [True, False])
+def test_a_placed_session_is_predicted_from_its_placement_and_still_joined_by_its_first_loop(scenario, config, placed_before_keyframes):
+    """An operator says where session 1's odometry frame lies (0.5 m and 2 deg off the truth): its
+    keyframes are drawn there and its loops to the map get a prediction, but it stays floating, so
+    the first loop still places it exactly."""
+    graph = PoseGraph(config)
+    for k in range(LAP):
+        graph.add_keyframe(k, scenario.truth[k])
+    start = LAP // 4
+    T_map_odom1 = scenario.truth[start]
+    hint = make_transform(yaw_matrix(np.radians(2.0)), [0.5, 0.0, 0.0]) @ T_map_odom1
+    odom1 = [invert_transform(T_map_odom1) @ scenario.truth[start + k] for k in range(30)]
+    if placed_before_keyframes:
+        graph.place_session(1, hint)
+        np.testing.assert_allclose(graph.correction(1), hint)
+    for k, T in enumerate(odom1):
+        graph.add_keyframe(k, T, session=1)
+    if not placed_before_keyframes:
+        assert graph.predicted_relative(20, start + 20, query_session=1, match_session=0) is None
+        graph.place_session(1, hint)
+    assert graph.is_placed(1) and not graph.is_anchored(1)
+    np.testing.assert_allclose(graph.correction(1), hint, atol=1e-6)
+    np.testing.assert_allclose(graph.T_map_sensor(10, session=1), hint @ odom1[10], atol=1e-6)
+    predicted = graph.predicted_relative(20, start + 20, query_session=1, match_session=0)
+    np.testing.assert_allclose(predicted, invert_transform(scenario.truth[start + 20]) @ hint @ odom1[20], atol=1e-6)
+    graph.add_loop(20, start + 20, np.eye(4), query_session=1, match_session=0)
+    assert graph.is_anchored(1)
+    np.testing.assert_allclose(graph.correction(1), T_map_odom1, atol=1e-4)
+    with pytest.raises(PoseGraphError, match="already tied to the map frame"):
+        graph.place_session(1, hint)
+    with pytest.raises(PoseGraphError, match="already tied to the map frame"):
+        graph.place_session(0, np.eye(4))

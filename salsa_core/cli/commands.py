@@ -85,10 +85,12 @@ def run_replay(
     map_session: Path | None = None,
     map_reference: Path | None = None,
     save_session: Path | None = None,
+    initial_pose: str | None = None,
 ) -> dict | None:
     """Replay ``bag`` through a fresh pipeline, or one that loaded ``map_session`` (a saved session
     the bag's scans relocalise against), and write every output into ``out``; ``save_session``
-    then receives the session with every keyframe, the loaded ones included.
+    then receives the session with every keyframe, the loaded ones included. ``initial_pose``
+    ("x,y,z,yaw_deg": m, m, m, deg) is where the first scan lies in the map's frame, for --map.
 
     With ``stop`` (its signals caught while the replay runs) the replay may end early; its outputs
     then cover the scans before the stop. Returns the summary, or None when it stopped before the
@@ -104,6 +106,9 @@ def run_replay(
     _refuse_a_file_as_out(out, "the replay's outputs")
     if map_reference is not None and (map_session is None or reference is None):
         raise CommandError("--map-reference scores the loops to a loaded map: give it with --map and --reference")
+    if initial_pose is not None and map_session is None:
+        raise CommandError("--initial-pose places the drive in a loaded map's frame: give it with --map")
+    T_map_first = _initial_pose(initial_pose) if initial_pose is not None else None
     if map_session is not None and not map_session.is_file():
         raise CommandError(f"--map {map_session}: no such file; give a session written by salsa replay --save-session or the node's ~/save_session")
     config = _pipeline_config(config_path, descriptor, stamp_reference)
@@ -113,6 +118,8 @@ def run_replay(
     total = count_messages(bag, topic)
     pipeline = LoopClosurePipeline(config) if map_session is None else LoopClosurePipeline.load(map_session, config)
     with pipeline, stop.signals_caught() if stop is not None else nullcontext():
+        if T_map_first is not None:
+            pipeline.set_initial_pose(T_map_first)
         run = replay(pipeline, clouds, total=total, stop=stop)
         if save_session is not None and len(run.stamps):
             pipeline.save(save_session)
@@ -132,6 +139,19 @@ def run_replay(
     if failure is not None:
         raise CommandError(f"--reference {reference}: {failure}. The replay's outputs are in {out}/, without the evaluation")
     return summary
+
+
+def _initial_pose(text: str) -> np.ndarray:
+    """(4, 4) T_map_sensor from "x,y,z,yaw_deg" (m, m, m, deg about the map's z axis)."""
+    import numpy as np
+
+    from salsa_core.geometry import make_transform, yaw_matrix
+
+    try:
+        x, y, z, yaw_deg = (float(value) for value in text.split(","))
+    except ValueError:
+        raise CommandError(f"--initial-pose {text!r}: give four comma-separated numbers x,y,z,yaw_deg (m, m, m, deg), e.g. 12.5,-3,0,90") from None
+    return make_transform(yaw_matrix(np.radians(yaw_deg)), [x, y, z])
 
 
 def _aligned_reference_xyz(run, reference_poses):

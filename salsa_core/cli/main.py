@@ -85,6 +85,10 @@ def replay(
     save_session: Optional[Path] = typer.Option(
         None, help="write the session after the replay: every keyframe, the loaded map's too (the node's map_file loads it)"
     ),
+    initial_pose: Optional[str] = typer.Option(
+        None, help="x,y,z,yaw_deg (m, m, m, deg): where the first scan lies in --map's frame; loops to the map are checked against it "
+        "until the first one joins the drive, as the node's /initialpose does"
+    ),
 ) -> None:
     """Run the loop-closure pipeline over a bag as fast as it goes and write every result.
 
@@ -100,7 +104,7 @@ def replay(
     stop = StopRequest(on_signal=REPLAY_STOPS)
     summary = _guard(lambda: run_replay(
         bag, out, topic, reference, config, descriptor, stamp_reference, stop,
-        map_session=map_session, map_reference=map_reference, save_session=save_session,
+        map_session=map_session, map_reference=map_reference, save_session=save_session, initial_pose=initial_pose,
     ))
     if summary is not None:
         print_summary(summary, out)
