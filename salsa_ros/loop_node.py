@@ -5,9 +5,10 @@ cloud to the odometry thread (``salsa_ros.scan_worker``; at most ``qos_depth`` s
 is dropped and counted beyond that), which decodes it, runs odometry (the pipeline's keyframe work
 runs on its worker, parameter ``worker``) and publishes odometry and TF. Services ``~/save_session``, ``~/save_map``
 (the loop-corrected map cloud to ``map_pcd_file`` and the latched ``~/map``) and ``~/reset`` (std_srvs/Trigger), the diagnostics
-timer and the map timer (``~/path`` and ``~/loop_closures`` once the worker has optimised a new
-keyframe or decided a loop, at most once per ``map_publish_period_s``) run in their own callback group, so they answer while a scan is being
-processed.
+timer, the map timer (``~/path`` and ``~/loop_closures`` once the worker has optimised a new
+keyframe or decided a loop, at most once per ``map_publish_period_s``) and the ``initialpose`` subscription
+(geometry_msgs/PoseWithCovarianceStamped: where the sensor is in a loaded map) run in their own callback group,
+so they answer while a scan is being processed.
 
 Run: ``loop_node --ros-args --params-file config/loop_node.yaml`` (or ``ros2 run salsa_ros loop_node``).
 """
@@ -27,6 +28,7 @@ from typing import Protocol
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry, Path as PathMsg
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import MultiThreadedExecutor
@@ -46,7 +48,9 @@ from salsa_core.types import LoopDecision, PointCloud, ScanResult
 from salsa_ros.dds_profile import use_large_data_profile
 from salsa_ros.diagnostics import DiagnosticsReporter, LatencyWindow
 from salsa_ros.input_gate import Admitted, InputGate, Skipped, SkipReason
-from salsa_ros.messages import LoopEdge, cloud_msg, loop_line_markers, marker_array_msg, odometry_msg, path_msg, time_msg, transform_stamped
+from salsa_ros.messages import (
+    LoopEdge, cloud_msg, loop_line_markers, marker_array_msg, odometry_msg, path_msg, pose_matrix, time_msg, transform_stamped,
+)
 from salsa_ros.node_config import NodeConfig
 from salsa_ros.node_parameters import NodeParameters
 from salsa_ros.ros_logging import RosLogHandler, forward_python_logging, uninstall
@@ -74,6 +78,7 @@ class Pipeline(Protocol):
     def keyframe_stamps(self) -> dict[int, float]: ...
 
     def map_cloud(self, voxel_size_m: float) -> np.ndarray: ...
+    def set_initial_pose(self, T_map_sensor: np.ndarray) -> None: ...
     def drain_decisions(self) -> tuple[LoopDecision, ...]: ...
     def stats(self) -> PipelineStats: ...
     def flush(self) -> None: ...
@@ -113,6 +118,7 @@ class LoopNode(Node):
         self._pipeline_factory = pipeline_factory
         self._pipeline_lock = threading.Lock()
         self._pipeline = pipeline_factory(self._config.pipeline, settings.map_file or None)
+        self._pipeline_map_file = settings.map_file  # the session the current pipeline loaded ('' = none)
         self._closed = False
         self._gate = InputGate(settings.max_points)
         self._warnings = Throttle(settings.warn_throttle_s)
@@ -150,6 +156,7 @@ class LoopNode(Node):
         self.create_timer(settings.diagnostics_period_s, self._publish_diagnostics, callback_group=service_group)
         self._scan_worker = ScanWorker(self._handle_scan, settings.qos_depth)
         self.create_subscription(PointCloud2, input_topic, self._on_cloud, cloud_qos, callback_group=scan_group)
+        self.create_subscription(PoseWithCovarianceStamped, "initialpose", self._on_initial_pose, OUTPUT_QOS_DEPTH, callback_group=service_group)
         self.get_logger().info(
             f"listening on {input_topic} ({settings.qos_reliability}, depth "
             f"{settings.qos_depth}); descriptor {self._config.pipeline.descriptor}; TF backend {self._tf.backend}"
@@ -364,6 +371,29 @@ class LoopNode(Node):
         self.get_logger().info(response.message)
         return response
 
+    def _on_initial_pose(self, msg: PoseWithCovarianceStamped) -> None:
+        """``initialpose`` (RViz's "2D Pose Estimate"): where the sensor is now in the loaded map. Until a
+        loop joins the live session to the map, its loops to the map are checked against it; the
+        covariance is not used (``icp_gates.max_correction_m`` / ``_deg`` are the tolerances)."""
+        settings = self._config.node
+        frame = msg.header.frame_id.lstrip("/")
+        if not self._pipeline_map_file:
+            self.get_logger().warning("ignored an initial pose: no map_file is loaded, and it places the live session in a loaded map")
+            return
+        if frame and frame != settings.map_frame:
+            self.get_logger().warning(f"ignored an initial pose in frame {frame!r}: give it in map_frame {settings.map_frame!r}")
+            return
+        try:
+            T_map_sensor = pose_matrix(msg.pose.pose)
+            self._pipeline.set_initial_pose(T_map_sensor)
+        except (ValueError, KeyframeWorkerError) as error:
+            self.get_logger().warning(f"ignored an initial pose: {error}")
+            return
+        x, y, z = T_map_sensor[:3, 3]
+        self.get_logger().info(
+            f"initial pose ({x:.2f}, {y:.2f}, {z:.2f}) m in {settings.map_frame}: loops to the map are checked against it until one joins the drive"
+        )
+
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         settings = self._config.node
         try:  # made and closed outside the pipeline lock, so that odometry waits only for the swap
@@ -374,6 +404,7 @@ class LoopNode(Node):
             return response
         with self._pipeline_lock:
             previous, self._pipeline = self._pipeline, pipeline
+            self._pipeline_map_file = settings.map_file
             self._gate.reset()
             with self._loops_lock:
                 self._keyframe_t0.clear()

@@ -21,7 +21,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from salsa_core.io.markers import LineMarker
 from salsa_core.io.pointcloud2 import CloudMessage, PointCloud2Classes, encode_pointcloud2, to_pointcloud2
 from salsa_core.io.stamps import RosTime
-from salsa_core.io.trajectory import pose_to_xyzquat, poses_to_xyzquat
+from salsa_core.io.trajectory import pose_from_xyzquat, pose_to_xyzquat, poses_to_xyzquat
 from salsa_core.types import PointCloud
 
 RCLPY_CLOUD_CLASSES = PointCloud2Classes(PointCloud2, PointField, Header, Time, data=lambda b: array.array("B", b))
@@ -48,6 +48,16 @@ def cloud_msg(cloud: PointCloud | CloudMessage) -> PointCloud2:
 def pose_msg(T: np.ndarray) -> Pose:
     """geometry_msgs/Pose of a (4, 4) transform (translation in metres)."""
     return _pose_of_row(pose_to_xyzquat(T))
+
+
+def pose_matrix(pose: Pose) -> np.ndarray:
+    """(4, 4) float64 transform of a geometry_msgs/Pose, its quaternion normalised.
+
+    Raises:
+        salsa_core.io.trajectory.TrajectoryError (a ValueError): a non-finite value or a zero quaternion.
+    """
+    p, q = pose.position, pose.orientation
+    return pose_from_xyzquat(np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w], dtype=np.float64))
 
 
 def _pose_of_row(xyzquat: np.ndarray) -> Pose:

@@ -179,14 +179,16 @@ def test_every_rviz_topic_is_the_nodes_with_a_matching_qos():
         node = LoopNode(pipeline_factory=IdlePipeline, context=context, cli_args=["--ros-args", "-r", "/points:=/velodyne_points"])
         try:
             published = {p.topic_name: p.qos_profile for p in node.publishers}
-            (subscription,) = node.subscriptions
-            subscribed = subscription.topic_name
+            subscribed = {s.topic_name for s in node.subscriptions}
         finally:
             node.close()
             node.destroy_node()
     finally:
         rclpy.shutdown(context=context)
-    assert subscribed == "/velodyne_points", "the launch file's remapping must reach the subscription"
+    assert subscribed == {"/velodyne_points", "/initialpose"}, "the launch file's remapping must reach the cloud subscription"
+    view = yaml.safe_load(RVIZ_FILE.read_text())
+    (tool,) = [t for t in view["Visualization Manager"]["Tools"] if t["Class"] == "rviz_default_plugins/SetInitialPose"]
+    assert tool["Topic"]["Value"] in subscribed, "RViz's 2D Pose Estimate reaches the node"
     topics = _rviz_topics()
     assert NodeConfig().input_topic in topics
     shown = {topic: block for topic, block in topics.items() if topic != NodeConfig().input_topic}
@@ -198,3 +200,4 @@ def test_every_rviz_topic_is_the_nodes_with_a_matching_qos():
             assert qos.reliability == ReliabilityPolicy.RELIABLE, f"{topic}: RViz would receive nothing"
         latched = qos.durability == DurabilityPolicy.TRANSIENT_LOCAL
         assert (block["Durability Policy"] == "Transient Local") == latched, f"{topic}: RViz would miss the last message or receive nothing"
+

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from salsa_core.geometry import make_transform
+from salsa_core.geometry import make_transform, yaw_matrix
 from salsa_core.io.pcd import read_pcd
 from salsa_core.io.pointcloud2 import decode_pointcloud2
 from salsa_core.keyframe_runner import KeyframeWorkerError
@@ -58,6 +58,8 @@ class FakePipeline:
         self.closed = False
         self.worker_dead = False  # tests set it: the keyframe worker process died
         self.map_voxels: list[float] = []
+        self.initial_poses: list[np.ndarray] = []
+        self.joined = False  # tests set it: a loop has tied the live session to the map
         FakePipeline.instances.append(self)
 
     def process_scan(self, points, times, stamp):
@@ -98,6 +100,11 @@ class FakePipeline:
         self._check_worker()
         self.map_voxels.append(voxel_size_m)
         return np.array([T[:3, 3] for _, T in sorted(self.corrected_keyframe_poses().items())], dtype=np.float32).reshape(-1, 3)
+
+    def set_initial_pose(self, T_map_sensor):
+        if self.joined:
+            raise ValueError("session 0 is already tied to the map frame (by the graph's first prior or a loop)")
+        self.initial_poses.append(T_map_sensor)
 
     def drain_decisions(self):
         """Decisions the 'worker' finished after the last scan (tests append to ``late``)."""
@@ -529,3 +536,43 @@ def test_without_a_map_cloud_period_only_save_map_builds_the_map(running):
     assert probe.wait_for(lambda: len(probe.odometry) == 3, 5.0)
     time.sleep(0.3)
     assert FakePipeline.instances[-1].map_voxels == [] and not probe.map_clouds
+
+
+def _initial_pose(frame_id: str, x: float, y: float, yaw_rad: float, qw: float | None = None):
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+
+    msg = PoseWithCovarianceStamped()
+    msg.header.frame_id = frame_id
+    msg.pose.pose.position.x, msg.pose.pose.position.y = x, y
+    msg.pose.pose.orientation.z = float(np.sin(yaw_rad / 2.0))
+    msg.pose.pose.orientation.w = float(np.cos(yaw_rad / 2.0)) if qw is None else qw
+    return msg
+
+
+@pytest.fixture
+def running_with_a_loaded_map(tmp_path: Path, monkeypatch):
+    yield from _running(tmp_path, monkeypatch, ["-p", f"map_file:={tmp_path / 'site.salsa'}"])
+
+
+def test_an_initial_pose_in_the_map_frame_goes_to_a_pipeline_with_a_loaded_map(running_with_a_loaded_map):
+    node, probe, _ = running_with_a_loaded_map
+    assert probe.wait_for(lambda: probe.node.count_subscribers("/initialpose") > 0, 5.0), "RViz's 2D Pose Estimate topic"
+    pipeline = FakePipeline.instances[-1]
+    node._on_initial_pose(_initial_pose("map", 12.5, -3.0, np.pi / 2))
+    (T,) = pipeline.initial_poses
+    np.testing.assert_allclose(T, make_transform(yaw_matrix(np.pi / 2), [12.5, -3.0, 0.0]), atol=1e-12)
+    node._on_initial_pose(_initial_pose("/map", 1.0, 0.0, 0.0))  # a leading slash is tolerated
+    assert len(pipeline.initial_poses) == 2
+    node._on_initial_pose(_initial_pose("odom", 1.0, 0.0, 0.0))  # another frame: ignored
+    node._on_initial_pose(_initial_pose("map", 1.0, 0.0, 0.0, qw=0.0))  # no rotation: ignored
+    pipeline.joined = True
+    node._on_initial_pose(_initial_pose("map", 1.0, 0.0, 0.0))  # the pipeline refuses: ignored, the node goes on
+    assert len(pipeline.initial_poses) == 2
+    probe.publish(cloud_msg(_cloud(0)))
+    assert probe.wait_for(lambda: len(probe.odometry) == 1, 5.0)
+
+
+def test_an_initial_pose_without_a_loaded_map_is_ignored(running):
+    node, _, _ = running
+    node._on_initial_pose(_initial_pose("map", 1.0, 0.0, 0.0))
+    assert FakePipeline.instances[-1].initial_poses == []
