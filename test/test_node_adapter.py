@@ -427,7 +427,7 @@ def test_subscription_follows_the_topic_and_qos_parameters():
             LoopNode(pipeline_factory=FakePipeline, context=context, node_name=f"qos_{k}", cli_args=["--ros-args", *args] if args else None)
             for k, args in enumerate([(), ("-p", "qos_reliability:=reliable", "-p", "input_topic:=/velodyne_points", "-p", "qos_depth:=7")])
         ]
-        (default,), (reliable,) = (node.subscriptions for node in nodes)
+        (default,), (reliable,) = ([s for s in node.subscriptions if s.topic_name != "/initialpose"] for node in nodes)
         assert default.topic_name == "/points" and default.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
         assert reliable.topic_name == "/velodyne_points" and reliable.qos_profile.reliability == ReliabilityPolicy.RELIABLE
         assert reliable.qos_profile.depth == 7
