@@ -155,8 +155,9 @@ def _initial_pose(text: str) -> np.ndarray:
 
 
 def _aligned_reference_xyz(run, reference_poses):
-    """Reference positions (K, 3) expressed in the odometry frame of the run's first scan, for the
-    plot (the reference's world frame differs from the odometry frame by the first pose)."""
+    """Reference positions (K, 3) for the plot, placed at the run's first scan: in its odometry frame,
+    or, once the drive has closed loops to a loaded map, in the map frame through the first scan's
+    corrected pose (the reference's world frame differs from either by the first pose)."""
     from salsa_core.eval.trajectory import associate
     from salsa_core.geometry import invert_transform
     from salsa_core.io.trajectory import pose_arrays
@@ -165,8 +166,9 @@ def _aligned_reference_xyz(run, reference_poses):
     pairs = associate(reference.stamps, run.stamps[:1], 0.05)
     if pairs.reference_indices.size == 0:
         return None
-    T_odom_world = run.T_odom_sensor[0] @ invert_transform(reference.poses[pairs.reference_indices[0]])
-    return (T_odom_world[:3, :3] @ reference.poses[:, :3, 3].T).T + T_odom_world[:3, 3]
+    T_first = run.corrected_trajectory()[0] if run.loops_to_map else run.T_odom_sensor[0]
+    T_frame_world = T_first @ invert_transform(reference.poses[pairs.reference_indices[0]])
+    return (T_frame_world[:3, :3] @ reference.poses[:, :3, 3].T).T + T_frame_world[:3, 3]
 
 
 def print_summary(summary: dict, out: Path) -> None:
