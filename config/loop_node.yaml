@@ -22,6 +22,7 @@
     diagnostics_period_s: 1.0
     map_publish_period_s: 1.0
     warn_throttle_s: 5.0
+    initial_pose: ''
     descriptor: scan_context
     worker: process
     queue_size: 4

@@ -74,6 +74,23 @@ def rotation_angle(T_or_R: np.ndarray) -> float:
     return float(np.arccos(cos_angle))
 
 
+def planar_pose(text: str) -> np.ndarray:
+    """(4, 4) float64 pose from ``"x,y,z,yaw_deg"`` (m, m, m, and deg about the z axis), as an
+    operator gives a start pose.
+
+    Raises:
+        ValueError: not four comma-separated finite numbers (the message shows the form).
+    """
+    try:
+        values = [float(value) for value in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 4 or not np.all(np.isfinite(values)):
+        raise ValueError(f"{text!r} is not a pose: give four comma-separated numbers x,y,z,yaw_deg (m, m, m, deg), e.g. 12.5,-3,0,90")
+    x, y, z, yaw_deg = values
+    return make_transform(yaw_matrix(np.radians(yaw_deg)), [x, y, z])
+
+
 def as_transform(T: np.ndarray, name: str = "transform") -> np.ndarray:
     """Validate a rigid transform and return it as a new (4, 4) float64 array.
 

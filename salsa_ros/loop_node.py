@@ -162,6 +162,7 @@ class LoopNode(Node):
             f"{settings.qos_depth}); descriptor {self._config.pipeline.descriptor}; TF backend {self._tf.backend}"
             + (f"; loaded session {settings.map_file}" if settings.map_file else "")
         )
+        self._apply_configured_initial_pose()
 
     def _resolved_input_topic(self, topic: str) -> str:
         """``topic`` resolved against the node's namespace and remappings.
@@ -371,28 +372,43 @@ class LoopNode(Node):
         self.get_logger().info(response.message)
         return response
 
+    def _apply_configured_initial_pose(self) -> None:
+        """The ``initial_pose`` parameter, to a pipeline that has just loaded ``map_file``."""
+        T_map_sensor = self._config.node.T_map_sensor_initial
+        if T_map_sensor is not None:
+            self._set_initial_pose(T_map_sensor, "the initial_pose parameter")
+
+    def _set_initial_pose(self, T_map_sensor: np.ndarray, source: str) -> None:
+        """Hand ``T_map_sensor`` (4, 4, map frame) to the pipeline, or say why not."""
+        settings = self._config.node
+        if not self._pipeline_map_file:
+            self.get_logger().warning(f"ignored {source}: no map_file is loaded, and it places the live session in a loaded map")
+            return
+        try:
+            self._pipeline.set_initial_pose(T_map_sensor)
+        except (ValueError, KeyframeWorkerError) as error:
+            self.get_logger().warning(f"ignored {source}: {error}")
+            return
+        x, y, z = T_map_sensor[:3, 3]
+        self.get_logger().info(
+            f"{source}: ({x:.2f}, {y:.2f}, {z:.2f}) m in {settings.map_frame}; loops to the map are checked against it until one joins the drive"
+        )
+
     def _on_initial_pose(self, msg: PoseWithCovarianceStamped) -> None:
         """``initialpose`` (RViz's "2D Pose Estimate"): where the sensor is now in the loaded map. Until a
         loop joins the live session to the map, its loops to the map are checked against it; the
         covariance is not used (``icp_gates.max_correction_m`` / ``_deg`` are the tolerances)."""
         settings = self._config.node
         frame = msg.header.frame_id.lstrip("/")
-        if not self._pipeline_map_file:
-            self.get_logger().warning("ignored an initial pose: no map_file is loaded, and it places the live session in a loaded map")
-            return
         if frame and frame != settings.map_frame:
             self.get_logger().warning(f"ignored an initial pose in frame {frame!r}: give it in map_frame {settings.map_frame!r}")
             return
         try:
             T_map_sensor = pose_matrix(msg.pose.pose)
-            self._pipeline.set_initial_pose(T_map_sensor)
-        except (ValueError, KeyframeWorkerError) as error:
+        except ValueError as error:
             self.get_logger().warning(f"ignored an initial pose: {error}")
             return
-        x, y, z = T_map_sensor[:3, 3]
-        self.get_logger().info(
-            f"initial pose ({x:.2f}, {y:.2f}, {z:.2f}) m in {settings.map_frame}: loops to the map are checked against it until one joins the drive"
-        )
+        self._set_initial_pose(T_map_sensor, "an initial pose on initialpose")
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         settings = self._config.node
@@ -411,6 +427,7 @@ class LoopNode(Node):
                 self._edges = []
             self._map_cloud_keyframes = 0
         previous.close()
+        self._apply_configured_initial_pose()
         try:
             self._publish_map()
         except KeyframeWorkerError as error:

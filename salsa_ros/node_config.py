@@ -8,9 +8,11 @@ from __future__ import annotations
 
 from typing import Literal
 
+import numpy as np
 from pydantic import Field, model_validator
 
 from salsa_core.config.base import Section
+from salsa_core.geometry import planar_pose
 from salsa_core.map_cloud import MAP_VOXEL_SIZE_M
 
 
@@ -53,6 +55,10 @@ class NodeConfig(Section):
         description="~/path and ~/loop_closures are republished at most once per this period when the keyframe worker changed them (s); 0 = at every change (checked every 0.1 s)",
     )
     warn_throttle_s: float = Field(5.0, ge=0.0, le=3600.0, description="at most one warning per skip reason per this period (s)")
+    initial_pose: str = Field(
+        "", description="x,y,z,yaw_deg (m, m, m, deg): where the sensor starts in the map_file's map frame, applied at start and at "
+        "each ~/reset as an /initialpose message is (a robot that starts at its dock); empty = none",
+    )
 
     @model_validator(mode="after")
     def _distinct_frames(self) -> NodeConfig:
@@ -63,3 +69,17 @@ class NodeConfig(Section):
         if self.map_frame == self.odom_frame or self.sensor_frame in (self.map_frame, self.odom_frame):
             raise ValueError(f"map_frame, odom_frame and sensor_frame must differ (REP-105), got {frames}")
         return self
+
+    @model_validator(mode="after")
+    def _initial_pose_parses(self) -> NodeConfig:
+        if self.initial_pose:
+            try:
+                planar_pose(self.initial_pose)
+            except ValueError as error:
+                raise ValueError(f"initial_pose {error}") from None
+        return self
+
+    @property
+    def T_map_sensor_initial(self) -> np.ndarray | None:
+        """(4, 4) ``initial_pose`` as a transform, or None when it is empty."""
+        return planar_pose(self.initial_pose) if self.initial_pose else None

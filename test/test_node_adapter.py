@@ -576,3 +576,17 @@ def test_an_initial_pose_without_a_loaded_map_is_ignored(running):
     node, _, _ = running
     node._on_initial_pose(_initial_pose("map", 1.0, 0.0, 0.0))
     assert FakePipeline.instances[-1].initial_poses == []
+
+
+def test_the_initial_pose_parameter_goes_to_a_pipeline_with_a_loaded_map_at_start_and_at_reset(tmp_path: Path, monkeypatch):
+    runs = _running(tmp_path, monkeypatch, ["-p", f"map_file:={tmp_path / 'site.salsa'}", "-p", "initial_pose:=12.5,-3,0.5,90"])
+    _, probe, _ = next(runs)
+    try:
+        expected = make_transform(yaw_matrix(np.pi / 2), [12.5, -3.0, 0.5])
+        (at_start,) = FakePipeline.instances[-1].initial_poses
+        np.testing.assert_allclose(at_start, expected, atol=1e-12)
+        assert probe.call("reset").success
+        (after_reset,) = FakePipeline.instances[-1].initial_poses
+        np.testing.assert_allclose(after_reset, expected, atol=1e-12)
+    finally:
+        next(runs, None)

@@ -141,17 +141,14 @@ def run_replay(
     return summary
 
 
-def _initial_pose(text: str) -> np.ndarray:
-    """(4, 4) T_map_sensor from "x,y,z,yaw_deg" (m, m, m, deg about the map's z axis)."""
-    import numpy as np
-
-    from salsa_core.geometry import make_transform, yaw_matrix
+def _initial_pose(text: str):
+    """(4, 4) T_map_sensor from --initial-pose "x,y,z,yaw_deg" (salsa_core.geometry.planar_pose)."""
+    from salsa_core.geometry import planar_pose
 
     try:
-        x, y, z, yaw_deg = (float(value) for value in text.split(","))
-    except ValueError:
-        raise CommandError(f"--initial-pose {text!r}: give four comma-separated numbers x,y,z,yaw_deg (m, m, m, deg), e.g. 12.5,-3,0,90") from None
-    return make_transform(yaw_matrix(np.radians(yaw_deg)), [x, y, z])
+        return planar_pose(text)
+    except ValueError as error:
+        raise CommandError(f"--initial-pose {error}") from None
 
 
 def _aligned_reference_xyz(run, reference_poses):
