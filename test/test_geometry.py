@@ -8,6 +8,7 @@ from salsa_core.geometry import (
     as_transform,
     invert_transform,
     make_transform,
+    planar_pose,
     rotation_angle,
     transform_points,
     voxel_downsample,
@@ -130,3 +131,12 @@ def test_voxel_downsample_edge_cases():
         voxel_downsample(np.array([[1e6, 0.0, 0.0]]), 0.1)
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
         voxel_downsample(np.zeros((4, 2)), 0.5)
+
+
+def test_planar_pose_reads_x_y_z_and_yaw_in_degrees_and_refuses_anything_else():
+    T = planar_pose("12.5, -3, 0.5, 90")
+    np.testing.assert_allclose(T[:3, 3], [12.5, -3.0, 0.5])
+    assert yaw_angle(T) == pytest.approx(np.pi / 2)
+    for text in ("1,2,90", "1,2,3,4,5", "a,b,c,d", "1,2,3,nan", ""):
+        with pytest.raises(ValueError, match="four comma-separated numbers"):
+            planar_pose(text)
