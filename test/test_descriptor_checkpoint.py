@@ -15,7 +15,7 @@ from salsa_core.descriptor.checkpoint import (
 )
 from salsa_core.descriptor.extractor import DescriptorExtractor
 from salsa_core.descriptor.model import SalsaModelConfig, VoxelBatch, build_model
-from salsa_core.descriptor.preprocess import voxelize
+from salsa_core.descriptor.preprocess import EmptyCloudError, voxelize
 
 SMALL = SalsaModelConfig(channels=(16, 32), head_dim=8, block_reps=1, num_tokens=32, mixer_tokens=8, pca_dim=16)
 
@@ -125,3 +125,32 @@ def test_extractor_uses_the_configured_checkpoint(tmp_path):
     with torch.inference_mode():
         expected = model(VoxelBatch.from_clouds([voxelize(_scan(1))])).global_descriptor[0].numpy()
     np.testing.assert_allclose(descriptor.global_descriptor, expected, rtol=1e-6, atol=1e-7)
+
+
+def test_a_scan_emptied_by_the_checkpoints_crop_says_so_and_how_to_change_it(tmp_path):
+    """The message named only the ground height and sent the user to salsa.ground_height_m, which
+    the checkpoint's recorded preprocessing overrides; here the crop radius emptied the scan."""
+    model = build_model(SMALL, seed=2).eval()
+    recorded = {"voxel_size_m": 0.5, "ground_height_m": -1.5, "crop_radius_m": 20.0, "max_voxels": None}
+    path = save_checkpoint(tmp_path / "model.pt", model, CheckpointMetadata(trained_on="toy", preprocess=recorded))
+    far = np.array([[30.0, 0.0, 0.5], [0.0, -25.0, 1.0]], dtype=np.float32)
+    with pytest.raises(EmptyCloudError) as error:
+        DescriptorExtractor(path).compute(far)
+    message = str(error.value)
+    assert "20 m" in message and "-1.5 m" in message
+    assert "salsa.preprocess_from_checkpoint" in message
+    with pytest.raises(EmptyCloudError) as error:
+        DescriptorExtractor(SalsaConfig(checkpoint=str(path), preprocess_from_checkpoint=False, crop_radius_m=10.0)).compute(far)
+    message = str(error.value)
+    assert "10 m" in message and "salsa.crop_radius_m" in message and "preprocess_from_checkpoint" not in message
+
+
+@pytest.mark.parametrize("missing", ["state_dict", "model_config"])
+def test_a_checkpoint_without_its_weights_or_config_is_refused_by_name(tmp_path, missing):
+    """A salsa-model dict without its state_dict or model_config failed with a bare KeyError."""
+    path = save_checkpoint(tmp_path / "model.pt", build_model(SMALL), CheckpointMetadata())
+    payload = torch.load(path, weights_only=True)
+    del payload[missing]
+    torch.save(payload, path)
+    with pytest.raises(CheckpointError, match=missing):
+        load_checkpoint(path)

@@ -163,6 +163,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     if not isinstance(payload, dict):
         raise CheckpointError(f"{path} is not a SALSA checkpoint (a {type(payload).__name__}, not a dict)")
     if payload.get("format") == TRAIN_STATE_FORMAT:
+        _require_entries(payload, ("model_state", "model_config"), path)
         state_dict, config_data, metadata_data = payload["model_state"], payload["model_config"], payload.get("metadata", {})
         sequences = ", ".join(f"{entry.get('name')} ({entry.get('scans')} scans)" for entry in metadata_data.get("data", []))
         metadata_data = {
@@ -174,6 +175,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     elif payload.get("format") == CHECKPOINT_FORMAT:
         if payload.get("version") != CHECKPOINT_VERSION:
             raise CheckpointError(f"{path} has checkpoint version {payload.get('version')}; this code reads {CHECKPOINT_VERSION}")
+        _require_entries(payload, ("state_dict", "model_config"), path)
         state_dict, config_data, metadata_data = payload["state_dict"], payload["model_config"], payload.get("metadata", {})
     else:
         raise CheckpointError(
@@ -188,3 +190,13 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     load_weights(model, state_dict, str(path))
     model.to(map_location).eval()
     return LoadedCheckpoint(model=model, metadata=CheckpointMetadata.from_dict(metadata_data), path=path)
+
+
+def _require_entries(payload: Mapping[str, Any], names: tuple[str, ...], path: Path) -> None:
+    """Raise CheckpointError naming the entries of ``names`` that ``payload`` lacks."""
+    missing = [name for name in names if name not in payload]
+    if missing:
+        raise CheckpointError(
+            f"{path} is a {payload.get('format')} file without its {', '.join(missing)}; it is incomplete: "
+            "write it again (salsa export-weights, or salsa train for a training state)"
+        )

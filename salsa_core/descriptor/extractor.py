@@ -82,6 +82,7 @@ class DescriptorExtractor:
         """The ground height, crop radius and voxel cap in use: the checkpoint's training values
         when ``config.preprocess_from_checkpoint`` is set and the checkpoint records them, else
         the config's."""
+        self._preprocessing_from_checkpoint = bool(recorded)
         model_voxel = self.model.config.voxel_size_m
         if abs(model_voxel - config.voxel_size_m) > 1e-9:
             raise ValueError(
@@ -165,10 +166,7 @@ class DescriptorExtractor:
         clouds = [self.preprocess(points) for points in scans]
         empty = [index for index, cloud in enumerate(clouds) if len(cloud) == 0]
         if empty:
-            raise EmptyCloudError(
-                f"scans {empty} have no point left for SALSA after removing zero, non-finite and ground points "
-                f"(z < {self.preprocessing.ground_height_m} m); check the sensor frame and salsa.ground_height_m"
-            )
+            raise EmptyCloudError(f"scans {empty} have no point left for SALSA after {self._removal_summary()}")
         turned_clouds = [self.preprocess(_turned(points, yaw)) for points in scans for yaw in turns]
         output = self.describe(clouds + turned_clouds)
         global_descriptors = output.global_descriptor.float().cpu().numpy()
@@ -189,6 +187,23 @@ class DescriptorExtractor:
             )
             for index in range(len(clouds))
         ]
+
+    def _removal_summary(self) -> str:
+        """What preprocessing removes and where those values come from, for EmptyCloudError."""
+        used = self.preprocessing
+        removed = ["zero and non-finite points"]
+        if used.ground_height_m is not None:
+            removed.append(f"points below z = {used.ground_height_m:g} m")
+        if used.crop_radius_m is not None:
+            removed.append(f"points farther than {used.crop_radius_m:g} m")
+        if self._preprocessing_from_checkpoint:
+            source = (
+                "the checkpoint's training values; salsa.preprocess_from_checkpoint: false uses salsa.ground_height_m "
+                "and salsa.crop_radius_m instead"
+            )
+        else:
+            source = "salsa.ground_height_m and salsa.crop_radius_m"
+        return f"removing {', '.join(removed)} ({source}); check that the points are x, y, z in metres in the sensor frame, z up"
 
 
 def _turned(points: np.ndarray, yaw_rad: float) -> np.ndarray:
