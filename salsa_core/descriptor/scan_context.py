@@ -1,4 +1,4 @@
-"""Scan Context (Kim & Kosecka, IROS 2018): the baseline place descriptor.
+"""Scan Context (G. Kim & A. Kim, IROS 2018): the baseline place descriptor.
 
 A scan is binned on a polar grid in the sensor's x-y plane (rings by horizontal range, sectors
 by azimuth) and each bin keeps the highest point above the ground. Two scans are compared by the
