@@ -44,13 +44,44 @@ WORKER = textwrap.dedent(
 )
 
 
-def _config(tmp_path, mining_batch_size=16, batch_size=4):
+# a model with buffers (BatchNorm: a DDP forward broadcasts them) and a frame without a voxel
+# after preprocessing (sunk below the ground), so that some steps have a usable share on one
+# process only
+BUFFERED_WORKER = textwrap.dedent(
+    """
+    import json, os, sys
+    import numpy as np
+    import torch
+    from torch import nn
+    from salsa_core.config.train import TrainConfig
+    from salsa_core.train.datasets import ArraySequence, TrainingSet
+    from salsa_core.train.toy import PointMlpModel, toy_sequence
+    from salsa_core.train.trainer import train
+
+    class BufferedModel(PointMlpModel):
+        def __init__(self):
+            super().__init__()
+            self.local = nn.Sequential(nn.Linear(4, 32), nn.BatchNorm1d(32), nn.ReLU(), nn.Linear(32, 8))
+
+    config = TrainConfig.model_validate(json.loads(open(sys.argv[1]).read()))
+    torch.manual_seed(0)
+    toy = toy_sequence(0)
+    clouds = [toy.load(i) for i in range(len(toy))]
+    clouds[3] = clouds[3] - np.array([0.0, 0.0, 50.0], dtype=np.float32)
+    holey = ArraySequence("holey", "holey", clouds, toy.poses, toy.stamps)
+    result = train(config, TrainingSet([holey, toy_sequence(1)]), sys.argv[2], model=BufferedModel())
+    open(f"{sys.argv[2]}/trained{os.environ.get('RANK', '0')}.txt", "w").write(str(result.trained_steps))
+    """
+)
+
+
+def _config(tmp_path, mining_batch_size=16, batch_size=4, ground_height_m=None):
     config = TrainConfig.model_validate(
         {
             "seed": 3,
             "progress": False,
             "num_threads": 1,
-            "preprocess": {"ground_height_m": None},
+            "preprocess": {"ground_height_m": ground_height_m},
             # every query kept (margin 4 on unit vectors): batches of 4, 4, 2 split evenly over 2 processes
             "triplets": {
                 "positive_radius_m": 3.0, "negative_radius_m": 8.0, "queries_per_subset": 10, "negatives_per_subset": 8, "mining_margin": 4.0,
@@ -67,11 +98,18 @@ def _config(tmp_path, mining_batch_size=16, batch_size=4):
     return path
 
 
-def _run(command, tmp_path):
+def _run(command, tmp_path, timeout_s=300):
     # torchrun keeps a log folder per run under the temporary directory and never removes it
     env = {**os.environ, "TMPDIR": str(tmp_path)}
-    completed = subprocess.run(command, capture_output=True, text=True, timeout=300, cwd=tmp_path, env=env)
-    assert completed.returncode == 0, completed.stdout[-3000:] + completed.stderr[-3000:]
+    with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path, env=env) as process:
+        try:
+            stdout, stderr = process.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            # torchrun passes a SIGTERM on to its workers (a SIGKILL would leave them running)
+            process.terminate()
+            process.communicate(timeout=60)
+            pytest.fail(f"{command[-3:]} did not finish within {timeout_s} s")
+    assert process.returncode == 0, stdout[-3000:] + stderr[-3000:]
 
 
 def _ddp_and_single(tmp_path, config):
@@ -96,6 +134,17 @@ def test_torchrun_two_cpu_processes_weigh_an_uneven_split_as_one_process(tmp_pat
             assert float(ours[column]) == pytest.approx(float(reference[column]), rel=1e-4), (ours["step"], column)
     for name, value in ddp.items():
         torch.testing.assert_close(value, single[name], rtol=0, atol=1e-3, msg=f"DDP and single-process differ on {name}")
+
+
+def test_torchrun_two_cpu_processes_skip_together_a_share_without_a_voxel(tmp_path):
+    # batches of 2: one triplet per process, and the triplets of frame 3 have a cloud without a voxel
+    script = tmp_path / "buffered_worker.py"
+    script.write_text(BUFFERED_WORKER)
+    config = _config(tmp_path, batch_size=2, ground_height_m=-5.0)
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script), str(config)]
+    _run([*torchrun, str(tmp_path / "ddp")], tmp_path, timeout_s=120)  # before, it hung in the first such step
+    trained = {(tmp_path / "ddp" / f"trained{rank}.txt").read_text() for rank in (0, 1)}
+    assert len(trained) == 1 and 0 < int(trained.pop()) < load_train_state(tmp_path / "ddp" / "checkpoints" / "final.pt").progress.step
 
 
 def test_torchrun_two_cpu_processes_match_one_process(tmp_path):

@@ -157,6 +157,36 @@ def draw_views(triplet: Triplet, num_views: int, rng: np.random.Generator) -> tu
     return query, positive, negative
 
 
+CachedPick = tuple[tuple[int, int], tuple[int, int], tuple[int, int]]
+"""A triplet's clouds as cached ``(view, frame)`` of its query, positive and negative."""
+
+
+def draw_cached_triplets(cache: LocalFeatureCache, triplets: Sequence[Triplet], rng: np.random.Generator) -> list[CachedPick]:
+    """One drawn view per cloud of each triplet (:func:`draw_views`); triplets with a view that has
+    no voxel are left out."""
+    picks: list[CachedPick] = []
+    for triplet in triplets:
+        views = draw_views(triplet, cache.num_views, rng)
+        chosen = tuple(zip(views, (triplet.query, triplet.positive, triplet.negative)))
+        if all(len(cache.views[v][f]) for v, f in chosen):
+            picks.append(chosen)
+    return picks
+
+
+def cached_picks_loss(
+    aggregator: nn.Module,
+    cache: LocalFeatureCache,
+    picks: Sequence[CachedPick],
+    config: TrainConfig,
+    whitening: torch.Tensor | None = None,
+    device: torch.device | str = "cpu",
+) -> torch.Tensor:
+    """The triplet loss (scalar tensor, for backward) of at least one drawn triplet
+    (:func:`draw_cached_triplets`), in ``config.loss.global_space``."""
+    ordered = [p[0] for p in picks] + [p[1] for p in picks] + [p[2] for p in picks]
+    return stacked_triplet_loss(aggregator(*_stack(cache, ordered, device)), config.loss, whitening)
+
+
 def cached_triplet_loss(
     aggregator: nn.Module,
     cache: LocalFeatureCache,
@@ -173,13 +203,5 @@ def cached_triplet_loss(
     Returns:
         A scalar tensor (for backward), or None when no triplet is left.
     """
-    picks: list[tuple[tuple[int, int], tuple[int, int], tuple[int, int]]] = []
-    for triplet in triplets:
-        views = draw_views(triplet, cache.num_views, rng)
-        chosen = tuple(zip(views, (triplet.query, triplet.positive, triplet.negative)))
-        if all(len(cache.views[v][f]) for v, f in chosen):
-            picks.append(chosen)
-    if not picks:
-        return None
-    ordered = [p[0] for p in picks] + [p[1] for p in picks] + [p[2] for p in picks]
-    return stacked_triplet_loss(aggregator(*_stack(cache, ordered, device)), config.loss, whitening)
+    picks = draw_cached_triplets(cache, triplets, rng)
+    return cached_picks_loss(aggregator, cache, picks, config, whitening, device) if picks else None

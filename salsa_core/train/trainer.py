@@ -65,7 +65,14 @@ from salsa_core.train.distributed import (
     shard,
     shutdown_distributed,
 )
-from salsa_core.train.feature_cache import LocalFeatureCache, cache_local_features, cached_triplet_loss, describe_cached
+from salsa_core.train.feature_cache import (
+    CachedPick,
+    LocalFeatureCache,
+    cache_local_features,
+    cached_picks_loss,
+    describe_cached,
+    draw_cached_triplets,
+)
 from salsa_core.train.frame_descriptors import DescriptionInterrupted, describe_frames
 from salsa_core.train.losses import hardest_contrastive_loss, stacked_triplet_loss
 from salsa_core.train.mining import MiningResult, Triplet, mine_triplets, plan_subset
@@ -399,28 +406,38 @@ class _Trainer:
             progress=label, interrupted=self._interrupts_mining, workers=self.config.describe_workers,
         )
 
-    def _losses(self, batch: list[Triplet], rng: np.random.Generator, generator: torch.Generator) -> tuple[torch.Tensor, StepLosses] | None:
-        """The loss of this process's share of ``batch``, or None when none of it is usable."""
+    def _prepare(self, share: list[Triplet], rng: np.random.Generator) -> TripletBatch | list[CachedPick] | None:
+        """This process's share of a batch ready for the network (augmented and voxelized, or drawn
+        from the cache), or None when none of it is usable."""
         if self.cache is not None:
-            loss = cached_triplet_loss(self.network, self.cache, batch, self.config, rng, self.model.pca.weight, self.context.device)
-            return None if loss is None else (loss, StepLosses(float(loss.detach()), float(loss.detach()), 0.0, 0.0))
-        prepared = build_triplet_batch(
-            self.training_set, batch, self.config.preprocess, self.config.augment, self.config.loss.correspondence_radius_m, rng, self.context.device
+            return draw_cached_triplets(self.cache, share, rng) or None
+        return build_triplet_batch(
+            self.training_set, share, self.config.preprocess, self.config.augment, self.config.loss.correspondence_radius_m, rng, self.context.device
         )
-        return None if prepared is None else batch_losses(self.network, prepared, self.config, generator)
+
+    def _losses(self, prepared: TripletBatch | list[CachedPick], generator: torch.Generator) -> tuple[torch.Tensor, StepLosses]:
+        """The loss of a prepared share (:meth:`_prepare`)."""
+        if self.cache is not None:
+            loss = cached_picks_loss(self.network, self.cache, prepared, self.config, self.model.pca.weight, self.context.device)
+            return loss, StepLosses(float(loss.detach()), float(loss.detach()), 0.0, 0.0)
+        return batch_losses(self.network, prepared, self.config, generator)
 
     def _step(self, batch: list[Triplet], rng: np.random.Generator, generator: torch.Generator) -> StepLosses | None:
         """One optimisation step on this process's share of ``batch``; None when skipped everywhere.
+
+        Every process agrees to skip before any of them runs the network: a DistributedDataParallel
+        forward is a collective (it broadcasts the model's buffers, e.g. BatchNorm's statistics), so
+        a forward on some processes only would hang them all.
 
         Each process's loss (a mean over its share) is weighed by ``world_size * share / batch``,
         so that DistributedDataParallel's mean of the gradients, and the logged mean of the losses,
         are those of the mean over the whole batch also when it does not split evenly.
         """
         share = batch[self.context.rank :: self.context.world_size]
-        losses = self._losses(share, rng, generator)
-        if not all_true(losses is not None, self.context):
+        prepared = self._prepare(share, rng)
+        if not all_true(prepared is not None, self.context):
             return None
-        loss, terms = losses
+        loss, terms = self._losses(prepared, generator)
         weight = self.context.world_size * len(share) / len(batch)
         self.optimizer.zero_grad(set_to_none=True)
         (loss * weight).backward()
