@@ -10,6 +10,8 @@
     map_frame: map
     odom_frame: odom
     sensor_frame: ''
+    base_frame: ''
+    base_to_sensor: 0,0,0,0,0,0
     publish_tf: true
     publish_rejected: false
     map_file: ''

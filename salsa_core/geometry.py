@@ -8,6 +8,7 @@ angles are radians; points are (N, 3) arrays in metres.
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 _ORTHONORMAL_TOLERANCE = 1e-5  # max |R^T R - I| entry accepted as a rotation (numerical noise)
 _VOXEL_KEY_BITS = 21  # bits per axis when packing integer voxel coordinates into one int64
@@ -74,6 +75,17 @@ def rotation_angle(T_or_R: np.ndarray) -> float:
     return float(np.arccos(cos_angle))
 
 
+def _numbers(text: str, count: int, form: str) -> list[float]:
+    """The ``count`` comma-separated finite numbers of ``text``; ValueError naming ``form`` otherwise."""
+    try:
+        values = [float(value) for value in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != count or not np.all(np.isfinite(values)):
+        raise ValueError(f"{text!r} is not a pose: give {count} comma-separated numbers {form}")
+    return values
+
+
 def planar_pose(text: str) -> np.ndarray:
     """(4, 4) float64 pose from ``"x,y,z,yaw_deg"`` (m, m, m, and deg about the z axis), as an
     operator gives a start pose.
@@ -81,14 +93,19 @@ def planar_pose(text: str) -> np.ndarray:
     Raises:
         ValueError: not four comma-separated finite numbers (the message shows the form).
     """
-    try:
-        values = [float(value) for value in text.split(",")]
-    except ValueError:
-        values = []
-    if len(values) != 4 or not np.all(np.isfinite(values)):
-        raise ValueError(f"{text!r} is not a pose: give four comma-separated numbers x,y,z,yaw_deg (m, m, m, deg), e.g. 12.5,-3,0,90")
-    x, y, z, yaw_deg = values
+    x, y, z, yaw_deg = _numbers(text, 4, "x,y,z,yaw_deg (m, m, m, deg), e.g. 12.5,-3,0,90")
     return make_transform(yaw_matrix(np.radians(yaw_deg)), [x, y, z])
+
+
+def mounting_pose(text: str) -> np.ndarray:
+    """(4, 4) float64 pose from ``"x,y,z,roll_deg,pitch_deg,yaw_deg"`` (m and deg; fixed-axis roll,
+    pitch, yaw as in URDF: R = Rz(yaw) Ry(pitch) Rx(roll)), as a sensor's mounting is given.
+
+    Raises:
+        ValueError: not six comma-separated finite numbers (the message shows the form).
+    """
+    x, y, z, roll, pitch, yaw = _numbers(text, 6, "x,y,z,roll_deg,pitch_deg,yaw_deg (m, m, m, deg, deg, deg), e.g. 0.2,0,1.8,0,0,90")
+    return make_transform(Rotation.from_euler("xyz", [roll, pitch, yaw], degrees=True).as_matrix(), [x, y, z])
 
 
 def as_transform(T: np.ndarray, name: str = "transform") -> np.ndarray:

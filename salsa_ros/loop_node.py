@@ -45,6 +45,7 @@ from salsa_core.keyframe_runner import KeyframeWorkerError
 from salsa_core.odometry import OdometryError
 from salsa_core.pipeline import LoopClosurePipeline, PipelineStats
 from salsa_core.types import LoopDecision, PointCloud, ScanResult
+from salsa_ros.body_frame import BodyFrame
 from salsa_ros.dds_profile import use_large_data_profile
 from salsa_ros.diagnostics import DiagnosticsReporter, LatencyWindow
 from salsa_ros.input_gate import Admitted, InputGate, Skipped, SkipReason
@@ -119,6 +120,7 @@ class LoopNode(Node):
         self._pipeline_lock = threading.Lock()
         self._pipeline = pipeline_factory(self._config.pipeline, settings.map_file or None)
         self._pipeline_map_file = settings.map_file  # the session the current pipeline loaded ('' = none)
+        self._body = BodyFrame(settings.T_base_sensor)  # fixed at start: frames must not change under a running TF tree
         self._closed = False
         self._gate = InputGate(settings.max_points)
         self._warnings = Throttle(settings.warn_throttle_s)
@@ -204,7 +206,7 @@ class LoopNode(Node):
 
     def _process(self, msg: PointCloud2, t0: float) -> None:
         settings = self._config.node
-        child = settings.sensor_frame or msg.header.frame_id.lstrip("/")  # tf2 refuses a leading '/' (ROS 1 style)
+        child = settings.base_frame or settings.sensor_frame or msg.header.frame_id.lstrip("/")  # tf2 refuses a leading '/' (ROS 1 style)
         if not child:
             self._skip(Skipped(SkipReason.MALFORMED, "cloud has an empty header.frame_id; set the driver's frame, or the sensor_frame parameter"))
             return
@@ -234,11 +236,13 @@ class LoopNode(Node):
                         self._keyframe_t0.popitem(last=False)
             self._note_loops(result.loops)
         stamp = msg.header.stamp if result.stamp == cloud.stamp else time_msg(result.stamp)  # the time the poses hold at
-        self._odometry_pub.publish(odometry_msg(result.T_odom_sensor, stamp, settings.odom_frame, child))
-        self._corrected_pub.publish(odometry_msg(result.T_map_sensor, stamp, settings.map_frame, child))
+        body = self._body
+        T_odom_child = body.pose(result.T_odom_sensor)
+        self._odometry_pub.publish(odometry_msg(T_odom_child, stamp, settings.odom_frame, child))
+        self._corrected_pub.publish(odometry_msg(body.pose(result.T_map_sensor), stamp, settings.map_frame, child))
         self._tf.send([
-            transform_stamped(result.T_map_odom, stamp, settings.map_frame, settings.odom_frame),
-            transform_stamped(result.T_odom_sensor, stamp, settings.odom_frame, child),
+            transform_stamped(body.pose(result.T_map_odom), stamp, settings.map_frame, settings.odom_frame),
+            transform_stamped(T_odom_child, stamp, settings.odom_frame, child),
         ])
         self._callback_ms.add((time.perf_counter() - t0) * 1e3)
         self._counters["scans_published"] += 1
@@ -301,7 +305,7 @@ class LoopNode(Node):
     def _publish_map(self) -> None:
         self._map_published = self._map_state()
         pipeline = self._pipeline
-        poses = pipeline.corrected_keyframe_poses()
+        poses = {k: self._body.pose(T) for k, T in pipeline.corrected_keyframe_poses().items()}
         live = pipeline.odometry_keyframe_poses()
         stamps = pipeline.keyframe_stamps()
         settings = self._config.node
@@ -324,9 +328,9 @@ class LoopNode(Node):
         """The loop-corrected map cloud of every keyframe queued so far (map frame, m), thinned to
         ``map_cloud_voxel_m``; ``_map_cloud_keyframes`` counts the keyframes it holds."""
         keyframes = self._pipeline.stats().keyframes
-        points = self._pipeline.map_cloud(settings.map_cloud_voxel_m)
+        points = self._body.points(self._pipeline.map_cloud(settings.map_cloud_voxel_m).astype(np.float64))
         self._map_cloud_keyframes = keyframes
-        return PointCloud(points=points.astype(np.float64), stamp=self.get_clock().now().nanoseconds * 1e-9, frame_id=settings.map_frame)
+        return PointCloud(points=points, stamp=self.get_clock().now().nanoseconds * 1e-9, frame_id=settings.map_frame)
 
     def _publish_diagnostics(self) -> None:
         stamp = self.get_clock().now().to_msg()
@@ -374,22 +378,23 @@ class LoopNode(Node):
 
     def _apply_configured_initial_pose(self) -> None:
         """The ``initial_pose`` parameter, to a pipeline that has just loaded ``map_file``."""
-        T_map_sensor = self._config.node.T_map_sensor_initial
-        if T_map_sensor is not None:
-            self._set_initial_pose(T_map_sensor, "the initial_pose parameter")
+        T_map_child = self._config.node.T_map_initial
+        if T_map_child is not None:
+            self._set_initial_pose(T_map_child, "the initial_pose parameter")
 
-    def _set_initial_pose(self, T_map_sensor: np.ndarray, source: str) -> None:
-        """Hand ``T_map_sensor`` (4, 4, map frame) to the pipeline, or say why not."""
+    def _set_initial_pose(self, T_map_child: np.ndarray, source: str) -> None:
+        """Hand ``T_map_child`` (4, 4: the output child frame, base_frame or the LiDAR, in map_frame) to
+        the pipeline as its sensor's pose, or say why not."""
         settings = self._config.node
         if not self._pipeline_map_file:
             self.get_logger().warning(f"ignored {source}: no map_file is loaded, and it places the live session in a loaded map")
             return
         try:
-            self._pipeline.set_initial_pose(T_map_sensor)
+            self._pipeline.set_initial_pose(self._body.sensor_pose(T_map_child))
         except (ValueError, KeyframeWorkerError) as error:
             self.get_logger().warning(f"ignored {source}: {error}")
             return
-        x, y, z = T_map_sensor[:3, 3]
+        x, y, z = T_map_child[:3, 3]
         self.get_logger().info(
             f"{source}: ({x:.2f}, {y:.2f}, {z:.2f}) m in {settings.map_frame}; loops to the map are checked against it until one joins the drive"
         )
@@ -404,11 +409,11 @@ class LoopNode(Node):
             self.get_logger().warning(f"ignored an initial pose in frame {frame!r}: give it in map_frame {settings.map_frame!r}")
             return
         try:
-            T_map_sensor = pose_matrix(msg.pose.pose)
+            T_map_child = pose_matrix(msg.pose.pose)
         except ValueError as error:
             self.get_logger().warning(f"ignored an initial pose: {error}")
             return
-        self._set_initial_pose(T_map_sensor, "an initial pose on initialpose")
+        self._set_initial_pose(T_map_child, "an initial pose on initialpose")
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         settings = self._config.node

@@ -12,7 +12,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from salsa_core.config.base import Section
-from salsa_core.geometry import planar_pose
+from salsa_core.geometry import mounting_pose, planar_pose
 from salsa_core.map_cloud import MAP_VOXEL_SIZE_M
 
 
@@ -26,8 +26,18 @@ class NodeConfig(Section):
     odom_frame: str = Field("odom", min_length=1, description="frame of the KISS-ICP odometry (REP-105 odom)")
     sensor_frame: str = Field(
         "",
-        description="child frame of the odometry and TF; empty = the clouds' header.frame_id (a leading '/' dropped). The poses are the "
-        "LiDAR's own: naming e.g. base_link here relabels them, it applies no base_link->LiDAR extrinsic",
+        description="child frame of the odometry and TF without base_frame; empty = the clouds' header.frame_id (a leading '/' dropped). "
+        "The poses are the LiDAR's own: naming e.g. base_link here relabels them and applies no extrinsic (base_frame does)",
+    )
+    base_frame: str = Field(
+        "",
+        description="the robot's body frame: when set, the odometry, TF, path, markers and map are the body's (REP-105: odom and map "
+        "start at the body's pose), with the LiDAR mounted at base_to_sensor; empty = the LiDAR's own poses",
+    )
+    base_to_sensor: str = Field(
+        "0,0,0,0,0,0",
+        description="x,y,z,roll_deg,pitch_deg,yaw_deg: the LiDAR's pose in base_frame (m, deg; URDF fixed-axis roll, pitch, yaw), "
+        "used when base_frame is set",
     )
     publish_tf: bool = Field(True, description="broadcast map->odom and odom->sensor on /tf when a TF backend is importable")
     publish_rejected: bool = Field(False, description="also draw rejected loop candidates on ~/loop_closures (red)")
@@ -56,7 +66,7 @@ class NodeConfig(Section):
     )
     warn_throttle_s: float = Field(5.0, ge=0.0, le=3600.0, description="at most one warning per skip reason per this period (s)")
     initial_pose: str = Field(
-        "", description="x,y,z,yaw_deg (m, m, m, deg): where the sensor starts in the map_file's map frame, applied at start and at "
+        "", description="x,y,z,yaw_deg (m, m, m, deg): where base_frame (or the LiDAR without it) starts in the map_file's map frame, applied at start and at "
         "each ~/reset as an /initialpose message is (a robot that starts at its dock); empty = none",
     )
 
@@ -71,6 +81,23 @@ class NodeConfig(Section):
         return self
 
     @model_validator(mode="after")
+    def _base_frame_is_distinct_and_its_mounting_parses(self) -> NodeConfig:
+        if self.base_frame.startswith("/"):
+            raise ValueError(f"base_frame {self.base_frame!r} starts with '/', which tf2 refuses; write {self.base_frame.lstrip('/')!r}")
+        if self.base_frame in (self.map_frame, self.odom_frame):
+            raise ValueError(f"base_frame {self.base_frame!r} must differ from map_frame and odom_frame (REP-105)")
+        try:
+            mounting_pose(self.base_to_sensor)
+        except ValueError as error:
+            raise ValueError(f"base_to_sensor {error}") from None
+        return self
+
+    @property
+    def T_base_sensor(self) -> np.ndarray | None:
+        """(4, 4) ``base_to_sensor`` when ``base_frame`` is set, else None (the outputs are the LiDAR's)."""
+        return mounting_pose(self.base_to_sensor) if self.base_frame else None
+
+    @model_validator(mode="after")
     def _initial_pose_parses(self) -> NodeConfig:
         if self.initial_pose:
             try:
@@ -80,6 +107,6 @@ class NodeConfig(Section):
         return self
 
     @property
-    def T_map_sensor_initial(self) -> np.ndarray | None:
-        """(4, 4) ``initial_pose`` as a transform, or None when it is empty."""
+    def T_map_initial(self) -> np.ndarray | None:
+        """(4, 4) ``initial_pose`` as a transform (of base_frame, or of the LiDAR without it), or None when it is empty."""
         return planar_pose(self.initial_pose) if self.initial_pose else None

@@ -226,7 +226,7 @@ def test_replay_refuses_a_missing_map_a_map_reference_or_initial_pose_without_a_
     result = salsa("replay", sim_dir / "bag", "--initial-pose", "0,0,0,0", "--out", tmp_path / "out")
     assert result.exit_code == 2 and "--initial-pose places the drive in a loaded map's frame: give it with --map" in result.output
     result = salsa("replay", sim_dir / "bag", "--map", sim_dir / "bag", "--initial-pose", "1,2,90", "--out", tmp_path / "out")
-    assert result.exit_code == 2 and "four comma-separated numbers x,y,z,yaw_deg" in result.output
+    assert result.exit_code == 2 and "4 comma-separated numbers x,y,z,yaw_deg" in result.output
     assert not (tmp_path / "out").exists()
 
 

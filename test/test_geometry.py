@@ -8,6 +8,7 @@ from salsa_core.geometry import (
     as_transform,
     invert_transform,
     make_transform,
+    mounting_pose,
     planar_pose,
     rotation_angle,
     transform_points,
@@ -138,5 +139,18 @@ def test_planar_pose_reads_x_y_z_and_yaw_in_degrees_and_refuses_anything_else():
     np.testing.assert_allclose(T[:3, 3], [12.5, -3.0, 0.5])
     assert yaw_angle(T) == pytest.approx(np.pi / 2)
     for text in ("1,2,90", "1,2,3,4,5", "a,b,c,d", "1,2,3,nan", ""):
-        with pytest.raises(ValueError, match="four comma-separated numbers"):
+        with pytest.raises(ValueError, match="4 comma-separated numbers"):
             planar_pose(text)
+
+
+def test_mounting_pose_reads_urdf_roll_pitch_yaw_in_degrees():
+    T = mounting_pose("0.2,0,1.8,0,0,90")
+    np.testing.assert_allclose(T[:3, 3], [0.2, 0.0, 1.8])
+    np.testing.assert_allclose(T[:3, :3], yaw_matrix(np.pi / 2), atol=1e-12)
+    tilted = mounting_pose("0,0,0,10,20,30")  # fixed axes: R = Rz(30) Ry(20) Rx(10)
+    c, s = np.cos, np.sin
+    rx = np.array([[1, 0, 0], [0, c(np.radians(10)), -s(np.radians(10))], [0, s(np.radians(10)), c(np.radians(10))]])
+    ry = np.array([[c(np.radians(20)), 0, s(np.radians(20))], [0, 1, 0], [-s(np.radians(20)), 0, c(np.radians(20))]])
+    np.testing.assert_allclose(tilted[:3, :3], yaw_matrix(np.radians(30)) @ ry @ rx, atol=1e-12)
+    with pytest.raises(ValueError, match="6 comma-separated numbers x,y,z,roll_deg"):
+        mounting_pose("0,0,0,90")

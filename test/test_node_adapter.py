@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from salsa_core.geometry import make_transform, yaw_matrix
+from salsa_core.geometry import invert_transform, make_transform, yaw_matrix
 from salsa_core.io.pcd import read_pcd
 from salsa_core.io.pointcloud2 import decode_pointcloud2
 from salsa_core.keyframe_runner import KeyframeWorkerError
@@ -590,3 +590,59 @@ def test_the_initial_pose_parameter_goes_to_a_pipeline_with_a_loaded_map_at_star
         np.testing.assert_allclose(after_reset, expected, atol=1e-12)
     finally:
         next(runs, None)
+
+
+T_BASE_LIDAR = make_transform(yaw_matrix(np.pi / 2), [1.0, 0.0, 2.0])
+"""The LiDAR 1 m ahead of the body and 2 m up, turned 90 deg left (base_to_sensor 1,0,2,0,0,90)."""
+
+
+@pytest.fixture
+def running_with_a_base_frame(tmp_path: Path, monkeypatch):
+    yield from _running(tmp_path, monkeypatch, [
+        "-p", "base_frame:=base_link", "-p", "base_to_sensor:=1,0,2,0,0,90", "-p", f"map_file:={tmp_path / 'site.salsa'}",
+        "-p", f"map_pcd_file:={tmp_path / 'map.pcd'}",
+    ])
+
+
+def _transform_matrix(transform) -> np.ndarray:
+    from salsa_ros.messages import pose_matrix
+    from geometry_msgs.msg import Pose
+
+    pose = Pose()
+    pose.position.x, pose.position.y, pose.position.z = transform.translation.x, transform.translation.y, transform.translation.z
+    pose.orientation = transform.rotation
+    return pose_matrix(pose)
+
+
+def test_with_a_base_frame_every_output_is_the_bodys(running_with_a_base_frame):
+    """Odometry, corrected odometry, TF, path and map are the body's (the LiDAR's poses conjugated by
+    the mounting, map points moved by it), the TF tree stays consistent, and an initial pose of the
+    body reaches the pipeline as the LiDAR's."""
+    from salsa_ros.messages import pose_matrix
+
+    node, probe, tmp_path = running_with_a_base_frame
+    inverse = invert_transform(T_BASE_LIDAR)
+    for k in range(LOOP_SCAN + 2):
+        probe.publish(cloud_msg(_cloud(k)))
+    assert probe.wait_for(lambda: len(probe.corrected) == LOOP_SCAN + 2, 5.0)
+    T_odom_lidar = make_transform(translation=[float(LOOP_SCAN + 1), 0.0, 0.0])  # the fake's last odometry
+    odometry, corrected = probe.odometry[-1].msg, probe.corrected[-1].msg
+    assert odometry.child_frame_id == corrected.child_frame_id == "base_link"
+    np.testing.assert_allclose(pose_matrix(odometry.pose.pose), T_BASE_LIDAR @ T_odom_lidar @ inverse, atol=1e-9)
+    np.testing.assert_allclose(pose_matrix(corrected.pose.pose), T_BASE_LIDAR @ CORRECTION @ T_odom_lidar @ inverse, atol=1e-9)
+    map_odom, odom_base = RecordingBroadcaster.sent[-1]
+    assert odom_base.child_frame_id == "base_link"
+    chained = _transform_matrix(map_odom.transform) @ _transform_matrix(odom_base.transform)
+    np.testing.assert_allclose(chained, pose_matrix(corrected.pose.pose), atol=1e-9)
+
+    assert probe.wait_for(lambda: probe.paths and len(probe.paths[-1].msg.poses) == (LOOP_SCAN + 2) // 2, 5.0)
+    first = pose_matrix(probe.paths[-1].msg.poses[0].pose)
+    np.testing.assert_allclose(first, T_BASE_LIDAR @ CORRECTION @ inverse, atol=1e-9)  # keyframe 0: the LiDAR at its odometry origin
+
+    assert probe.call("save_map").success
+    lidar_map = np.array([(k, 0.5, 0.0) for k in range(0, LOOP_SCAN + 2, 2)])
+    np.testing.assert_allclose(read_pcd(tmp_path / "map.pcd").points, lidar_map @ T_BASE_LIDAR[:3, :3].T + T_BASE_LIDAR[:3, 3], atol=1e-5)
+
+    T_map_base = make_transform(yaw_matrix(0.3), [5.0, -2.0, 0.0])
+    node._on_initial_pose(_initial_pose("map", 5.0, -2.0, 0.3))
+    np.testing.assert_allclose(FakePipeline.instances[-1].initial_poses[-1], inverse @ T_map_base @ T_BASE_LIDAR, atol=1e-9)

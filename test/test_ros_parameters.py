@@ -248,7 +248,9 @@ def test_overrides_the_node_does_not_have_are_named_in_a_warning(context, monkey
         ("odom_frame:=map", "must differ"),
         ("sensor_frame:=odom", "must differ"),
         ("map_frame:=/world", "starts with '/'"),
-        ("initial_pose:='1,2,90'", "four comma-separated numbers x,y,z,yaw_deg"),
+        ("initial_pose:='1,2,90'", "4 comma-separated numbers x,y,z,yaw_deg"),
+        ("base_frame:=odom", "base_frame 'odom' must differ"),
+        ("base_to_sensor:='1,2,3'", "6 comma-separated numbers x,y,z,roll_deg"),
     ],
 )
 def test_invalid_overrides_are_refused_at_start(context, override, message):
