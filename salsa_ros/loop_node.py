@@ -7,7 +7,7 @@ runs on its worker, parameter ``worker``) and publishes odometry and TF. Service
 (the loop-corrected map cloud to ``map_pcd_file`` and the latched ``~/map``) and ``~/reset`` (std_srvs/Trigger), the diagnostics
 timer, the map timer (``~/path`` and ``~/loop_closures`` once the worker has optimised a new
 keyframe or decided a loop, at most once per ``map_publish_period_s``) and the ``initialpose`` subscription
-(geometry_msgs/PoseWithCovarianceStamped: where the sensor is in a loaded map) run in their own callback group,
+(geometry_msgs/PoseWithCovarianceStamped: where the robot is in a loaded map) run in their own callback group,
 so they answer while a scan is being processed.
 
 Run: ``loop_node --ros-args --params-file config/loop_node.yaml`` (or ``ros2 run salsa_ros loop_node``).
@@ -120,7 +120,7 @@ class LoopNode(Node):
         self._pipeline_lock = threading.Lock()
         self._pipeline = pipeline_factory(self._config.pipeline, settings.map_file or None)
         self._pipeline_map_file = settings.map_file  # the session the current pipeline loaded ('' = none)
-        self._body = BodyFrame(settings.T_base_sensor)  # fixed at start: frames must not change under a running TF tree
+        self._body = BodyFrame(settings.T_base_sensor)
         self._closed = False
         self._gate = InputGate(settings.max_points)
         self._warnings = Throttle(settings.warn_throttle_s)
@@ -400,9 +400,10 @@ class LoopNode(Node):
         )
 
     def _on_initial_pose(self, msg: PoseWithCovarianceStamped) -> None:
-        """``initialpose`` (RViz's "2D Pose Estimate"): where the sensor is now in the loaded map. Until a
-        loop joins the live session to the map, its loops to the map are checked against it; the
-        covariance is not used (``icp_gates.max_correction_m`` / ``_deg`` are the tolerances)."""
+        """``initialpose`` (RViz's "2D Pose Estimate"): where the output child frame (base_frame, or the
+        LiDAR) is now in the loaded map. Until a loop joins the live session to the map, its loops to
+        the map are checked against it; the covariance is not used (``icp_gates.max_correction_m`` /
+        ``_deg`` are the tolerances)."""
         settings = self._config.node
         frame = msg.header.frame_id.lstrip("/")
         if frame and frame != settings.map_frame:
@@ -450,6 +451,7 @@ class LoopNode(Node):
         self._warnings.period_s = settings.warn_throttle_s
         self._map_throttle.period_s = settings.map_publish_period_s
         self._map_cloud_throttle.period_s = settings.map_cloud_period_s
+        self._body = BodyFrame(settings.T_base_sensor)
         pipeline_names = sorted(n for n in names if n not in NodeConfig.model_fields)
         if pipeline_names:
             self.get_logger().info(f"{', '.join(pipeline_names)} changed; applied to the pipeline at the next ~/reset")
