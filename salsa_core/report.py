@@ -141,7 +141,7 @@ def plot_trajectory(run: ReplayRun, path: Path, reference: np.ndarray | None = N
     a, b = _loop_segments(run.decisions, run.keyframe_poses, True)
     for i, (p, q) in enumerate(zip(a, b)):
         ax.plot([p[0], q[0]], [p[1], q[1]], color="tab:green", lw=1.2, label=f"accepted loop ({len(a)})" if i == 0 else None)
-    ax.set_aspect("equal")
+    ax.set_aspect("equal", adjustable="datalim")  # a square box whatever the drive's shape: a corridor is not squashed under its legend
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     rejected = sum(not d.accepted for d in run.decisions)
