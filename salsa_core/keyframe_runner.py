@@ -67,10 +67,14 @@ def _run_job(stage: Callable[[KeyframeJob], None], job: KeyframeJob) -> bool:
 class _CommandsInOrder:
     """The worker process's command queue as it comes; a job leaving it is reported ``("taken",)``
     and gets every keyframe stage (``run_job``) on the worker's main thread. After
-    ``terminated`` is set (SIGTERM), TERM_IDLE_S without a command read as the end (None)."""
+    ``terminated`` is set (SIGTERM), TERM_IDLE_S without a command read as the end (None). So does
+    the parent process's death (SIGKILL, or a SIGTERM to it alone, leave it no time to close the
+    worker): the commands still queued are left, and the worker exits without waiting to send
+    results nobody reads."""
 
     def __init__(self, backend: KeyframeBackend, commands, results, terminated: threading.Event) -> None:
         self._backend, self._commands, self._results, self._terminated = backend, commands, results, terminated
+        self._parent = multiprocessing.parent_process()
 
     def run_job(self, job: KeyframeJob) -> None:
         """The keyframe stages ``get`` has not run on a job it returned."""
@@ -79,6 +83,9 @@ class _CommandsInOrder:
     def get(self) -> Any:
         idle_s = 0.0
         while True:
+            if self._parent is not None and not self._parent.is_alive():
+                self._results.cancel_join_thread()
+                return None
             try:
                 command = self._commands.get(timeout=POLL_S)
                 break
