@@ -25,11 +25,13 @@ import logging
 import logging.handlers
 import multiprocessing
 import os
+import pickle
 import queue
 import signal
 import threading
 import traceback
 from collections.abc import Callable
+from multiprocessing.reduction import ForkingPickler
 from typing import Any
 
 from salsa_core.config import PipelineConfig
@@ -251,9 +253,21 @@ def _worker_main(config: PipelineConfig, extractor, verifier, commands, results,
         try:
             reply = ("reply", request_id, True, getattr(backend, method)(*args), backend.summary())
         except Exception as error:  # noqa: BLE001: raised again in the caller
-            reply = ("reply", request_id, False, error, backend.summary())
+            reply = ("reply", request_id, False, _portable(error), backend.summary())
         results.put(reply)
     results.put(("closed",))
+
+
+def _portable(error: Exception) -> Exception:
+    """``error`` when it survives the trip to the parent (pickled and unpickled); else a RuntimeError
+    that names it and carries its message and traceback, so that the caller gets an answer (a reply
+    that cannot be sent or read would leave ``call`` waiting forever)."""
+    try:
+        pickle.loads(ForkingPickler.dumps(error))
+    except Exception:  # noqa: BLE001: any failure to pickle or unpickle it
+        trace = "".join(traceback.format_exception(error))
+        return RuntimeError(f"{type(error).__name__}: {error} (raised in the keyframe worker process, where it cannot be pickled back)\n{trace}")
+    return error
 
 
 class _Request:
@@ -309,8 +323,8 @@ class ProcessRunner:
                     self._fail(f"the keyframe worker process (pid {self._process.pid}) died (exit code {self._process.exitcode})")
                     return
                 continue
-            except (EOFError, OSError) as error:
-                self._fail(f"lost the keyframe worker process (pid {self._process.pid}): {error}")
+            except Exception as error:  # noqa: BLE001: EOFError, OSError, or a message that cannot be unpickled
+                self._fail(f"lost the keyframe worker process (pid {self._process.pid}): {type(error).__name__}: {error}")
                 return
             kind = message[0]
             if kind == "log":
