@@ -384,7 +384,7 @@ class ProcessRunner:
                 self._cond.wait(POLL_S)
                 self._check()
             self._waiting_jobs += 1
-        self._commands.put(job)
+            self._commands.put(job)  # under the lock: never after close's end of the commands
         return True
 
     def call(self, method: str, *args: Any) -> Any:
@@ -399,7 +399,7 @@ class ProcessRunner:
             self._check()
             request_id = next(self._ids)
             self._requests[request_id] = request
-        self._commands.put((request_id, method, args))
+            self._commands.put((request_id, method, args))  # under the lock: never after close's end of the commands
         request.done.wait()  # set by the listener's reply, or by _fail when the worker dies
         if not request.ok:
             if self._error is not None and request.value is None:
@@ -438,8 +438,9 @@ class ProcessRunner:
                 return
             self._closed = True
             failed = self._error is not None
+            if not failed:
+                self._commands.put(None)  # after every job and request let in before
         if not failed:
-            self._commands.put(None)
             self._listener.join()
         self._process.join(CLOSE_TIMEOUT_S)
         if self._process.is_alive():

@@ -1,5 +1,5 @@
 """salsa_core.keyframe_runner's worker process at its edges: a parent that dies without closing it,
-and a request whose error cannot be pickled back."""
+a request whose error cannot be pickled back, and jobs and requests that race ``close``."""
 
 from __future__ import annotations
 
@@ -11,8 +11,12 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
+
 from salsa_core.config import load_config
+from salsa_core.keyframe_backend import KeyframeJob
 from salsa_core.keyframe_runner import KeyframeWorkerError, ProcessRunner
+from salsa_core.types import Keyframe
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -114,3 +118,58 @@ def test_a_request_whose_error_cannot_travel_back_raises_it_by_name_and_the_work
         assert runner.error is None
     finally:
         runner.close()
+
+
+def _job(keyframe_id: int) -> KeyframeJob:
+    rng = np.random.default_rng(keyframe_id)
+    points = np.column_stack([rng.uniform(-20, 20, (3000, 2)), rng.uniform(0, 3, 3000)])
+    return KeyframeJob(Keyframe(keyframe_id, float(keyframe_id), np.eye(4), points.astype(np.float32)), points)
+
+
+class _SlowPut:
+    """The runner's command queue with a pause before each job or request is sent: the caller's
+    thread preempted between deciding to send a command and sending it."""
+
+    def __init__(self, inner, delay_s: float):
+        self._inner, self._delay_s = inner, delay_s
+
+    def put(self, command) -> None:
+        if command is not None:
+            time.sleep(self._delay_s)
+        self._inner.put(command)
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+
+def test_a_job_or_request_racing_close_is_done_or_refused_never_lost():
+    runner = _runner()
+    runner._commands = _SlowPut(runner._commands, 0.5)
+    outcomes: dict = {}
+
+    def submit():
+        try:
+            outcomes["submitted"] = runner.submit(_job(0), block=True)
+        except Exception as error:  # noqa: BLE001: examined by the test
+            outcomes["submitted"] = error
+
+    def call():
+        try:
+            outcomes["called"] = runner.call("keyframe_stamps")
+        except Exception as error:  # noqa: BLE001: examined by the test
+            outcomes["called"] = error
+
+    threads = [threading.Thread(target=submit, daemon=True), threading.Thread(target=call, daemon=True)]
+    for thread in threads:
+        thread.start()
+    time.sleep(0.1)  # both have been let in
+    runner.close()
+    for thread in threads:
+        thread.join(10.0)
+        assert not thread.is_alive(), "a request sent as the runner closed is never answered"
+    if outcomes["submitted"] is True:
+        assert runner.summary().keyframes == 1, "a job accepted as the runner closed was never done"
+    else:
+        assert isinstance(outcomes["submitted"], KeyframeWorkerError), outcomes
+    called = outcomes["called"]
+    assert isinstance(called, KeyframeWorkerError) or called in ({}, {0: 0.0}), outcomes
