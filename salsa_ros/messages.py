@@ -121,14 +121,15 @@ def loop_line_markers(
 ) -> list[LineMarker]:
     """Loop edges as LINE_LIST markers between keyframe positions.
 
-    Namespace ``accepted`` (green) always, ``rejected`` (red) when ``include_rejected``; each
-    marker is present even when empty, so a viewer clears old lines. Edges with an endpoint
-    missing from ``poses`` (``{id: T_frame_sensor (4, 4)}``) are left out.
+    Namespace ``accepted`` (green) and ``rejected`` (red, with the rejected edges when
+    ``include_rejected``, else empty); each marker is present even when empty, so a viewer clears
+    old lines, also those of rejected edges once ``include_rejected`` is turned off. Edges with an
+    endpoint missing from ``poses`` (``{id: T_frame_sensor (4, 4)}``) are left out.
     """
-    kinds = [(True, "accepted", ACCEPTED_RGBA)] + ([(False, "rejected", REJECTED_RGBA)] if include_rejected else [])
     markers = []
-    for accepted, namespace, rgba in kinds:
-        chosen = [e for e in edges if e.accepted == accepted and e.query_id in poses and e.match_id in poses]
+    for accepted, namespace, rgba in ((True, "accepted", ACCEPTED_RGBA), (False, "rejected", REJECTED_RGBA)):
+        shown = accepted or include_rejected
+        chosen = [e for e in edges if shown and e.accepted == accepted and e.query_id in poses and e.match_id in poses]
         a = np.array([poses[e.query_id][:3, 3] for e in chosen]).reshape(-1, 3)
         b = np.array([poses[e.match_id][:3, 3] for e in chosen]).reshape(-1, 3)
         markers.append(LineMarker(namespace, 0, a, b, rgba, frame_id, LOOP_LINE_WIDTH_M))

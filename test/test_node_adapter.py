@@ -221,7 +221,7 @@ def test_outputs_follow_the_pipeline(running):
     assert probe.wait_for(lambda: probe.markers and probe.markers[-1].msg.markers[0].points, 5.0)
     accepted = probe.markers[-1].msg.markers[0]
     assert [(p.x, p.y) for p in accepted.points] == [(6.0, 0.5), (0.0, 0.5)]
-    assert len(probe.markers[-1].msg.markers) == 1, "rejected candidates are hidden by default"
+    assert probe.markers[-1].msg.markers[1].points == [], "rejected candidates are hidden by default"
     assert probe.wait_for(lambda: probe.paths and len(probe.paths[-1].msg.poses) == 4, 5.0)
     path = probe.paths[-1].msg
     assert [p.pose.position.x for p in path.poses] == [0.0, 2.0, 4.0, 6.0]
@@ -232,9 +232,13 @@ def test_outputs_follow_the_pipeline(running):
     result = node.set_parameters([Parameter("publish_rejected", value=True)])[0]
     assert result.successful
     probe.publish(cloud_msg(_cloud(LOOP_SCAN + 2)))  # a keyframe: map outputs again, now with rejected edges
-    assert probe.wait_for(lambda: len(probe.markers[-1].msg.markers) == 2, 5.0)
+    assert probe.wait_for(lambda: probe.markers[-1].msg.markers[1].points, 5.0)
     rejected = probe.markers[-1].msg.markers[1]
     assert rejected.ns == "rejected" and [(p.x, p.y) for p in rejected.points] == [(6.0, 0.5), (2.0, 0.5)]
+    assert node.set_parameters([Parameter("publish_rejected", value=False)])[0].successful
+    for k in (LOOP_SCAN + 3, LOOP_SCAN + 4):  # the next keyframe: the red lines are cleared
+        probe.publish(cloud_msg(_cloud(k)))
+    assert probe.wait_for(lambda: probe.markers[-1].msg.markers[1].points == [], 5.0)
 
 
 def test_the_child_frame_is_the_clouds_frame_without_a_leading_slash_and_a_cloud_without_one_is_skipped(running_in_cloud_frames):

@@ -53,8 +53,9 @@ def test_loop_markers_draw_accepted_and_optionally_rejected_edges():
     poses = {k: _pose(0.0, float(k)) for k in range(4)}
     edges = [LoopEdge(3, 0, True), LoopEdge(2, 0, False), LoopEdge(9, 0, True)]  # 9: unknown keyframe
     only_accepted = marker_array_msg(loop_line_markers(edges, poses, "map", include_rejected=False), time_msg(1.0))
-    assert [m.ns for m in only_accepted.markers] == ["accepted"]
+    assert [m.ns for m in only_accepted.markers] == ["accepted", "rejected"]
     assert [p.x for p in only_accepted.markers[0].points] == [3.0, 0.0]
+    assert only_accepted.markers[1].points == [], "an empty rejected marker clears the red lines drawn while they were shown"
     both = marker_array_msg(loop_line_markers(edges, poses, "map", include_rejected=True), time_msg(1.0))
     assert both.markers[0].header.frame_id == "map" and both.markers[0].type == both.markers[0].LINE_LIST
     assert [m.ns for m in both.markers] == ["accepted", "rejected"]
