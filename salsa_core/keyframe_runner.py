@@ -51,6 +51,19 @@ leaves the parent to finish and close it in order, and a parent that never close
 hook terminating daemon children, then joining them) is not kept waiting."""
 
 
+def _exit_reason(exitcode: int | None) -> str:
+    """A process's exit code in words: a signal by name (SIGKILL with the kernel's out-of-memory killer
+    as its usual sender on a robot), else the code."""
+    if exitcode is None or exitcode >= 0:
+        return f"exit code {exitcode}"
+    try:
+        name = signal.Signals(-exitcode).name
+    except ValueError:
+        return f"exit code {exitcode}"
+    hint = "; out of memory? see dmesg" if name == "SIGKILL" else ""
+    return f"killed by {name}, exit code {exitcode}{hint}"
+
+
 class KeyframeWorkerError(RuntimeError):
     """The keyframe worker process failed to start or died; the pipeline cannot go on."""
 
@@ -320,7 +333,7 @@ class ProcessRunner:
                 message = self._results.get(timeout=POLL_S)
             except queue.Empty:
                 if not self._process.is_alive():
-                    self._fail(f"the keyframe worker process (pid {self._process.pid}) died (exit code {self._process.exitcode})")
+                    self._fail(f"the keyframe worker process (pid {self._process.pid}) died ({_exit_reason(self._process.exitcode)})")
                     return
                 continue
             except Exception as error:  # noqa: BLE001: EOFError, OSError, or a message that cannot be unpickled

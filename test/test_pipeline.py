@@ -436,7 +436,7 @@ def test_a_killed_worker_process_is_a_clear_error(short_drive):
         assert pipeline.stats().keyframes == 5
         os.kill(pipeline._runner.pid, signal.SIGKILL)
         t0 = time.monotonic()
-        with pytest.raises(KeyframeWorkerError, match="died"):
+        with pytest.raises(KeyframeWorkerError, match=r"died \(killed by SIGKILL, exit code -9; out of memory\? see dmesg\)"):
             pipeline.corrected_keyframe_poses()
         assert time.monotonic() - t0 < 10.0
         with pytest.raises(KeyframeWorkerError, match="died"):
