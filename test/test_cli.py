@@ -137,6 +137,24 @@ def test_simulate_replaces_its_own_drive_but_keeps_a_bag_it_did_not_write(tmp_pa
     assert "simulation.yaml beside it" in " ".join(salsa("simulate", "--help").output.split())
 
 
+def test_demo_names_the_folder_its_results_are_in(tmp_path, monkeypatch):
+    from types import SimpleNamespace
+
+    from salsa_core.cli import commands
+
+    written = {}
+
+    def replayed(bag, out, *args, **kwargs):
+        written["out"] = out
+        return {"scans": 3, "scans_skipped": 0, "keyframes": 1, "descriptor": "scan_context", "loops_accepted": 0, "loops_rejected": 0, "ms_per_scan": 1.0}
+
+    monkeypatch.setattr(commands, "run_simulate", lambda *args, **kwargs: SimpleNamespace(bag=tmp_path / "sim" / "bag", ground_truth_tum=None))
+    monkeypatch.setattr(commands, "run_replay", replayed)
+    result = salsa("demo", "--out", tmp_path)
+    assert result.exit_code == 0, result.output
+    assert written["out"] == tmp_path / "replay" and f"results in {tmp_path / 'replay'}/ (summary.json" in result.output
+
+
 def test_demo_keeps_a_bag_it_did_not_write_in_its_sim_folder(tmp_path, monkeypatch):
     from salsa_core.cli import commands
 

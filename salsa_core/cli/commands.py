@@ -267,12 +267,17 @@ def run_simulate(
     return outputs
 
 
+def demo_replay_folder(out: Path) -> Path:
+    """Where ``salsa demo --out OUT`` writes the replay's results."""
+    return out / "replay"
+
+
 def run_demo(out: Path, descriptor: str | None, seed: int | None, workers: int = 1) -> dict:
     """Simulate the demo drive into out/sim (rendered by ``workers`` processes), replay it with
-    evaluation into out/replay (the simulator stamps each cloud at its sweep's first firing)."""
+    evaluation into ``demo_replay_folder(out)`` (the simulator stamps each cloud at its sweep's first firing)."""
     _pipeline_config(None, descriptor, "sweep_start")  # a bad --descriptor fails now, not after the drive is rendered
     outputs = run_simulate(out / "sim", "demo", seed, "mcap", workers=workers)
-    return run_replay(outputs.bag, out / "replay", "/points", outputs.ground_truth_tum, None, descriptor, "sweep_start")
+    return run_replay(outputs.bag, demo_replay_folder(out), "/points", outputs.ground_truth_tum, None, descriptor, "sweep_start")
 
 
 # --- play --------------------------------------------------------------------------------------

@@ -124,10 +124,10 @@ def demo(
     The drive goes to OUT/sim (as salsa simulate --out OUT/sim: a re-run replaces the drive there,
     a bag that is not a simulated drive is kept and refused), the replay's results to OUT/replay.
     """
-    from salsa_core.cli.commands import print_summary, run_demo
+    from salsa_core.cli.commands import demo_replay_folder, print_summary, run_demo
 
     summary = _guard(lambda: run_demo(out, descriptor, seed, workers))
-    print_summary(summary, out)
+    print_summary(summary, demo_replay_folder(out))
 
 
 class Descriptor(str, enum.Enum):
