@@ -6,6 +6,7 @@ parameters by ``salsa_ros.parameters``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
@@ -14,6 +15,14 @@ from pydantic import Field, model_validator
 from salsa_core.config.base import Section
 from salsa_core.geometry import mounting_pose, planar_pose
 from salsa_core.map_cloud import MAP_VOXEL_SIZE_M
+
+
+def _check_pose(name: str, text: str, parse: Callable[[str], np.ndarray]) -> None:
+    """ValueError naming the parameter ``name`` when ``parse`` refuses its ``text``."""
+    try:
+        parse(text)
+    except ValueError as error:
+        raise ValueError(f"{name} {error}") from None
 
 
 class NodeConfig(Section):
@@ -86,10 +95,7 @@ class NodeConfig(Section):
             raise ValueError(f"base_frame {self.base_frame!r} starts with '/', which tf2 refuses; write {self.base_frame.lstrip('/')!r}")
         if self.base_frame in (self.map_frame, self.odom_frame):
             raise ValueError(f"base_frame {self.base_frame!r} must differ from map_frame and odom_frame (REP-105)")
-        try:
-            mounting_pose(self.base_to_sensor)
-        except ValueError as error:
-            raise ValueError(f"base_to_sensor {error}") from None
+        _check_pose("base_to_sensor", self.base_to_sensor, mounting_pose)
         return self
 
     @property
@@ -100,10 +106,7 @@ class NodeConfig(Section):
     @model_validator(mode="after")
     def _initial_pose_parses(self) -> NodeConfig:
         if self.initial_pose:
-            try:
-                planar_pose(self.initial_pose)
-            except ValueError as error:
-                raise ValueError(f"initial_pose {error}") from None
+            _check_pose("initial_pose", self.initial_pose, planar_pose)
         return self
 
     @property
