@@ -254,15 +254,9 @@ class PoseGraph:
         self._placed[session] = T
         if session not in self._session_prior:
             return
-        values = self._isam.calculateEstimate()
-        initial = {key: values.atPose3(key.gtsam_key).matrix() for key in self._odometry}
-        shift = T @ invert_transform(self.correction(session))  # T_map_new_map_old of the session
-        for key in initial:
-            if key.session == session:
-                initial[key] = shift @ initial[key]
-        self._session_prior[session] = shift @ self._session_prior[session]
+        initial = self._current_estimates()
         logger.info("session %d placed in the map frame from outside the graph; graph rebuilt", session)
-        self._rebuild(initial)
+        self._move_session(session, T @ invert_transform(self.correction(session)), initial)
 
     def is_placed(self, session: int) -> bool:
         """Whether ``session`` lies in the map frame: anchored, or placed by ``place_session``."""
@@ -535,21 +529,29 @@ class PoseGraph:
 
     def _align_session(self, session: int, record: LoopRecord) -> None:
         """Move a floating session rigidly so that ``record`` holds exactly, then rebuild iSAM2."""
-        values = self._isam.calculateEstimate()
-        initial = {key: values.atPose3(key.gtsam_key).matrix() for key in self._odometry}
+        initial = self._current_estimates()
         if record.query.session == session:
             moved, target = record.query, initial[record.match] @ record.T_match_query
         else:
             moved, target = record.match, initial[record.query] @ invert_transform(record.T_match_query)
-        shift = target @ invert_transform(initial[moved])  # T_map_new_map_old of the session
-        for key in initial:
-            if key.session == session:
-                initial[key] = shift @ initial[key]
-        self._session_prior[session] = shift @ self._session_prior[session]
         self._anchored[session] = True
         self._placed.pop(session, None)
         logger.info("session %d joined the map by loop %d (query %s, match %s); graph rebuilt",
                     session, record.handle, record.query, record.match)
+        self._move_session(session, target @ invert_transform(initial[moved]), initial)
+
+    def _current_estimates(self) -> dict[NodeKey, np.ndarray]:
+        """(4, 4) T_map_sensor per keyframe at the current estimate."""
+        values = self._isam.calculateEstimate()
+        return {key: values.atPose3(key.gtsam_key).matrix() for key in self._odometry}
+
+    def _move_session(self, session: int, shift: np.ndarray, initial: dict[NodeKey, np.ndarray]) -> None:
+        """Move ``session``'s estimates in ``initial`` and its weak prior by ``shift`` (4, 4,
+        T_map_new_map_old), then rebuild iSAM2 from ``initial``."""
+        for key in initial:
+            if key.session == session:
+                initial[key] = shift @ initial[key]
+        self._session_prior[session] = shift @ self._session_prior[session]
         self._rebuild(initial)
 
     def _rebuild(self, initial: dict[NodeKey, np.ndarray]) -> None:
