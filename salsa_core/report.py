@@ -169,13 +169,15 @@ def write_report(
     config: PipelineConfig,
     evaluation: dict | None = None,
     reference_xyz: np.ndarray | None = None,
-    sessions: dict[str, str | None] | None = None,
+    *,
+    map_session: Path | None = None,
+    saved_session: Path | None = None,
 ) -> dict:
     """Write every replay output into ``out`` and return the summary (also in summary.json).
 
     Args:
-        sessions: ``map_session`` (the session file the pipeline loaded before the replay) and
-            ``saved_session`` (where the session was saved after it), each None when absent.
+        map_session: the session file the pipeline loaded before the replay, if any.
+        saved_session: where the session was saved after it, if it was.
     """
     out.mkdir(parents=True, exist_ok=True)
     dump_config(config, out / "config.yaml")
@@ -191,8 +193,8 @@ def write_report(
         "scans": scans,
         "scans_skipped": len(run.skipped),
         "keyframes": len(run.keyframe_odometry),
-        "map_session": (sessions or {}).get("map_session"),
-        "saved_session": (sessions or {}).get("saved_session"),
+        "map_session": None if map_session is None else str(map_session),
+        "saved_session": None if saved_session is None else str(saved_session),
         "map_keyframes": len(run.map_keyframe_ids),
         "loops_to_map": run.loops_to_map,
         "descriptor": config.descriptor,

@@ -134,8 +134,7 @@ def run_replay(
             failure = error
         else:
             reference_xyz = _aligned_reference_xyz(run, reference_poses)
-    sessions = {"map_session": None if map_session is None else str(map_session), "saved_session": None if save_session is None else str(save_session)}
-    summary = write_report(run, out, config, evaluation, reference_xyz, sessions)
+    summary = write_report(run, out, config, evaluation, reference_xyz, map_session=map_session, saved_session=save_session)
     if failure is not None:
         raise CommandError(f"--reference {reference}: {failure}. The replay's outputs are in {out}/, without the evaluation")
     return summary
