@@ -82,20 +82,13 @@ class NodeConfig(Section):
     @model_validator(mode="after")
     def _distinct_frames(self) -> NodeConfig:
         frames = {"map_frame": self.map_frame, "odom_frame": self.odom_frame, "sensor_frame": self.sensor_frame}
-        for name, frame in frames.items():
+        for name, frame in {**frames, "base_frame": self.base_frame}.items():
             if frame.startswith("/"):
                 raise ValueError(f"{name} {frame!r} starts with '/', which tf2 refuses; write {frame.lstrip('/')!r}")
         if self.map_frame == self.odom_frame or self.sensor_frame in (self.map_frame, self.odom_frame):
             raise ValueError(f"map_frame, odom_frame and sensor_frame must differ (REP-105), got {frames}")
-        return self
-
-    @model_validator(mode="after")
-    def _base_frame_is_distinct_and_its_mounting_parses(self) -> NodeConfig:
-        if self.base_frame.startswith("/"):
-            raise ValueError(f"base_frame {self.base_frame!r} starts with '/', which tf2 refuses; write {self.base_frame.lstrip('/')!r}")
         if self.base_frame in (self.map_frame, self.odom_frame):
             raise ValueError(f"base_frame {self.base_frame!r} must differ from map_frame and odom_frame (REP-105)")
-        _check_pose("base_to_sensor", self.base_to_sensor, mounting_pose)
         return self
 
     @property
@@ -104,7 +97,8 @@ class NodeConfig(Section):
         return mounting_pose(self.base_to_sensor) if self.base_frame else None
 
     @model_validator(mode="after")
-    def _initial_pose_parses(self) -> NodeConfig:
+    def _poses_parse(self) -> NodeConfig:
+        _check_pose("base_to_sensor", self.base_to_sensor, mounting_pose)
         if self.initial_pose:
             _check_pose("initial_pose", self.initial_pose, planar_pose)
         return self
