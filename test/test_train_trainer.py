@@ -147,12 +147,28 @@ def test_resume_continues_exactly(tmp_path, frozen_backbone):
     first = train(config, training_set, interrupted, model=fresh())
     checkpoints = periodic_checkpoints(interrupted / "checkpoints")
     assert checkpoints, "periodic checkpoints must be written"
-    for later in checkpoints[1:]:
+    for later in [*checkpoints[1:], first.checkpoint]:  # an interrupted run has no final checkpoint
         later.unlink()
     resumed = train(config, training_set, interrupted, model=fresh())
     assert_same_weights(resumed, straight)
     steps = [int(r["step"]) for r in csv.DictReader(resumed.log_csv.open())]
     assert steps == sorted(set(steps)) and len(steps) == first.trained_steps
+
+
+def test_resuming_a_finished_run_trains_nothing_more_and_returns_its_weights(tmp_path):
+    training_set = TrainingSet([toy_sequence(0)])
+    config = tiny_config(checkpoint_every_subsets=3)  # the last periodic checkpoint lies before the end
+    fresh = copies_of(PointMlpModel)
+    finished = train(config, training_set, tmp_path, model=fresh())
+    assert load_train_state(periodic_checkpoints(tmp_path / "checkpoints")[-1]).progress.step < finished.steps
+    rows = finished.log_csv.read_text()
+    model, forwards = fresh(), []
+    model.register_forward_hook(lambda *_: forwards.append(1))
+    again = train(config, training_set, tmp_path, model=model)
+    assert not forwards, "the finished run was trained or mined again"
+    assert_same_weights(again, finished)
+    assert again.stopped is None and again.trained_steps == finished.trained_steps and again.final_loss == finished.final_loss
+    assert again.log_csv.read_text() == rows, "no step was trained again"
 
 
 def test_a_run_resumes_with_other_run_settings_to_the_same_weights(tmp_path):
@@ -161,8 +177,8 @@ def test_a_run_resumes_with_other_run_settings_to_the_same_weights(tmp_path):
     fresh = copies_of(PointMlpModel)
     straight = train(config, training_set, tmp_path / "straight", model=fresh())
     run = tmp_path / "run"
-    train(config, training_set, run, model=fresh())
-    for later in periodic_checkpoints(run / "checkpoints")[1:]:
+    done = train(config, training_set, run, model=fresh())
+    for later in [*periodic_checkpoints(run / "checkpoints")[1:], done.checkpoint]:
         later.unlink()
     moved = config.model_validate(
         {**config.model_dump(mode="json"), "keep_checkpoints": 7, "checkpoint_every_subsets": 2, "render_workers": 3, "describe_workers": 2, "whitening": {"method": "learned"}}

@@ -75,7 +75,7 @@ def run_training(
     Args:
         config: the run (data, model, triplets, losses, augmentation, optimisation).
         out_dir: run folder (see :func:`salsa_core.train.trainer.train`).
-        resume: continue from the newest periodic checkpoint in ``out_dir``.
+        resume: continue from the newest checkpoint in ``out_dir`` (see ``train``).
         odometry: KISS-ICP settings for ``bag_weak`` sources; None = defaults.
         command: the command line that started the run, stored in the checkpoint metadata.
         stop: when to stop early with a resumable checkpoint (time limit, SIGINT, SIGTERM); None = never.

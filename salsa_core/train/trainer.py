@@ -298,8 +298,10 @@ class _Trainer:
         self.epoch_losses: list[float] = []
 
     def resume(self, metadata: dict[str, Any]) -> None:
-        """Continue from the newest periodic checkpoint of ``out_dir`` when there is one."""
-        found = periodic_checkpoints(self.checkpoints)
+        """Continue from ``out_dir``'s final checkpoint when the run has one (it then trains
+        nothing more), else from its newest periodic checkpoint when there is one."""
+        final = self.checkpoints / FINAL_CHECKPOINT
+        found = [final] if final.is_file() else periodic_checkpoints(self.checkpoints)
         if not found:
             return
         state = load_train_state(found[-1], map_location=self.context.device)
@@ -608,7 +610,8 @@ def train(
             ``train_log.csv``, ``train_curves.png``, ``train_config.yaml``.
         model: the network (``VoxelBatch -> SalsaOutput``); None builds ``SalsaModel`` from
             ``config.model`` and ``config.seed``.
-        resume: continue from the newest periodic checkpoint in ``out_dir`` if there is one.
+        resume: continue from the newest checkpoint in ``out_dir`` if there is one: the final
+            one of a finished run (nothing more is trained), else the newest periodic one.
         metadata: run description stored in every checkpoint (data recipe, command line).
         stop: when to stop before the end of the schedule (time limit; SIGINT and SIGTERM are
             caught while it trains); None = run to the end.
