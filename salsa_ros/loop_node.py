@@ -106,6 +106,10 @@ def make_pipeline(config: PipelineConfig, map_file: str | None) -> LoopClosurePi
 class LoopNode(Node):
     """The loop-closure node. See the module docstring for its interfaces.
 
+    Attributes:
+        warning_throttle: at most one warning per key per ``warn_throttle_s`` (its period follows
+            that parameter); ``run`` lets the log bridge throttle the core's warnings by it too.
+
     Raises (constructor):
         ConfigError: a parameter is invalid (the message names it).
         FileNotFoundError: ``map_file`` is set but missing.
@@ -123,7 +127,7 @@ class LoopNode(Node):
         self._body = BodyFrame(settings.T_base_sensor)
         self._closed = False
         self._gate = InputGate(settings.max_points)
-        self._warnings = Throttle(settings.warn_throttle_s)
+        self.warning_throttle = Throttle(settings.warn_throttle_s)
         self._counters = {name: 0 for name in ("scans_received", "scans_published", "scans_clipped", "scans_dropped")}
         self._counters.update({f"skipped_{reason.value}": 0 for reason in SkipReason})
         self._callback_ms = LatencyWindow()
@@ -267,13 +271,13 @@ class LoopNode(Node):
 
     def _warn_throttled(self, key: str, message: str) -> None:
         """Log ``message`` as a warning at most once per ``warn_throttle_s`` for ``key``, saying how many were held back."""
-        held = self._warnings.allow(key)
+        held = self.warning_throttle.allow(key)
         if held is not None:
             self.get_logger().warning(message + (f" ({held} more since the last warning)" if held else ""))
 
     def _skip(self, skipped: Skipped) -> None:
         self._counters[f"skipped_{skipped.reason.value}"] += 1
-        held = self._warnings.allow(skipped.reason)
+        held = self.warning_throttle.allow(skipped.reason)
         if held is not None:
             suffix = f" ({held} more skipped for this reason since the last warning)" if held else ""
             if skipped.reason is SkipReason.INTERNAL_ERROR:
@@ -298,7 +302,7 @@ class LoopNode(Node):
                 self._publish_map()
             self._publish_map_cloud_periodically()
         except KeyframeWorkerError as error:  # odometry goes on; the map outputs wait for ~/reset
-            held = self._warnings.allow("keyframe_worker")
+            held = self.warning_throttle.allow("keyframe_worker")
             if held is not None:
                 self.get_logger().error(f"{error}; odometry keeps publishing, call ~/reset to start a new keyframe worker")
 
@@ -448,7 +452,7 @@ class LoopNode(Node):
     def _on_parameters_changed(self, names: set[str]) -> None:
         settings = self._config.node
         self._gate.max_points = settings.max_points
-        self._warnings.period_s = settings.warn_throttle_s
+        self.warning_throttle.period_s = settings.warn_throttle_s
         self._map_throttle.period_s = settings.map_publish_period_s
         self._map_cloud_throttle.period_s = settings.map_cloud_period_s
         self._body = BodyFrame(settings.T_base_sensor)
@@ -492,7 +496,7 @@ def run(node_factory: Callable[[], LoopNode], stop: threading.Event, log_handler
         logger.fatal(f"cannot start: {error}")
         return 2
     if log_handler is not None:
-        log_handler.throttle.period_s = node.settings.warn_throttle_s
+        log_handler.throttle = node.warning_throttle  # so a warn_throttle_s set at run time reaches the core's warnings too
     executor = MultiThreadedExecutor(num_threads=EXECUTOR_THREADS)
     executor.add_node(node)
     spinner = threading.Thread(target=executor.spin, name="ros-executor")

@@ -32,6 +32,7 @@ from rclpy.qos import ReliabilityPolicy  # noqa: E402
 from salsa_ros.loop_node import LoopNode, run  # noqa: E402
 from salsa_ros.messages import cloud_msg  # noqa: E402
 from salsa_ros.probe import NodeProbe  # noqa: E402
+from salsa_ros.ros_logging import RosLogHandler  # noqa: E402
 
 DOMAIN_ID = 46  # this module's private ROS domain
 LOOP_SCAN = 6
@@ -467,6 +468,35 @@ def test_run_returns_a_failing_exit_code_when_the_node_cannot_start_or_its_execu
         watchdog.cancel()
         rclpy.shutdown()
     assert rc == code and not stop.is_set()
+
+
+def test_the_log_bridge_throttles_by_warn_throttle_s_as_it_is_set_at_run_time():
+    rclpy.init(domain_id=DOMAIN_ID)
+    stop, nodes = threading.Event(), []
+    handler = RosLogHandler("loop_node", throttle_s=99.0)
+
+    def start():
+        nodes.append(LoopNode(pipeline_factory=FakePipeline, cli_args=["--ros-args", "-p", "warn_throttle_s:=2.5"]))
+        return nodes[0]
+
+    def set_then_stop():
+        deadline = time.monotonic() + 30.0
+        while handler.throttle.period_s == 99.0 and time.monotonic() < deadline:  # until run() has handed the bridge the node's throttle
+            time.sleep(0.05)
+        periods.append(handler.throttle.period_s)
+        nodes[0].set_parameters([Parameter("warn_throttle_s", value=0.5)])
+        periods.append(handler.throttle.period_s)
+        stop.set()
+
+    periods: list[float] = []
+    setter = threading.Thread(target=set_then_stop)
+    setter.start()
+    try:
+        rc = run(start, stop, handler)
+    finally:
+        setter.join(30.0)
+        rclpy.shutdown()
+    assert rc == 0 and periods == [2.5, 0.5]
 
 
 def test_a_reset_while_a_scan_is_decoded_leaves_the_new_pipeline_clean(running, monkeypatch):
