@@ -93,7 +93,24 @@ def read_session(path: str | Path, database_config: DatabaseConfig | None = None
             )
             for i in range(count)
         ]
+        _check_same_keyframes(keyframes, graph, database)
     except (KeyError, TypeError, ValueError, IndexError, DatabaseFileError) as error:
         raise SessionFileError(f"{path} is not a consistent session file ({type(error).__name__}: {error})") from None
     logger.info("loaded a session of %d keyframes from %s", count, path)
     return SessionData(keyframes=keyframes, database=database, graph=graph)  # type: ignore[arg-type]
+
+
+def _check_same_keyframes(keyframes: list[Keyframe], graph: dict[str, np.ndarray], database: DescriptorDatabase) -> None:
+    """Raise ValueError unless the keyframe table, the pose graph and the database hold the same
+    keyframes (ids unique, each in the same session with the same odometry pose)."""
+    table = {kf.id: (kf.session, kf.T_odom_sensor) for kf in keyframes}
+    in_graph = dict(zip(np.asarray(graph["keyframe_ids"]).tolist(), zip(np.asarray(graph["keyframe_sessions"]).tolist(), graph["T_odom_sensor"])))
+    if len(table) != len(keyframes) or table.keys() != in_graph.keys() or len(database) != len(table):
+        raise ValueError(
+            f"{len(keyframes)} keyframes ({len(table)} ids), {len(in_graph)} in the pose graph and {len(database)} in the "
+            "database: they must be the same keyframes; the file was not written by write_session"
+        )
+    for keyframe_id, (session, T_odom_sensor) in table.items():
+        graph_session, graph_T = in_graph[keyframe_id]
+        if session != graph_session or not np.array_equal(T_odom_sensor, graph_T):
+            raise ValueError(f"keyframe {keyframe_id} has another session or odometry pose in the pose graph than in the keyframe table")

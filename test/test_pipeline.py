@@ -23,7 +23,7 @@ from salsa_core.map_cloud import MAP_VOXEL_SIZE_M, merge_keyframe_clouds
 from salsa_core.pipeline import KeyframeWorkerError, LoopClosurePipeline
 from salsa_core.replay import replay
 from salsa_core.sim import simulate_sequence, simulation_preset
-from salsa_core.session import SessionFileError, read_session
+from salsa_core.session import SessionData, SessionFileError, read_session, write_session
 from salsa_core.types import GateFailure, LoopDecision
 
 SHORT_DRIVE = {"max_scans": 150, "sensor": {"columns": 512}}
@@ -422,6 +422,23 @@ def test_a_damaged_session_file_is_refused(short_drive, tmp_path):
     path.write_bytes(data[: len(data) // 2])
     with pytest.raises(SessionFileError):
         LoopClosurePipeline.load(path, _config())
+
+
+def test_a_session_file_whose_pose_graph_and_keyframes_disagree_is_refused(short_drive, tmp_path):
+    path = tmp_path / "map.salsa"
+    with LoopClosurePipeline(_config()) as pipeline:
+        for cloud in list(short_drive.clouds())[:30]:
+            pipeline.process_scan(cloud.points, cloud.times, cloud.stamp)
+        pipeline.save(path)
+    data = read_session(path)
+    assert len(data.keyframes) > 2
+    dropped = SessionData(keyframes=data.keyframes[:-1], database=data.database, graph=data.graph)
+    moved = {**data.graph, "T_odom_sensor": data.graph["T_odom_sensor"].copy()}
+    moved["T_odom_sensor"][1, 0, 3] += 1.0
+    for name, bad in (("dropped", dropped), ("moved", SessionData(keyframes=data.keyframes, database=data.database, graph=moved))):
+        write_session(tmp_path / f"{name}.salsa", bad)
+        with pytest.raises(SessionFileError, match="keyframe"):
+            read_session(tmp_path / f"{name}.salsa")
 
 
 def test_a_killed_worker_process_is_a_clear_error(short_drive):
