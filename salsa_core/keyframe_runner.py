@@ -5,13 +5,14 @@
   registers, so odometry and the keyframe stages still take turns on one interpreter.
 - ``process``: in a worker process (multiprocessing, ``spawn`` start: never ``fork``, the ROS node
   has DDS threads) with its own interpreter and GIL. Jobs and requests travel down one FIFO
-  command queue; results, replies and the worker's log records come back on one result queue,
-  read by a listener thread in the parent that keeps the latest BackendSummary and the pending
+  command queue; results, replies and the worker's log records come back on one one-way result
+  pipe, read by a listener thread in the parent that keeps the latest BackendSummary and the pending
   loop decisions. Requests (``call``) are answered after every job queued before them, so
   ``flush``/``save`` see every keyframe submitted so far. With ``worker_describe_ahead`` a second
   thread of the worker describes the next keyframe while the first closes the loops of the one
-  before (the same results: the descriptor reads no other state). A worker process that dies makes the
-  next call raise ``KeyframeWorkerError`` instead of hanging.
+  before (the same results: the descriptor reads no other state). A worker process that dies, even
+  in the middle of a message, makes the next call raise ``KeyframeWorkerError`` instead of hanging:
+  it holds the result pipe's only write end, so its death ends the pipe.
 
 Every runner has ``submit(job, block) -> bool`` (False: the queue was full and ``block`` is
 False), ``call(method, *args)`` (a KeyframeBackend method's result), ``summary()`` and
@@ -31,6 +32,8 @@ import signal
 import threading
 import traceback
 from collections.abc import Callable
+from contextlib import suppress
+from multiprocessing.connection import Connection
 from multiprocessing.reduction import ForkingPickler
 from typing import Any
 
@@ -41,7 +44,8 @@ from salsa_core.types import LoopDecision
 logger = logging.getLogger(__name__)
 
 POLL_S = 0.2
-"""How often a waiting parent thread checks that the worker process is still alive (s)."""
+"""How often a waiting thread looks again: the worker process for its parent's death, ``submit``
+for the worker's failure (s)."""
 CLOSE_TIMEOUT_S = 30.0
 """How long ``close`` waits for a worker process to exit after its queue is done (s)."""
 TERM_IDLE_S = 5.0
@@ -84,10 +88,10 @@ class _CommandsInOrder:
     and gets every keyframe stage (``run_job``) on the worker's main thread. After
     ``terminated`` is set (SIGTERM), TERM_IDLE_S without a command read as the end (None). So does
     the parent process's death (SIGKILL, or a SIGTERM to it alone, leave it no time to close the
-    worker): the commands still queued are left, and the worker exits without waiting to send
-    results nobody reads."""
+    worker): the commands still queued are left, and the worker exits (what it sends meanwhile is
+    dropped: see ``_ResultSender``)."""
 
-    def __init__(self, backend: KeyframeBackend, commands, results, terminated: threading.Event) -> None:
+    def __init__(self, backend: KeyframeBackend, commands, results: _ResultSender, terminated: threading.Event) -> None:
         self._backend, self._commands, self._results, self._terminated = backend, commands, results, terminated
         self._parent = multiprocessing.parent_process()
 
@@ -99,7 +103,6 @@ class _CommandsInOrder:
         idle_s = 0.0
         while True:
             if self._parent is not None and not self._parent.is_alive():
-                self._results.cancel_join_thread()
                 return None
             try:
                 command = self._commands.get(timeout=POLL_S)
@@ -125,7 +128,7 @@ class _DescribeAhead(_CommandsInOrder):
     up to three keyframes: one being closed, one described, one being described.
     """
 
-    def __init__(self, backend: KeyframeBackend, commands, results, terminated: threading.Event) -> None:
+    def __init__(self, backend: KeyframeBackend, commands, results: _ResultSender, terminated: threading.Event) -> None:
         super().__init__(backend, commands, results, terminated)
         self._described: queue.Queue = queue.Queue(maxsize=1)
         threading.Thread(target=self._work, name="salsa-describe-ahead", daemon=True).start()
@@ -224,21 +227,41 @@ class ThreadRunner(InlineRunner):
             self._worker = None
 
 
+class _ResultSender:
+    """In the worker process: its end of the result pipe, shared by its threads (the main one, the
+    describe-ahead one, any that logs). A message is pickled on the thread that sends it, then
+    written whole under a lock, so that messages never interleave. Once the parent is gone (a broken
+    pipe) they are dropped: ``_CommandsInOrder.get`` sees its death and the worker ends."""
+
+    def __init__(self, connection: Connection) -> None:
+        self._connection = connection
+        self._lock = threading.Lock()
+
+    def put(self, message: tuple) -> None:
+        """Send ``message``; it is on its way to the parent when this returns."""
+        data = ForkingPickler.dumps(message)
+        with self._lock, suppress(BrokenPipeError):
+            self._connection.send_bytes(data)
+
+
 class _ResultLogHandler(logging.handlers.QueueHandler):
-    """In the worker process: log records go back to the parent on the result queue."""
+    """In the worker process: log records, made picklable (``QueueHandler.prepare``), go back to the
+    parent on the result pipe (its ``queue`` is the worker's ``_ResultSender``)."""
 
     def enqueue(self, record: logging.LogRecord) -> None:
         self.queue.put(("log", record))
 
 
-def _worker_main(config: PipelineConfig, extractor, verifier, commands, results, log_level: int) -> None:
+def _worker_main(config: PipelineConfig, extractor, verifier, commands, connection, log_level: int) -> None:
     """The worker process: build the backend, then serve the command queue in order.
 
     Commands: a KeyframeJob; ``(request id, method name, args)``; None (finish and exit).
     Results: ``("ready",)``, ``("init_error", text)``, ``("taken",)`` when a job leaves the queue,
     ``("job", decisions, summary)`` when it is done, ``("reply", request id, ok, value or
-    exception, summary)``, ``("log", LogRecord)``, ``("closed",)``.
+    exception, summary)``, ``("log", LogRecord)``, ``("closed",)``; on ``connection``, the write end
+    of the result pipe.
     """
+    results = _ResultSender(connection)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent closes us in order
     terminated = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: terminated.set())  # so may a SIGTERM (TERM_IDLE_S)
@@ -301,14 +324,15 @@ class ProcessRunner:
         self._queue_size = config.queue_size
         context = multiprocessing.get_context("spawn")
         self._commands = context.Queue()
-        self._results = context.Queue()
+        self._results, results = context.Pipe(duplex=False)
         self._process = context.Process(
             target=_worker_main,
-            args=(config, extractor, verifier, self._commands, self._results, logging.getLogger("salsa_core").getEffectiveLevel()),
+            args=(config, extractor, verifier, self._commands, results, logging.getLogger("salsa_core").getEffectiveLevel()),
             name="salsa-keyframes",
             daemon=True,
         )
         self._process.start()
+        results.close()  # the worker now holds the only write end: its death ends the pipe (see _listen)
         self._cond = threading.Condition()
         self._waiting_jobs = 0  # submitted and not yet taken by the worker
         self._summary = BackendSummary()
@@ -328,15 +352,17 @@ class ProcessRunner:
     # --- the listener thread -------------------------------------------------------------
 
     def _listen(self) -> None:
+        """Read the worker's messages until it closes, fails to start or dies."""
         while True:
             try:
-                message = self._results.get(timeout=POLL_S)
-            except queue.Empty:
-                if not self._process.is_alive():
-                    self._fail(f"the keyframe worker process (pid {self._process.pid}) died ({_exit_reason(self._process.exitcode)})")
-                    return
-                continue
-            except Exception as error:  # noqa: BLE001: EOFError, OSError, or a message that cannot be unpickled
+                data = self._results.recv_bytes()
+            except (EOFError, OSError):  # the write end closed, between two messages or within one: the worker died
+                self._process.join(CLOSE_TIMEOUT_S)  # it is exiting: its exit code
+                self._fail(f"the keyframe worker process (pid {self._process.pid}) died ({_exit_reason(self._process.exitcode)})")
+                return
+            try:
+                message = pickle.loads(data)
+            except Exception as error:  # noqa: BLE001: a message that cannot be unpickled
                 self._fail(f"lost the keyframe worker process (pid {self._process.pid}): {type(error).__name__}: {error}")
                 return
             kind = message[0]

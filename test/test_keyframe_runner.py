@@ -1,12 +1,17 @@
 """salsa_core.keyframe_runner's worker process at its edges: a parent that dies without closing it,
-a request whose error cannot be pickled back, and jobs and requests that race ``close``."""
+a request whose error cannot be pickled back, jobs and requests that race ``close``, and a worker
+killed in the middle of a reply."""
 
 from __future__ import annotations
 
+import fcntl
+import logging
 import os
 import signal
+import struct
 import subprocess
 import sys
+import termios
 import threading
 import time
 from pathlib import Path
@@ -14,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from salsa_core.config import load_config
+from salsa_core.factories import make_extractor
 from salsa_core.keyframe_backend import KeyframeJob
 from salsa_core.keyframe_runner import KeyframeWorkerError, ProcessRunner
 from salsa_core.types import Keyframe
@@ -90,21 +96,26 @@ class _UnreadableSession:
         raise _TwoArgumentError("graph", "unreadable") if self.error == "two arguments" else _LockHoldingError()
 
 
-def _call_within(runner: ProcessRunner, timeout_s: float, *args):
-    """``runner.call(*args)`` on a thread: its result or exception, or a failure if it hangs."""
+def _within(timeout_s: float, function, *args):
+    """``function(*args)`` on a thread: its result or exception, or a failure if it hangs."""
     outcome: dict = {}
 
-    def call():
+    def run():
         try:
-            outcome["value"] = runner.call(*args)
+            outcome["value"] = function(*args)
         except BaseException as error:  # noqa: BLE001: examined by the test
             outcome["error"] = error
 
-    thread = threading.Thread(target=call, daemon=True)
+    thread = threading.Thread(target=run, daemon=True)
     thread.start()
     thread.join(timeout_s)
-    assert not thread.is_alive(), f"call{args} hangs"
+    assert not thread.is_alive(), f"{function.__name__}{args} hangs"
     return outcome
+
+
+def _call_within(runner: ProcessRunner, timeout_s: float, *args):
+    """``runner.call(*args)`` on a thread: its result or exception, or a failure if it hangs."""
+    return _within(timeout_s, runner.call, *args)
 
 
 def test_a_request_whose_error_cannot_travel_back_raises_it_by_name_and_the_worker_goes_on():
@@ -173,3 +184,84 @@ def test_a_job_or_request_racing_close_is_done_or_refused_never_lost():
         assert isinstance(outcomes["submitted"], KeyframeWorkerError), outcomes
     called = outcomes["called"]
     assert isinstance(called, KeyframeWorkerError) or called in ({}, {0: 0.0}), outcomes
+
+
+_STALL_LOGGER = "test_keyframe_runner.stall"
+_HALF_A_PIPE = 32 * 1024
+"""Bytes waiting in a pipe that only a message far larger than the pipe's 64 KiB, half written, reaches
+here (the worker's other messages and commands are under 2 KiB)."""
+_MAP_VOXEL_M = 0.1
+
+
+def _largest_pipe_backlog() -> int:
+    """The most bytes waiting to be read in any pipe this process holds an end of."""
+    largest = 0
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            if os.readlink(f"/proc/self/fd/{fd}").startswith("pipe:"):
+                largest = max(largest, struct.unpack("i", fcntl.ioctl(int(fd), termios.FIONREAD, b"\0" * 4))[0])
+        except OSError:  # closed meanwhile
+            continue
+    return largest
+
+
+def _kill_this_process_once_a_large_message_is_half_sent() -> None:
+    """SIGKILL this process once one of its pipes holds more than _HALF_A_PIPE (give up after 60 s)."""
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline:
+        if _largest_pipe_backlog() > _HALF_A_PIPE:
+            os.kill(os.getpid(), signal.SIGKILL)
+        time.sleep(0.01)
+
+
+class _KillsItsWorkerMidReply:
+    """The configured extractor. Describing the first keyframe, it logs a record on _STALL_LOGGER (the
+    parent's listener then stops reading: _StallUntilGone) and starts a thread that SIGKILLs the worker
+    process once one of its pipes holds more than _HALF_A_PIPE: the worker is then blocked in the middle
+    of writing a large reply, with part of it on the pipe."""
+
+    def __init__(self, config):
+        self._config = config
+        self._inner = None
+
+    def compute(self, points):
+        if self._inner is None:
+            self._inner = make_extractor(self._config)
+            logging.getLogger(_STALL_LOGGER).warning("the parent stops reading until this worker is gone")
+            threading.Thread(target=_kill_this_process_once_a_large_message_is_half_sent, daemon=True).start()
+        return self._inner.compute(points)
+
+
+class _StallUntilGone(logging.Handler):
+    """In the parent: handling a record holds the listener thread until process ``pid`` is gone (60 s at most)."""
+
+    def __init__(self, pid: int):
+        super().__init__()
+        self.pid = pid
+
+    def emit(self, record: logging.LogRecord) -> None:
+        deadline = time.monotonic() + 60.0
+        while not _gone(self.pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+
+
+def test_a_worker_killed_in_the_middle_of_a_large_reply_is_a_clear_error_not_a_hang():
+    """The worker is SIGKILLed (as by the OOM killer) in the middle of writing a 24 MB map_cloud reply,
+    and the parent then reads the part of it on the pipe: the call raises KeyframeWorkerError, as for any
+    dead worker, and close returns."""
+    config = load_config(None, {"worker": "process"})
+    runner = ProcessRunner(config, extractor=_KillsItsWorkerMidReply(config))
+    stall = _StallUntilGone(runner.pid)
+    logging.getLogger(_STALL_LOGGER).addHandler(stall)
+    try:
+        job = _job(0)
+        axes = (np.arange(200), np.arange(100), np.arange(100))  # 2 million points, one per map voxel: a 24 MB map cloud
+        job.keyframe.points = ((np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3) + 0.5) * _MAP_VOXEL_M).astype(np.float32)
+        assert runner.submit(job, block=True)
+        outcome = _call_within(runner, 60.0, "map_cloud", _MAP_VOXEL_M)
+        assert isinstance(outcome.get("error"), KeyframeWorkerError), outcome
+        assert "died (killed by SIGKILL, exit code -9" in str(outcome["error"])
+        assert runner.error is outcome["error"]
+    finally:
+        logging.getLogger(_STALL_LOGGER).removeHandler(stall)
+        assert "error" not in _within(60.0, runner.close)
