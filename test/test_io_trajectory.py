@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from salsa_core.geometry import as_transform
 from salsa_core.io.trajectory import (
     StampedPose,
     TrajectoryError,
@@ -130,6 +131,22 @@ def test_kitti_malformed_line(tmp_path):
     path.write_text(" ".join(["1"] * 12) + "\n" + " ".join(["1"] * 11) + "\n")
     with pytest.raises(TrajectoryError, match=r"poses.txt:2: 11 numbers, a KITTI pose line has 12"):
         read_kitti_poses(path)
+
+
+def test_kitti_rotations_written_with_few_digits_become_rotations_and_others_are_refused(tmp_path):
+    poses = _poses()
+    path = tmp_path / "rounded.txt"
+    path.write_text("".join(" ".join(f"{v:.4g}" for v in pose[:3, :].reshape(-1)) + "\n" for pose in poses))
+    loaded = read_kitti_poses(path)
+    for pose in loaded:
+        as_transform(pose)  # the pipeline's rigid-transform check (1e-5)
+    np.testing.assert_allclose(loaded[:, :3, :3], poses[:, :3, :3], atol=2e-3)
+    np.testing.assert_allclose(loaded[:, :3, 3], poses[:, :3, 3], rtol=1e-3)
+    for name, rotation in (("scaled", 1.1 * np.eye(3)), ("reflection", np.diag([1.0, 1.0, -1.0]))):
+        bad = tmp_path / f"{name}.txt"
+        bad.write_text(" ".join(["1 0 0 0 0 1 0 0 0 0 1 0"]) + "\n" + " ".join(str(v) for v in np.c_[rotation, np.zeros(3)].reshape(-1)) + "\n")
+        with pytest.raises(TrajectoryError, match=rf"{name}.txt:2: the first 3 columns are not a rotation"):
+            read_kitti_poses(bad)
 
 
 def test_writing_a_wrong_shape_is_refused(tmp_path):

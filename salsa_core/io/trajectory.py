@@ -18,6 +18,9 @@ from salsa_core.io.atomic_write import write_atomically
 
 logger = logging.getLogger(__name__)
 
+_ROUNDED_ROTATION = 1e-9  # max |R^T R - I| entry of a KITTI rotation kept as written; above it, re-orthonormalised
+_MAX_ROTATION_ERROR = 1e-2  # above this |R^T R - I| entry a KITTI rotation block is refused, not a rounded rotation
+
 
 class TrajectoryError(ValueError):
     """A trajectory file or pose is malformed; the message names the file and line."""
@@ -149,13 +152,35 @@ def write_tum(path: str | Path, poses: Sequence[StampedPose]) -> Path:
 def read_kitti_poses(path: str | Path) -> np.ndarray:
     """Read a KITTI pose file: 12 numbers per line, the top 3x4 of each pose, row-major.
 
+    A rotation block written with few digits (its ``R^T R`` off the identity by more than 1e-9
+    and at most 1e-2 in any entry) is replaced by the nearest rotation, so that poses printed
+    with 4 or 5 significant digits pass the pipeline's rigid-transform checks (1e-5).
+
     Returns:
         (N, 4, 4) float64 poses, line k -> pose k.
+
+    Raises:
+        TrajectoryError: a malformed line, or a rotation block that is no rounded rotation
+            (``R^T R`` off the identity by more than 1e-2, or a reflection); the message names the line.
     """
     rows = _rows(path, 12, "KITTI pose")
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    for index, (_, values) in enumerate(rows):
+    rounded = 0
+    for index, (number, values) in enumerate(rows):
         poses[index, :3, :] = values.reshape(3, 4)
+        R = poses[index, :3, :3]
+        error = float(np.abs(R.T @ R - np.eye(3)).max())
+        if error > _MAX_ROTATION_ERROR or np.linalg.det(R) <= 0.0:
+            raise TrajectoryError(
+                f"{path}:{number}: the first 3 columns are not a rotation (R^T R off the identity by {error:.2g}, "
+                f"det {np.linalg.det(R):.3g}); a KITTI pose line is the top 3x4 of a rigid transform, row-major"
+            )
+        if error > _ROUNDED_ROTATION:
+            U, _, Vt = np.linalg.svd(R)
+            poses[index, :3, :3] = U @ Vt
+            rounded += 1
+    if rounded:
+        logger.info("%s: %d of %d rotations were written with few digits; replaced by the nearest rotations", path, rounded, len(rows))
     return poses
 
 
