@@ -189,7 +189,8 @@ class ThreadRunner(InlineRunner):
     def __init__(self, backend: KeyframeBackend, queue_size: int):
         super().__init__(backend)
         self._queue: queue.Queue[KeyframeJob | threading.Event | None] = queue.Queue(maxsize=queue_size)
-        self._worker: threading.Thread | None = threading.Thread(target=self._work, name="salsa-keyframes", daemon=True)
+        self._worker = threading.Thread(target=self._work, name="salsa-keyframes", daemon=True)
+        self._closed = False
         self._worker.start()
 
     def _work(self) -> None:
@@ -203,6 +204,13 @@ class ThreadRunner(InlineRunner):
             _run_job(self.backend.process, job)
 
     def submit(self, job: KeyframeJob, block: bool) -> bool:
+        """Queue ``job``; False when the queue is full and ``block`` is False.
+
+        Raises:
+            KeyframeWorkerError: the runner is closed (as ``ProcessRunner.submit``).
+        """
+        if self._closed:
+            raise KeyframeWorkerError("the keyframe worker thread is closed")
         try:
             self._queue.put(job, block=block)
         except queue.Full:
@@ -213,18 +221,22 @@ class ThreadRunner(InlineRunner):
         return self._queue.qsize()
 
     def flush(self) -> None:
-        """Wait for the keyframes queued so far (not for those queued meanwhile by another thread)."""
-        if self._worker is None:  # closed: nothing is queued
+        """Wait for the keyframes queued so far (not for those queued meanwhile by another thread);
+        returns at once once closed, and when ``close`` ends the worker meanwhile."""
+        if self._closed:
             return
         done = threading.Event()
         self._queue.put(done)
-        done.wait()
+        while not done.wait(POLL_S):
+            if not self._worker.is_alive():  # close came first: the worker will not reach it
+                return
 
     def close(self) -> None:
-        if self._worker is not None:
+        """Finish the queued jobs and join the worker thread."""
+        if not self._closed:
+            self._closed = True
             self._queue.put(None)
-            self._worker.join()
-            self._worker = None
+        self._worker.join()
 
 
 class _ResultSender:

@@ -17,11 +17,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from salsa_core.config import load_config
 from salsa_core.factories import make_extractor
 from salsa_core.keyframe_backend import KeyframeJob
-from salsa_core.keyframe_runner import KeyframeWorkerError, ProcessRunner
+from salsa_core.keyframe_runner import KeyframeWorkerError, ProcessRunner, ThreadRunner
 from salsa_core.types import Keyframe
 
 REPO = Path(__file__).resolve().parents[1]
@@ -265,3 +266,33 @@ def test_a_worker_killed_in_the_middle_of_a_large_reply_is_a_clear_error_not_a_h
     finally:
         logging.getLogger(_STALL_LOGGER).removeHandler(stall)
         assert "error" not in _within(60.0, runner.close)
+
+
+class _HeldBackend:
+    """A stand-in KeyframeBackend whose keyframe job waits until the test releases it."""
+
+    def __init__(self) -> None:
+        self.started, self.release = threading.Event(), threading.Event()
+
+    def process(self, job) -> None:
+        self.started.set()
+        self.release.wait(30.0)
+
+
+def test_a_thread_runner_flush_queued_behind_the_end_of_the_queue_returns_and_submit_after_close_is_refused():
+    """A flush whose marker lands after close's end of the queue (close raced it) returns once the
+    worker has ended, instead of waiting for a marker no thread will reach; a closed runner refuses jobs."""
+    backend = _HeldBackend()
+    runner = ThreadRunner(backend, queue_size=4)
+    assert runner.submit("the first keyframe", block=True)
+    assert backend.started.wait(10.0)
+    runner._queue.put(None)  # what a racing close() puts, before the flush's marker
+    flusher = threading.Thread(target=runner.flush)
+    flusher.start()
+    backend.release.set()
+    flusher.join(30.0)
+    assert not flusher.is_alive(), "flush waited for a marker behind the end of the queue"
+    runner.close()
+    with pytest.raises(KeyframeWorkerError, match="closed"):
+        runner.submit("a later keyframe", block=True)
+    runner.flush()  # closed: returns at once
