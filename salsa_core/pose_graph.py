@@ -160,15 +160,9 @@ class PoseGraph:
         Raises:
             PoseGraphError: a duplicate or non-increasing id, a bad session, an invalid pose.
         """
-        if session < 0 or keyframe_id < 0 or keyframe_id >= 1 << _SESSION_KEY_SHIFT:
-            raise PoseGraphError(f"session ({session}) and keyframe_id ({keyframe_id}) must be >= 0 and id < 2^32")
-        key = NodeKey(session, keyframe_id)
+        key = self._next_key(session, keyframe_id, "")
         T_odom = _rigid(T_odom_sensor, f"T_odom_sensor of keyframe {keyframe_id}")
         previous = self._last_in_session.get(session)
-        if previous is not None and keyframe_id <= previous.id:
-            raise PoseGraphError(
-                f"keyframe ids must increase within session {session}: got {keyframe_id} after {previous.id}"
-            )
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         if previous is None:
@@ -415,14 +409,7 @@ class PoseGraph:
         initial: dict[NodeKey, np.ndarray] = {}
         for session, keyframe_id, T_odom, theta in zip(state["keyframe_sessions"], state["keyframe_ids"],
                                                        state["T_odom_sensor"], state["linearization_point"]):
-            key = NodeKey(int(session) + session_offset, int(keyframe_id))
-            if key.session < 0 or not 0 <= key.id < 1 << _SESSION_KEY_SHIFT:
-                raise PoseGraphError(f"pose-graph state has keyframe {key.id} of session {key.session}: sessions must be >= 0 "
-                                     "and ids in [0, 2^32); check session_offset or the file")
-            previous = graph._last_in_session.get(key.session)
-            if previous is not None and key.id <= previous.id:
-                raise PoseGraphError(f"pose-graph state: keyframe ids must increase within session {key.session}, got "
-                                     f"{key.id} after {previous.id}; the file is corrupt")
+            key = graph._next_key(int(session) + session_offset, int(keyframe_id), "pose-graph state (check session_offset or the file): ")
             graph._odometry[key] = _rigid(T_odom, "T_odom_sensor")
             graph._last_in_session[key.session] = key
             graph._latest = key
@@ -494,6 +481,20 @@ class PoseGraph:
         elif self.config.robust_kernel == "huber":
             noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.config.robust_kernel_param), noise)
         return gtsam.BetweenFactorPose3(record.match.gtsam_key, record.query.gtsam_key, gtsam.Pose3(record.T_match_query), noise)
+
+    def _next_key(self, session: int, keyframe_id: int, where: str) -> NodeKey:
+        """The key of a keyframe that joins ``session`` after the session's others.
+
+        Raises:
+            PoseGraphError (its message starts with ``where``): a session < 0, an id outside
+                [0, 2^32), or an id not above the session's last.
+        """
+        if session < 0 or not 0 <= keyframe_id < 1 << _SESSION_KEY_SHIFT:
+            raise PoseGraphError(f"{where}session ({session}) and keyframe_id ({keyframe_id}) must be >= 0 and id < 2^32")
+        previous = self._last_in_session.get(session)
+        if previous is not None and keyframe_id <= previous.id:
+            raise PoseGraphError(f"{where}keyframe ids must increase within session {session}: got {keyframe_id} after {previous.id}")
+        return NodeKey(session, keyframe_id)
 
     def _check_loop_keyframes(self, query: NodeKey, match: NodeKey) -> None:
         """Raise PoseGraphError unless both keyframes are in the graph and differ."""
