@@ -69,3 +69,16 @@ def test_triplet_batch_correspondences_survive_augmentation():
     voxels = len(prepare_cloud(clouds[0], preprocess))
     # both clouds see the same points; most voxels keep the same representative point
     assert batch.pairs[0].shape[0] > 0.5 * voxels
+
+
+def test_zero_points_stay_invalid_after_augmentation():
+    """No-return rows (0, 0, 0), which voxelize removes, must not become a point at the sensor:
+    noise and the height change would move them off zero, past voxelize's zero-point filter."""
+    points = np.vstack([_ring(1000), np.zeros((200, 3))])
+    config = AugmentConfig(max_dropout=0.0, occlusion_probability=0.0, noise_sigma_m=0.02, max_height_jitter_m=0.2)
+    out = augment_cloud(points, config, np.random.default_rng(0))
+    assert len(out.points) == 1000  # the 1000 ring points, none of the 200 zero rows
+    np.testing.assert_allclose(out.points, transform_points(out.T_augmented_sensor, points[:1000]), atol=0.2)
+    sensor = transform_points(out.T_augmented_sensor, np.zeros((1, 3)))
+    voxels = prepare_cloud(out.points, TrainPreprocessConfig()).points.numpy()
+    assert np.linalg.norm(voxels - sensor, axis=1).min() > 4.0  # the ring starts 5 m out

@@ -3,7 +3,9 @@
 Each cloud independently loses a random fraction of its points and, with some chance, one
 azimuth sector (occlusion), gets small Gaussian noise, then a random yaw and sensor-height
 change. The rigid part is returned as ``T_augmented_sensor`` so that correspondences between
-augmented clouds can still be computed from the poses.
+augmented clouds can still be computed from the poses. Rows that are exactly (0, 0, 0) (no-return
+points, which preprocessing removes) are dropped first: noise and the height change would
+otherwise move them off zero, and they would survive preprocessing as a voxel at the sensor.
 """
 
 from __future__ import annotations
@@ -40,13 +42,15 @@ def augment_cloud(points: np.ndarray, config: AugmentConfig, rng: np.random.Gene
     """Apply dropout, sector occlusion, noise, yaw and height jitter drawn from ``rng``.
 
     Args:
-        points: (N, 3) float x, y, z in metres, sensor frame.
+        points: (N, 3) float x, y, z in metres, sensor frame; all-zero rows are dropped (when
+            enabled) before anything is drawn.
         config: the ranges of each perturbation.
         rng: the source of every random draw (seeded by the caller for reproducible runs).
     """
     points = np.asarray(points, dtype=np.float64)[:, :3]
     if not config.enabled:
         return AugmentedCloud(points.astype(np.float32), np.eye(4))
+    points = points[(points != 0.0).any(axis=1)]
     keep = rng.random(points.shape[0]) >= rng.uniform(0.0, config.max_dropout)
     if rng.random() < config.occlusion_probability:
         keep &= ~sector_mask(points, rng.uniform(0.0, 360.0), rng.uniform(0.0, config.max_occlusion_deg))
