@@ -147,3 +147,26 @@ def test_hardest_negatives_closer_than_the_positives_make_shrinking_the_spread_l
     (raw_wide, centred_wide), (raw_narrow, centred_narrow) = losses(1.0), losses(0.1)
     assert 0.1 < raw_narrow < raw_wide
     assert centred_narrow == pytest.approx(centred_wide, rel=0.02)
+
+
+def test_corresponding_voxels_are_never_negatives_whatever_the_exclusion_radius():
+    """The hardest negative is the hardest non-corresponding feature: a voxel's own match, and any
+    other voxel paired with the same voxel, are not negatives even when the exclusion radius is
+    too small to cover them (0 m; 0.15 m with two voxels of b 0.18 m apart paired with one of a)."""
+    # a0 <-> b0 identical features; b1, 10 m away, is 3 apart in feature space (beyond the 2.0 margin)
+    features_a, xyz_a = torch.tensor([[0.0, 0.0]]), torch.tensor([[0.0, 0.0, 0.0]])
+    features_b, xyz_b = torch.tensor([[0.0, 0.0], [3.0, 0.0]]), torch.tensor([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
+    loss = hardest_contrastive_loss(features_a, xyz_a, features_b, xyz_b, torch.tensor([[0, 0]]), LossConfig(negative_exclusion_radius_m=0.0))
+    assert loss.negative.item() == 0.0  # a0's only negative is b1 (3 > 2); b0 has none (a0 is its match)
+    # b1 at 1.0 in feature space from a0: (2 - 1)^2 = 1 for a -> b, no negative for b -> a: mean 0.5
+    features_b[1] = torch.tensor([1.0, 0.0])
+    loss = hardest_contrastive_loss(features_a, xyz_a, features_b, xyz_b, torch.tensor([[0, 0]]), LossConfig(negative_exclusion_radius_m=0.0))
+    assert loss.negative.item() == pytest.approx(0.5)
+    # b0 and b1 (0.18 m apart) both match a0 at 0.09 m: pairs (0, 0), (0, 1); b1 is no negative of a0
+    xyz_a = torch.tensor([[0.09, 0.0, 0.0]])
+    xyz_b = torch.tensor([[0.0, 0.0, 0.0], [0.18, 0.0, 0.0]])
+    features_b = torch.tensor([[0.0, 0.0], [0.5, 0.0]])
+    pairs = torch.tensor([[0, 0], [0, 1]])
+    loss = hardest_contrastive_loss(features_a, xyz_a, features_b, xyz_b, pairs, LossConfig(negative_exclusion_radius_m=0.15))
+    assert loss.negative.item() == 0.0
+    assert loss.positive.item() == pytest.approx((0.25 - 0.1) / 2)  # pair (0, 1): 0.5^2 - 0.1; pair (0, 0): 0

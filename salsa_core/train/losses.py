@@ -6,7 +6,8 @@
   positive: corresponding features are pulled within ``positive_margin`` (squared L2), and each
   feature's hardest non-corresponding feature in the other cloud is pushed beyond
   ``negative_margin`` (L2), both directions averaged. Candidates spatially near the true match
-  (within ``negative_exclusion_radius_m``) are not negatives.
+  (within ``negative_exclusion_radius_m``) are not negatives, nor is any voxel paired with the
+  anchor, whatever that radius.
 """
 
 from __future__ import annotations
@@ -115,6 +116,7 @@ def _hardest_negative_hinge(
     anchor_match_xyz: torch.Tensor,
     candidates: torch.Tensor,
     candidate_xyz: torch.Tensor,
+    corresponding: torch.Tensor,
     margin: float,
     exclusion_radius_m: float,
 ) -> torch.Tensor:
@@ -125,9 +127,11 @@ def _hardest_negative_hinge(
         anchor_match_xyz: (P, 3) positions (m) of each anchor's true match in the other cloud.
         candidates: (S, C) features of sampled voxels of the other cloud.
         candidate_xyz: (S, 3) their positions (m), same frame as ``anchor_match_xyz``.
+        corresponding: (P, S) bool, True where the candidate is paired with the anchor (never a
+            negative, however near or far).
     """
     distances = _pairwise_distances(anchors, candidates)
-    near = torch.cdist(anchor_match_xyz, candidate_xyz) < exclusion_radius_m
+    near = (torch.cdist(anchor_match_xyz, candidate_xyz) < exclusion_radius_m) | corresponding
     distances = distances.masked_fill(near, float("inf"))
     hardest = distances.min(dim=1).values
     valid = torch.isfinite(hardest)
@@ -166,18 +170,25 @@ def hardest_contrastive_loss(
         raise ValueError(f"pairs must be (P, 2) rows (index in a, index in b), got shape {tuple(pairs.shape)}")
     device = features_a.device
     pairs = pairs.to(device)
+    num_b = features_b.shape[0]
+    pair_keys = pairs[:, 0] * num_b + pairs[:, 1]  # every pair, also those the sample below leaves out
     if pairs.shape[0] > config.max_positive_pairs:
         pairs = pairs[torch.randperm(pairs.shape[0], generator=generator)[: config.max_positive_pairs].to(device)]
     sample_a = torch.randperm(features_a.shape[0], generator=generator)[: config.hard_negative_samples].to(device)
     sample_b = torch.randperm(features_b.shape[0], generator=generator)[: config.hard_negative_samples].to(device)
     anchor_a, anchor_b = features_a[pairs[:, 0]], features_b[pairs[:, 1]]
 
+    corresponding_ab = torch.isin(pairs[:, :1] * num_b + sample_b[None, :], pair_keys)
+    corresponding_ba = torch.isin(sample_a[None, :] * num_b + pairs[:, 1:], pair_keys)
+
     positive = torch.relu((anchor_a - anchor_b).pow(2).sum(dim=1) - config.local_positive_margin).mean()
     negative_ab = _hardest_negative_hinge(
-        anchor_a, xyz_b[pairs[:, 1]], features_b[sample_b], xyz_b[sample_b], config.local_negative_margin, config.negative_exclusion_radius_m
+        anchor_a, xyz_b[pairs[:, 1]], features_b[sample_b], xyz_b[sample_b], corresponding_ab,
+        config.local_negative_margin, config.negative_exclusion_radius_m,
     )
     negative_ba = _hardest_negative_hinge(
-        anchor_b, xyz_a[pairs[:, 0]], features_a[sample_a], xyz_a[sample_a], config.local_negative_margin, config.negative_exclusion_radius_m
+        anchor_b, xyz_a[pairs[:, 0]], features_a[sample_a], xyz_a[sample_a], corresponding_ba,
+        config.local_negative_margin, config.negative_exclusion_radius_m,
     )
     negative = 0.5 * (negative_ab + negative_ba)
     return LocalLoss(positive + config.local_negative_weight * negative, positive, negative, int(pairs.shape[0]))
