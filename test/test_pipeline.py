@@ -10,6 +10,7 @@ import os
 import signal
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -412,12 +413,17 @@ def test_an_initial_pose_in_the_map_lets_the_first_loop_to_it_through_at_once(sh
     assert not held_back[True], "told where it starts, the first loop agreeing with that is accepted"
 
 
-def test_a_damaged_session_file_is_refused(short_drive, tmp_path):
-    path = tmp_path / "map.salsa"
+def _saved_session(drive, path: Path) -> Path:
+    """``path``: the session of the drive's first 30 scans."""
     with LoopClosurePipeline(_config()) as pipeline:
-        for cloud in list(short_drive.clouds())[:30]:
+        for cloud in list(drive.clouds())[:30]:
             pipeline.process_scan(cloud.points, cloud.times, cloud.stamp)
         pipeline.save(path)
+    return path
+
+
+def test_a_damaged_session_file_is_refused(short_drive, tmp_path):
+    path = _saved_session(short_drive, tmp_path / "map.salsa")
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
     with pytest.raises(SessionFileError):
@@ -425,12 +431,7 @@ def test_a_damaged_session_file_is_refused(short_drive, tmp_path):
 
 
 def test_a_session_file_whose_pose_graph_and_keyframes_disagree_is_refused(short_drive, tmp_path):
-    path = tmp_path / "map.salsa"
-    with LoopClosurePipeline(_config()) as pipeline:
-        for cloud in list(short_drive.clouds())[:30]:
-            pipeline.process_scan(cloud.points, cloud.times, cloud.stamp)
-        pipeline.save(path)
-    data = read_session(path)
+    data = read_session(_saved_session(short_drive, tmp_path / "map.salsa"))
     assert len(data.keyframes) > 2
     dropped = SessionData(keyframes=data.keyframes[:-1], database=data.database, graph=data.graph)
     moved = {**data.graph, "T_odom_sensor": data.graph["T_odom_sensor"].copy()}
