@@ -379,7 +379,11 @@ class _Trainer:
 
     def _mine(self, subset: np.ndarray, rng: np.random.Generator) -> MiningResult | None:
         """Describe the subset's frames (a shard per process, gathered) and mine its triplets; None
-        when a stop interrupted the description on any process."""
+        when a stop interrupted the description on any process.
+
+        With ``loss.global_space: centred`` mining still compares the raw descriptors, so nearly
+        every query passes the mining margin there: mining on descriptors centred on the subset
+        trained worse (docs/EXPERIMENTS.md, "The 180° query view, and the training and retrieval variants")."""
         plan = plan_subset(self.index, subset, self.config.triplets.negatives_per_subset, rng)
         frames = plan.frames
         try:
