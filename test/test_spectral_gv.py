@@ -248,3 +248,26 @@ def test_empty_inputs_score_zero(scene_points):
     assert nothing.num_correspondences == 0 and nothing.scores.tolist() == [0.0]
     with pytest.raises(ValueError, match="candidate keypoint sets"):
         sgv.score(pair.query.keypoints, pair.query.local_features, [pair.match.keypoints], [])
+
+
+def test_a_candidate_scores_alike_alone_and_after_other_candidates(scene_points):
+    """Each candidate's subsamples (its ``candidate_points`` keypoints, and the ``overlap_points``
+    the overlap is measured on) are its own: its score, motion and overlap do not depend on which
+    candidates precede it in the call (e.g. one left out by an odometry gate, or scored through the
+    other query view). The place has 3000 keypoints of the query's scene and 1000 lying 200 m away
+    (overlap 0.75), the candidate ahead of it 4000: both are above candidate_points (3000) and
+    overlap_points (500), so every subsample is drawn."""
+    rng = np.random.default_rng(10)
+    pair = keypoint_pairs(scene_points, planar_pose(3.0, -1.0, 0.4), rng, count=3000, outlier_fraction=0.5)
+    query = pair.query
+    elsewhere = scene_points[rng.choice(len(scene_points), size=1000, replace=False)] + np.array([200.0, 0.0, 0.0], np.float32)
+    place_points = np.vstack([pair.match.keypoints, elsewhere]).astype(np.float32)
+    place_features = np.vstack([pair.match.local_features, rng.normal(size=(1000, 16))]).astype(np.float32)
+    ahead = keypoint_pairs(scene_points, planar_pose(-5.0, 2.0, -0.8), rng, count=4000, outlier_fraction=0.5).match
+    sgv = SpectralGV()
+    alone = sgv.score(query.keypoints, query.local_features, [place_points], [place_features])
+    behind = sgv.score(query.keypoints, query.local_features, [ahead.keypoints, place_points], [ahead.local_features, place_features])
+    assert np.isfinite(behind.motions[0]).all() and alone.overlaps[0] == pytest.approx(0.75, abs=0.1)
+    assert behind.scores[1] == alone.scores[0]
+    assert behind.overlaps[1] == alone.overlaps[0]
+    np.testing.assert_array_equal(behind.motions[1], alone.motions[0])

@@ -192,8 +192,17 @@ def _overlap(query_tree: cKDTree, candidate_points: np.ndarray, T_query_candidat
     return float(np.mean(np.isfinite(distances)))
 
 
+def _generator(state: dict) -> np.random.Generator:
+    """A fresh generator that starts from ``state`` (``np.random.Generator.bit_generator.state``)."""
+    generator = np.random.default_rng()
+    generator.bit_generator.state = state
+    return generator
+
+
 class SpectralGV:
-    """Scores candidates for one query; deterministic for a given ``config.seed``."""
+    """Scores candidates for one query; deterministic for a given ``config.seed``, and each
+    candidate's subsamples (so its score, motion and overlap) are those it would get alone,
+    whichever candidates are scored with it."""
 
     def __init__(self, config: SpectralGVConfig | None = None):
         self.config = config or SpectralGVConfig()
@@ -224,13 +233,13 @@ class SpectralGV:
             raise ValueError(f"{len(candidate_keypoints)} candidate keypoint sets but {len(candidate_features)} feature sets")
         config = self.config
         rng = np.random.default_rng(config.seed)
-        overlap_rng = np.random.default_rng([config.seed, 1])  # its own stream: the scores' subsamples stay as without the overlap
         count = len(candidate_keypoints)
         scores = np.zeros(count)
         motions = np.full((count, 4, 4), np.nan)
         overlaps = np.ones(count) if config.overlap_radius_m is None else np.zeros(count)
         keep = uniform_subsample(len(query_keypoints), config.num_points, rng)
         n = int(keep.shape[0])
+        candidate_rng = rng.bit_generator.state  # each candidate draws from here, as if it were the only one
         if n == 0:
             return self.result(scores, motions, overlaps, 0)
         query_tree = None if config.overlap_radius_m is None else cKDTree(np.asarray(query_keypoints, dtype=np.float64))
@@ -242,7 +251,7 @@ class SpectralGV:
         for index, (keypoints, candidate) in enumerate(zip(candidate_keypoints, candidate_features)):
             if len(keypoints) == 0:
                 continue
-            subset = uniform_subsample(len(keypoints), config.candidate_points, rng)
+            subset = uniform_subsample(len(keypoints), config.candidate_points, _generator(candidate_rng))
             nearest = nearest_neighbours(features, normalize_features(candidate[subset]))
             points = np.asarray(keypoints, dtype=np.float32)[subset]
             matched.append((index, points, points[nearest]))
@@ -261,6 +270,8 @@ class SpectralGV:
                     continue
                 motions[index] = T_query_candidate
                 if query_tree is not None:
+                    # its own stream: the scores' subsamples stay as without the overlap
+                    overlap_rng = np.random.default_rng([config.seed, 1])
                     sample = points[uniform_subsample(len(points), config.overlap_points, overlap_rng)]
                     overlaps[index] = _overlap(query_tree, sample, T_query_candidate, config.overlap_radius_m)
         return self.result(scores, motions, overlaps, n)
