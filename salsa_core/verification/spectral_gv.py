@@ -239,7 +239,7 @@ class SpectralGV:
         overlaps = np.ones(count) if config.overlap_radius_m is None else np.zeros(count)
         keep = uniform_subsample(len(query_keypoints), config.num_points, rng)
         n = int(keep.shape[0])
-        candidate_rng = rng.bit_generator.state  # each candidate draws from here, as if it were the only one
+        candidate_state = rng.bit_generator.state  # each candidate draws from here, as if it were the only one
         if n == 0:
             return self.result(scores, motions, overlaps, 0)
         query_tree = None if config.overlap_radius_m is None else cKDTree(np.asarray(query_keypoints, dtype=np.float64))
@@ -251,7 +251,7 @@ class SpectralGV:
         for index, (keypoints, candidate) in enumerate(zip(candidate_keypoints, candidate_features)):
             if len(keypoints) == 0:
                 continue
-            subset = uniform_subsample(len(keypoints), config.candidate_points, _generator(candidate_rng))
+            subset = uniform_subsample(len(keypoints), config.candidate_points, _generator(candidate_state))
             nearest = nearest_neighbours(features, normalize_features(candidate[subset]))
             points = np.asarray(keypoints, dtype=np.float32)[subset]
             matched.append((index, points, points[nearest]))
