@@ -180,7 +180,7 @@ def read_kitti_poses(path: str | Path) -> np.ndarray:
             poses[index, :3, :3] = U @ Vt
             rounded += 1
     if rounded:
-        logger.info("%s: %d of %d rotations were written with few digits; replaced by the nearest rotations", path, rounded, len(rows))
+        logger.debug("%s: %d of %d rotation blocks re-orthonormalised (their digits left R^T R off the identity)", path, rounded, len(rows))
     return poses
 
 
