@@ -108,6 +108,12 @@ def mounting_pose(text: str) -> np.ndarray:
     return make_transform(Rotation.from_euler("xyz", [roll, pitch, yaw], degrees=True).as_matrix(), [x, y, z])
 
 
+def orthonormality_error(R: np.ndarray) -> float:
+    """The largest entry of ``|R^T R - I|`` of a (3, 3) block: 0 for an exact rotation or reflection."""
+    R = np.asarray(R, dtype=np.float64)
+    return float(np.abs(R.T @ R - np.eye(3)).max())
+
+
 def as_transform(T: np.ndarray, name: str = "transform") -> np.ndarray:
     """Validate a rigid transform and return it as a new (4, 4) float64 array.
 
@@ -123,7 +129,7 @@ def as_transform(T: np.ndarray, name: str = "transform") -> np.ndarray:
     if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=_ORTHONORMAL_TOLERANCE):
         raise ValueError(f"{name} last row must be [0, 0, 0, 1], got {T[3].tolist()}")
     R = T[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > _ORTHONORMAL_TOLERANCE or np.linalg.det(R) < 0.0:
+    if orthonormality_error(R) > _ORTHONORMAL_TOLERANCE or np.linalg.det(R) < 0.0:
         raise ValueError(f"{name} rotation block is not a proper rotation (R^T R != I or det < 0); re-orthonormalise it")
     return T
 

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from salsa_core.geometry import orthonormality_error
 from salsa_core.io.atomic_write import write_atomically
 
 logger = logging.getLogger(__name__)
@@ -169,7 +170,7 @@ def read_kitti_poses(path: str | Path) -> np.ndarray:
     for index, (number, values) in enumerate(rows):
         poses[index, :3, :] = values.reshape(3, 4)
         R = poses[index, :3, :3]
-        error = float(np.abs(R.T @ R - np.eye(3)).max())
+        error = orthonormality_error(R)
         if error > _MAX_ROTATION_ERROR or np.linalg.det(R) <= 0.0:
             raise TrajectoryError(
                 f"{path}:{number}: the first 3 columns are not a rotation (R^T R off the identity by {error:.2g}, "
